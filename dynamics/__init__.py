@@ -1,0 +1,1 @@
+"""Learned AUV dynamics: data, uncertainty models, rehearsal buffers and the online learner."""

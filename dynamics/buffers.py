@@ -1,0 +1,268 @@
+"""The rehearsal buffer (storage) and the selection strategies (policy), kept apart as in avalanche.
+
+:class:`Buffer` stores at most ``capacity`` points with their arrival index and the model's cached
+uncertainty on them. A :class:`SelectionStrategy` looks at the buffer and the incoming point's
+uncertainty and answers which slot to overwrite, or ``None`` to skip the point. While the buffer is
+not full every point is stored (the fill phase); strategies are consulted only on a full buffer.
+
+Strategies (registry ``STRATEGIES``): the paper's ``offline``, ``fifo``, ``firo``, ``riro`` (p),
+``greedy``, ``threshold`` (t), ``threshold-greedy`` (t); beyond it ``reservoir`` (Vitter's algorithm R)
+and ``adaptive-threshold`` (a running quantile q of recent uncertainties instead of a tuned t).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import ClassVar, Protocol, runtime_checkable
+
+import numpy as np
+
+from .registry import Registry
+
+
+class Buffer:
+    """Fixed-capacity storage: X [capacity, d_in], Y [capacity, d_out], arrival [capacity],
+    uncertainty [capacity] (the model's uncertainty on each stored point, refreshed after a retrain)."""
+
+    def __init__(self, capacity: int, d_in: int, d_out: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"buffer capacity must be >= 1, got {capacity}")
+        self.capacity = int(capacity)
+        self._X = np.zeros((capacity, d_in))
+        self._Y = np.zeros((capacity, d_out))
+        self._arrival = np.full(capacity, -1, dtype=np.int64)
+        self._unc = np.full(capacity, np.nan)
+        self.size = 0
+        self.seen = 0  # points offered so far (stored or not), the n of reservoir sampling
+
+    @property
+    def full(self) -> bool:
+        return self.size == self.capacity
+
+    @property
+    def X(self) -> np.ndarray:
+        return self._X[: self.size]
+
+    @property
+    def Y(self) -> np.ndarray:
+        return self._Y[: self.size]
+
+    @property
+    def arrival(self) -> np.ndarray:
+        return self._arrival[: self.size]
+
+    @property
+    def uncertainty(self) -> np.ndarray:
+        return self._unc[: self.size]
+
+    def put(self, slot: int, x: np.ndarray, y: np.ndarray, arrival: int, uncertainty: float = np.nan) -> None:
+        """Write a point into ``slot`` (``slot == size`` appends)."""
+        if not 0 <= slot <= self.size or slot >= self.capacity:
+            raise IndexError(f"slot {slot} outside the buffer (size {self.size}, capacity {self.capacity})")
+        self._X[slot], self._Y[slot] = x, y
+        self._arrival[slot] = arrival
+        self._unc[slot] = uncertainty
+        if slot == self.size:
+            self.size += 1
+
+    def set_uncertainty(self, u: np.ndarray) -> None:
+        """Refresh the cached uncertainty of every stored point: u [size]."""
+        self._unc[: self.size] = u
+
+
+@runtime_checkable
+class SelectionStrategy(Protocol):
+    """Decides, for a full buffer and an incoming point of uncertainty ``u``, which slot to drop."""
+
+    name: ClassVar[str]
+    needs_uncertainty: ClassVar[bool]  # the strategy reads the stored points' uncertainty
+
+    def select(self, buffer: Buffer, u: float) -> int | None:
+        """Slot index to overwrite with the incoming point, or None to skip it."""
+        ...
+
+
+STRATEGIES: Registry[SelectionStrategy] = Registry("strategy")
+
+
+@dataclass
+class _Base:
+    rng: np.random.Generator
+    name: ClassVar[str] = ""
+    needs_uncertainty: ClassVar[bool] = False
+    offline: ClassVar[bool] = False
+
+    def params(self) -> dict:
+        return {}
+
+
+@STRATEGIES.register("offline")
+@dataclass
+class Offline(_Base):
+    """Not a streaming policy: the learner trains once on all training data (the upper bound)."""
+
+    name: ClassVar[str] = "offline"
+    offline: ClassVar[bool] = True
+
+    def select(self, buffer: Buffer, u: float) -> int | None:
+        raise RuntimeError("offline is not a streaming strategy; run_offline trains on all data at once")
+
+
+@STRATEGIES.register("fifo")
+@dataclass
+class FIFO(_Base):
+    """Always store; drop the oldest stored point."""
+
+    name: ClassVar[str] = "fifo"
+
+    def select(self, buffer: Buffer, u: float) -> int | None:
+        return int(np.argmin(buffer.arrival))
+
+
+@STRATEGIES.register("firo")
+@dataclass
+class FIRO(_Base):
+    """Always store; drop a uniformly random stored point."""
+
+    name: ClassVar[str] = "firo"
+
+    def select(self, buffer: Buffer, u: float) -> int | None:
+        return int(self.rng.integers(buffer.size))
+
+
+def _check_prob(p: float) -> float:
+    if not 0.0 < p <= 1.0:
+        raise ValueError(f"accept probability p must be in (0, 1], got {p}")
+    return float(p)
+
+
+def _check_threshold(t: float) -> float:
+    if not t >= 0.0:
+        raise ValueError(f"threshold t must be >= 0, got {t}")
+    return float(t)
+
+
+@STRATEGIES.register("riro")
+@dataclass
+class RIRO(_Base):
+    """Store with probability p; drop a uniformly random stored point."""
+
+    p: float = 0.2
+    name: ClassVar[str] = "riro"
+
+    def __post_init__(self) -> None:
+        self.p = _check_prob(self.p)
+
+    def params(self) -> dict:
+        return {"p": self.p}
+
+    def select(self, buffer: Buffer, u: float) -> int | None:
+        if self.rng.random() >= self.p:
+            return None
+        return int(self.rng.integers(buffer.size))
+
+
+@STRATEGIES.register("greedy")
+@dataclass
+class Greedy(_Base):
+    """Store when u exceeds the smallest stored uncertainty; drop that least uncertain point."""
+
+    name: ClassVar[str] = "greedy"
+    needs_uncertainty: ClassVar[bool] = True
+
+    def select(self, buffer: Buffer, u: float) -> int | None:
+        j = int(np.argmin(buffer.uncertainty))
+        return j if u > buffer.uncertainty[j] else None
+
+
+@STRATEGIES.register("threshold")
+@dataclass
+class Threshold(_Base):
+    """Store when u >= t; drop a uniformly random stored point."""
+
+    t: float = 0.0156
+    name: ClassVar[str] = "threshold"
+
+    def __post_init__(self) -> None:
+        self.t = _check_threshold(self.t)
+
+    def params(self) -> dict:
+        return {"t": self.t}
+
+    def select(self, buffer: Buffer, u: float) -> int | None:
+        return int(self.rng.integers(buffer.size)) if u >= self.t else None
+
+
+@STRATEGIES.register("threshold-greedy")
+@dataclass
+class ThresholdGreedy(_Base):
+    """Store when u >= t and u exceeds the smallest stored uncertainty; drop that point."""
+
+    t: float = 0.0228
+    name: ClassVar[str] = "threshold-greedy"
+    needs_uncertainty: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        self.t = _check_threshold(self.t)
+
+    def params(self) -> dict:
+        return {"t": self.t}
+
+    def select(self, buffer: Buffer, u: float) -> int | None:
+        if u < self.t:
+            return None
+        j = int(np.argmin(buffer.uncertainty))
+        return j if u > buffer.uncertainty[j] else None
+
+
+@STRATEGIES.register("reservoir")
+@dataclass
+class Reservoir(_Base):
+    """Vitter's algorithm R: the n-th point offered replaces slot j ~ U{0..n-1} when j < capacity,
+    so every point seen is kept with probability capacity / n."""
+
+    name: ClassVar[str] = "reservoir"
+
+    def select(self, buffer: Buffer, u: float) -> int | None:
+        j = int(self.rng.integers(buffer.seen))
+        return j if j < buffer.capacity else None
+
+
+@STRATEGIES.register("adaptive-threshold")
+@dataclass
+class AdaptiveThreshold(_Base):
+    """Store when u exceeds the q-quantile of the last ``window`` incoming uncertainties (no tuned t);
+    drop the least uncertain stored point. Until ``window`` uncertainties have been seen the
+    quantile is taken over those available (at least one)."""
+
+    q: float = 0.8
+    window: int = 100
+    name: ClassVar[str] = "adaptive-threshold"
+    needs_uncertainty: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.q < 1.0:
+            raise ValueError(f"quantile q must be in [0, 1), got {self.q}")
+        if self.window < 1:
+            raise ValueError(f"window must be >= 1, got {self.window}")
+        self._recent: deque[float] = deque(maxlen=int(self.window))
+
+    def params(self) -> dict:
+        return {"q": self.q, "window": self.window}
+
+    def select(self, buffer: Buffer, u: float) -> int | None:
+        recent = self._recent
+        level = float(np.quantile(np.fromiter(recent, float), self.q)) if recent else -np.inf
+        recent.append(u)
+        if u <= level:
+            return None
+        return int(np.argmin(buffer.uncertainty))
+
+
+def make_strategy(name: str, rng: np.random.Generator, **params) -> SelectionStrategy:
+    """Build a strategy by name, passing only the parameters it takes (p, t, q, window)."""
+    cls = STRATEGIES.get(name)
+    fields = getattr(cls, "__dataclass_fields__", {})
+    kwargs = {k: v for k, v in params.items() if k in fields and v is not None and k != "rng"}
+    return cls(rng=rng, **kwargs)

@@ -1,0 +1,170 @@
+"""Loading the Dagon log, validating it, splitting it, and estimating its sampling period.
+
+Columns: inputs ``u, v, r, th1, th2, th3`` (surge, sway [m/s], yaw rate [rad/s], thruster speeds) and
+targets ``udot, vdot, rdot``. Any column order; extra columns are ignored; nothing is dropped
+silently: a malformed file is refused with ``file:line:column`` in the message.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .registry import Registry
+
+INPUTS = ("u", "v", "r", "th1", "th2", "th3")
+TARGETS = ("udot", "vdot", "rdot")
+COLUMNS = INPUTS + TARGETS
+ENV_VAR = "AUV_DAGON_CSV"
+
+
+class DataError(ValueError):
+    """A data file cannot be used; the message names the file, line and column."""
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """X [N, 6] = (u, v, r, th1, th2, th3), Y [N, 3] = (udot, vdot, rdot), in file order."""
+
+    X: np.ndarray
+    Y: np.ndarray
+    source: str
+
+    def __len__(self) -> int:
+        return len(self.X)
+
+    def rows(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.X[idx], self.Y[idx]
+
+
+def resolve_path(path: str | os.PathLike | None) -> Path:
+    """The given path, else ``$AUV_DAGON_CSV``; a DataError when neither names a file."""
+    if path is None or str(path) == "":
+        env = os.environ.get(ENV_VAR)
+        if not env:
+            raise DataError(f"no data file: pass --data PATH or set {ENV_VAR}")
+        path = env
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(f"{p}: no such file")
+    return p
+
+
+def load_csv(path: str | os.PathLike | None = None, columns: tuple[str, ...] = COLUMNS) -> dict[str, np.ndarray]:
+    """Read the named columns of a CSV file as float64 arrays [N], validating every cell."""
+    p = resolve_path(path)
+    try:
+        with open(p, newline="", encoding="utf-8") as f:
+            lines = list(csv.reader(f))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise DataError(f"{p}: cannot read: {exc}") from None
+    while lines and not any(c.strip() for c in lines[-1]):
+        lines.pop()  # trailing blank lines are not rows
+    if not lines:
+        raise DataError(f"{p}: empty file (expected a header with columns {', '.join(columns)})")
+    header = [h.strip() for h in lines[0]]
+    dup = sorted({h for h in header if header.count(h) > 1 and h in columns})
+    if dup:
+        raise DataError(f"{p}:1: duplicate column {dup[0]!r} in the header")
+    missing = [c for c in columns if c not in header]
+    if missing:
+        raise DataError(f"{p}:1: missing column{'s' if len(missing) > 1 else ''} {', '.join(missing)} in the header")
+    if len(lines) == 1:
+        raise DataError(f"{p}: no data rows after the header")
+    where = [header.index(c) for c in columns]
+    out = np.empty((len(lines) - 1, len(columns)))
+    width = len(header)
+    for k, row in enumerate(lines[1:]):
+        line = k + 2
+        if len(row) != width:
+            what = "empty row" if not any(c.strip() for c in row) else f"{len(row)} fields"
+            raise DataError(f"{p}:{line}: ragged row: {what}, the header has {width}")
+        for j, col in enumerate(where):
+            cell = row[col].strip()
+            try:
+                value = float(cell)
+            except ValueError:
+                raise DataError(
+                    f"{p}:{line}:{col + 1}: column {columns[j]!r}: not a number: {cell!r}"
+                ) from None
+            if not math.isfinite(value):
+                raise DataError(f"{p}:{line}:{col + 1}: column {columns[j]!r}: non-finite value {cell!r}")
+            out[k, j] = value
+    return {c: out[:, j] for j, c in enumerate(columns)}
+
+
+def load_dagon(path: str | os.PathLike | None = None) -> Dataset:
+    """Load a Dagon-format CSV (the real log or one written by ``auv simulate``)."""
+    cols = load_csv(path)
+    X = np.stack([cols[c] for c in INPUTS], axis=1)
+    Y = np.stack([cols[c] for c in TARGETS], axis=1)
+    return Dataset(X=X, Y=Y, source=str(resolve_path(path)))
+
+
+# -- splits --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Split:
+    """Row indices (into the file, increasing: time order kept) of train [6940], val, test."""
+
+    train: np.ndarray
+    val: np.ndarray
+    test: np.ndarray
+    name: str
+
+
+SPLITS: Registry = Registry("split")
+
+
+@SPLITS.register("subsampled_sequential")
+def subsampled_sequential(n: int) -> Split:
+    """The paper's split: test = every 5th row from index 1; of the rest, val = every 4th from 1."""
+    idx = np.arange(n)
+    test = idx[1::5]
+    rest = np.delete(idx, test)
+    val = rest[1::4]
+    train = np.delete(rest, np.arange(1, len(rest), 4))
+    return Split(train=train, val=val, test=test, name="subsampled_sequential")
+
+
+@SPLITS.register("sequential")
+def sequential(n: int, fractions: tuple[float, float] = (0.6, 0.2)) -> Split:
+    """Contiguous blocks in time: the first 60% train, the next 20% val, the last 20% test."""
+    a = int(round(n * fractions[0]))
+    b = a + int(round(n * fractions[1]))
+    idx = np.arange(n)
+    return Split(train=idx[:a], val=idx[a:b], test=idx[b:], name="sequential")
+
+
+def make_split(name: str, n: int) -> Split:
+    return SPLITS.create(name, n)
+
+
+# -- sampling period -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SamplingPeriod:
+    """Least-squares dt per axis from central differences of (u, v, r) against (udot, vdot, rdot)."""
+
+    per_axis: dict[str, float]
+
+    @property
+    def dt(self) -> float:
+        """The median over the axes (0.252 s on the Dagon log)."""
+        return float(np.median(list(self.per_axis.values())))
+
+
+def estimate_sampling_period(data: Dataset) -> SamplingPeriod:
+    """dt minimising sum (x[k+1] - x[k-1] - 2 dt xdot[k])^2 for each velocity axis."""
+    if len(data) < 3:
+        raise DataError(f"{data.source}: need at least 3 rows to estimate the sampling period")
+    per = {}
+    for j, name in enumerate(("u", "v", "r")):
+        dx = (data.X[2:, j] - data.X[:-2, j]) / 2.0
+        a = data.Y[1:-1, j]
+        denom = float(a @ a)
+        per[name] = float(dx @ a / denom) if denom > 0 else float("nan")
+    return SamplingPeriod(per_axis=per)

@@ -1,0 +1,233 @@
+"""Uncertainty models behind one protocol: deep ensemble, MC dropout and a Flipout last layer.
+
+Every model takes and returns arrays in the original units; inputs and targets are standardised
+inside with statistics frozen at the first ``fit`` (so a warm-started model keeps meaning the same
+function). ``fit`` is continual: the weights and Adam state carry over from one call to the next.
+
+Shapes: X [N, d_in], Y [N, d_out]; ``predict`` -> (mean [N, d_out], std [N, d_out]);
+``sample`` -> [S, N, d_out] (S = ensemble members or stochastic passes); ``uncertainty`` -> [N], the
+mean over outputs of the predictive std (the paper's definition).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import torch
+
+from .nn import MLPStack, stack_from
+from .registry import Registry
+from .training import FitReport, Trainer
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Hyperparameters; the defaults come from the paper's search space (see README, "Defaults")."""
+
+    hidden: tuple[int, ...] = (32, 32)
+    lr: float = 1e-3
+    batch_size: int = 16
+    patience: int = 5
+    max_epochs: int = 100
+    members: int = 10  # ensemble size E
+    samples: int = 10  # stochastic passes for dropout / flipout prediction
+    dropout: float = 0.2
+
+    def __post_init__(self) -> None:
+        checks = {
+            "hidden": len(self.hidden) >= 1 and all(int(h) >= 1 for h in self.hidden),
+            "lr": self.lr > 0 and np.isfinite(self.lr),
+            "batch_size": self.batch_size >= 1,
+            "patience": self.patience >= 1,
+            "max_epochs": self.max_epochs >= 1,
+            "members": self.members >= 2,
+            "samples": self.samples >= 2,
+            "dropout": 0.0 <= self.dropout < 1.0,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"model config: invalid {name} = {getattr(self, name)!r}")
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+
+@runtime_checkable
+class UncertaintyModel(Protocol):
+    """What the online learner, the MPC and the UKF need from a learned model."""
+
+    config: ModelConfig
+
+    def fit(self, X: np.ndarray, Y: np.ndarray) -> FitReport: ...
+
+    def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def sample(self, X: np.ndarray) -> np.ndarray: ...
+
+    def uncertainty(self, X: np.ndarray) -> np.ndarray: ...
+
+
+MODELS: Registry[UncertaintyModel] = Registry("uncertainty model")
+
+
+@dataclass
+class Scaler:
+    """Affine standardisation per column, fitted once."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, a: np.ndarray) -> Scaler:
+        std = a.std(axis=0)
+        return cls(mean=a.mean(axis=0), std=np.where(std > 1e-12, std, 1.0))
+
+
+@dataclass
+class _Stats:
+    fits: int = 0
+    epochs: int = 0  # sum over fits of the longest-training member's epochs
+    rollbacks: int = 0
+
+
+class _NetModel:
+    """Shared machinery: scaling, the trainer, and prediction through the stack."""
+
+    train_copies: int  # parameter copies trained together (E for the ensemble, 1 otherwise)
+
+    def __init__(self, d_in: int, d_out: int, config: ModelConfig | None = None, seed: int = 0) -> None:
+        self.config = config or ModelConfig()
+        self.d_in, self.d_out = d_in, d_out
+        self.gen = torch.Generator().manual_seed(int(seed))
+        self.stack = self._make_stack()
+        self.trainer = Trainer(self.stack, self.train_copies, self.gen, self.config.lr)
+        self.x_scaler: Scaler | None = None
+        self.y_scaler: Scaler | None = None
+        self.stats = _Stats()
+
+    def _make_stack(self) -> MLPStack:
+        raise NotImplementedError
+
+    # -- training -------------------------------------------------------------------------------
+    def fit(
+        self,
+        X: np.ndarray,
+        Y: np.ndarray,
+        max_epochs: int | None = None,
+        patience: int | None = None,
+        batch_size: int | None = None,
+        on_epoch: Callable[[int], None] | None = None,
+    ) -> FitReport:
+        """Continue training on X [N, d_in], Y [N, d_out] (warm start). The keyword arguments
+        override the config for this call; ``on_epoch(k)`` runs after epoch k."""
+        X, Y = self._check(X, "X", self.d_in), self._check(Y, "Y", self.d_out)
+        if len(X) != len(Y):
+            raise ValueError(f"fit: X has {len(X)} rows but Y has {len(Y)}")
+        if self.x_scaler is None:
+            finite = np.isfinite(X).all(1) & np.isfinite(Y).all(1)
+            if not finite.any():
+                raise ValueError("fit: the first fit needs at least one finite row to set the scaling")
+            self.x_scaler, self.y_scaler = Scaler.fit(X[finite]), Scaler.fit(Y[finite])
+        cfg = self.config
+        report = self.trainer.fit(
+            self._xt(X),
+            torch.as_tensor((Y - self.y_scaler.mean) / self.y_scaler.std, dtype=torch.float32),
+            batch_size=cfg.batch_size if batch_size is None else int(batch_size),
+            max_epochs=cfg.max_epochs if max_epochs is None else int(max_epochs),
+            patience=cfg.patience if patience is None else int(patience),
+            on_epoch=on_epoch,
+        )
+        self.stats.fits += 1
+        self.stats.epochs += int(report.epochs.max())
+        self.stats.rollbacks += report.rollbacks
+        return report
+
+    # -- prediction -----------------------------------------------------------------------------
+    def _check(self, a: np.ndarray, name: str, width: int) -> np.ndarray:
+        a = np.asarray(a, dtype=np.float64)
+        if a.ndim != 2 or a.shape[1] != width:
+            raise ValueError(f"{name} must have shape [N, {width}], got {list(a.shape)}")
+        return a
+
+    def _xt(self, X: np.ndarray) -> torch.Tensor:
+        assert self.x_scaler is not None
+        return torch.as_tensor((X - self.x_scaler.mean) / self.x_scaler.std, dtype=torch.float32)
+
+    def _forward_std(self, xn: torch.Tensor) -> torch.Tensor:
+        """Standardised inputs [N, d_in] -> standardised outputs of every copy [S, N, d_out]."""
+        raise NotImplementedError
+
+    def sample(self, X: np.ndarray) -> np.ndarray:
+        """Predictions of each member / stochastic pass in original units: [S, N, d_out]."""
+        if self.x_scaler is None:
+            raise RuntimeError("the model has not been fitted yet")
+        X = self._check(X, "X", self.d_in)
+        with torch.inference_mode():
+            out = self._forward_std(self._xt(X)).double().numpy()
+        return out * self.y_scaler.std + self.y_scaler.mean
+
+    def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(mean [N, d_out], std [N, d_out]) over the members / passes, original units."""
+        s = self.sample(X)
+        return s.mean(axis=0), s.std(axis=0)
+
+    def uncertainty(self, X: np.ndarray) -> np.ndarray:
+        """Mean over the outputs of the predictive std: [N]."""
+        return self.predict(X)[1].mean(axis=1)
+
+    @property
+    def rollbacks(self) -> int:
+        return self.trainer.rollbacks
+
+
+@MODELS.register("ensemble")
+class EnsembleModel(_NetModel):
+    """E independent MLPs (own initialisation, own shuffling), trained in one vectorised pass."""
+
+    def __init__(self, d_in: int, d_out: int, config: ModelConfig | None = None, seed: int = 0) -> None:
+        self.train_copies = (config or ModelConfig()).members
+        super().__init__(d_in, d_out, config, seed)
+
+    def _make_stack(self) -> MLPStack:
+        return stack_from(self.d_in, self.d_out, self.config.hidden)
+
+    def _forward_std(self, xn: torch.Tensor) -> torch.Tensor:
+        x = xn.unsqueeze(0).expand(self.train_copies, -1, -1)
+        return self.stack.forward(self.trainer.params, x, self.gen)[0]
+
+
+class _SingleNet(_NetModel):
+    """One network whose prediction is ``samples`` stochastic passes, batched as copies."""
+
+    train_copies = 1
+
+    def _forward_std(self, xn: torch.Tensor) -> torch.Tensor:
+        x = xn.unsqueeze(0).expand(self.config.samples, -1, -1)
+        return self.stack.forward(self.trainer.params, x, self.gen)[0]
+
+
+@MODELS.register("dropout")
+class DropoutModel(_SingleNet):
+    """Monte Carlo dropout (rate ``config.dropout`` after every hidden layer, kept at prediction)."""
+
+    def _make_stack(self) -> MLPStack:
+        return stack_from(self.d_in, self.d_out, self.config.hidden, dropout=self.config.dropout)
+
+
+@MODELS.register("flipout")
+class FlipoutModel(_SingleNet):
+    """Deterministic hidden layers and a Flipout variational last layer; KL weight 1/(batches per epoch)."""
+
+    def _make_stack(self) -> MLPStack:
+        return stack_from(self.d_in, self.d_out, self.config.hidden, flipout=True)
+
+
+def make_model(name: str, d_in: int, d_out: int, config: ModelConfig | None = None, seed: int = 0) -> UncertaintyModel:
+    """Build a registered model by name (``ensemble``, ``dropout``, ``flipout``)."""
+    return MODELS.create(name, d_in, d_out, config, seed)

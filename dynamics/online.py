@@ -1,0 +1,218 @@
+"""The online learner: a model, a selection strategy and a rehearsal buffer, fed one point at a time.
+
+:class:`OnlineLearner` is the reusable core (the closed loop of ``auv track`` feeds it transitions);
+:func:`run_stream` is the paper's replay protocol on top of it, and :func:`run_offline` its upper bound.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import metrics
+from .buffers import Buffer, SelectionStrategy
+from .data import Dataset, make_split
+from .models import UncertaintyModel
+
+Progress = Callable[[int, int], None]  # (done, total)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the learner did with one incoming point."""
+
+    uncertainty: float
+    stored: bool
+    slot: int | None
+    retrained: bool
+
+
+class OnlineLearner:
+    """Keeps at most ``capacity`` points chosen by ``strategy`` and retrains ``model`` when one is stored.
+
+    ``max_epochs`` optionally caps the epochs of each retrain (the closed loop's real-time budget).
+    """
+
+    def __init__(
+        self,
+        model: UncertaintyModel,
+        strategy: SelectionStrategy,
+        capacity: int,
+        d_in: int,
+        d_out: int,
+        max_epochs: int | None = None,
+    ) -> None:
+        self.model, self.strategy = model, strategy
+        self.buffer = Buffer(capacity, d_in, d_out)
+        self.max_epochs = max_epochs
+        self.retrains = 0
+        self.fitted = False
+
+    def _retrain(self) -> None:
+        self.model.fit(self.buffer.X, self.buffer.Y, max_epochs=self.max_epochs)
+        self.fitted = True
+        self.retrains += 1
+        if self.strategy.needs_uncertainty:  # one batched prediction for the whole buffer
+            self.buffer.set_uncertainty(self.model.uncertainty(self.buffer.X))
+
+    def warm_start(self, X: np.ndarray, Y: np.ndarray) -> None:
+        """Store the initial points X [B, d_in], Y [B, d_out] and train on them (not a stream step)."""
+        for x, y in zip(X, Y):
+            self.buffer.seen += 1
+            self.buffer.put(self.buffer.size, x, y, arrival=self.buffer.seen - 1)
+        self._retrain()
+        self.retrains -= 1  # the initial fit is not a stream retrain
+
+    def observe(self, x: np.ndarray, y: np.ndarray) -> Decision:
+        """Offer one point x [d_in], y [d_out]: measure its uncertainty, ask the strategy, retrain if stored."""
+        buf = self.buffer
+        buf.seen += 1
+        u = float(self.model.uncertainty(x[None, :])[0]) if self.fitted else float("nan")
+        if not buf.full:
+            slot: int | None = buf.size
+        else:
+            slot = self.strategy.select(buf, u)
+        if slot is None:
+            return Decision(u, False, None, False)
+        buf.put(slot, x, y, arrival=buf.seen - 1, uncertainty=u)
+        self._retrain()
+        return Decision(u, True, slot, True)
+
+
+# -- the paper's replay -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Stream:
+    """The protocol's data: initial buffer [B, .], stream [T, .] (time order), test set [N_test, .]."""
+
+    init_X: np.ndarray
+    init_Y: np.ndarray
+    X: np.ndarray
+    Y: np.ndarray
+    test_X: np.ndarray
+    test_Y: np.ndarray
+
+
+def make_stream(data: Dataset, buffer: int = 100, split: str = "subsampled_sequential", limit: int | None = None) -> Stream:
+    """The first ``buffer`` training rows start the buffer; the rest of the training rows stream in."""
+    s = make_split(split, len(data))
+    if len(s.train) <= buffer:
+        raise ValueError(f"--buffer {buffer} leaves no stream: the training split has {len(s.train)} rows")
+    tr = s.train
+    stream = tr[buffer:] if limit is None else tr[buffer : buffer + int(limit)]
+    return Stream(
+        init_X=data.X[tr[:buffer]],
+        init_Y=data.Y[tr[:buffer]],
+        X=data.X[stream],
+        Y=data.Y[stream],
+        test_X=data.X[s.test],
+        test_Y=data.Y[s.test],
+    )
+
+
+METRIC_COLUMNS = ("iteration", "mse", "r2", "cumulative_mse", "uncertainty", "stored")
+
+
+@dataclass
+class RunResult:
+    """Per-iteration ``metrics`` (columns METRIC_COLUMNS, arrays [T]) and the ``summary`` dict."""
+
+    metrics: dict[str, np.ndarray]
+    summary: dict
+
+
+def evaluate(model: UncertaintyModel, stream: Stream) -> tuple[float, float]:
+    """(test MSE, test R²) of the mean prediction; NaN when the prediction is not finite."""
+    pred = model.predict(stream.test_X)[0]
+    if not np.all(np.isfinite(pred)):
+        return float("nan"), float("nan")
+    return metrics.mse(pred, stream.test_Y), metrics.r2(pred, stream.test_Y)
+
+
+def run_stream(learner: OnlineLearner, stream: Stream, progress: Progress | None = None) -> RunResult:
+    """Protocol steps 1-2: warm start, then one point at a time; metrics carried forward on skips."""
+    t0 = time.perf_counter()
+    learner.warm_start(stream.init_X, stream.init_Y)
+    mse, r2 = evaluate(learner.model, stream)
+    initial_mse = mse
+    T = len(stream.X)
+    out = {c: np.zeros(T) for c in METRIC_COLUMNS}
+    cum = 0.0
+    for i in range(T):
+        d = learner.observe(stream.X[i], stream.Y[i])
+        if d.retrained:
+            new_mse, new_r2 = evaluate(learner.model, stream)
+            if np.isfinite(new_mse):  # a non-finite prediction keeps the last good metrics
+                mse, r2 = new_mse, new_r2
+        cum += mse
+        out["iteration"][i] = i + 1
+        out["mse"][i], out["r2"][i], out["cumulative_mse"][i] = mse, r2, cum
+        out["uncertainty"][i], out["stored"][i] = d.uncertainty, d.stored
+        if progress is not None:
+            progress(i + 1, T)
+    summary = {
+        "min_mse": float(out["mse"].min()) if T else initial_mse,
+        "mean_r2": float(out["r2"].mean()) if T else float("nan"),
+        "cumulative_mse": cum,
+        "dataset_use": float(out["stored"].mean()) if T else 0.0,
+        "final_mse": mse,
+        "retrains": learner.retrains,
+        "wall_s": time.perf_counter() - t0,
+        "initial_mse": initial_mse,
+        "iterations": T,
+        "nan_rollbacks": learner.model.rollbacks,
+    }
+    return RunResult(metrics=out, summary=summary)
+
+
+def run_offline(
+    model: UncertaintyModel,
+    stream: Stream,
+    max_epochs: int,
+    patience: int,
+    batch_size: int | None = None,
+    eval_every: int = 10,
+    progress: Progress | None = None,
+) -> RunResult:
+    """Train once on every training point (initial buffer + stream); one metrics row per evaluated epoch."""
+    t0 = time.perf_counter()
+    X = np.concatenate([stream.init_X, stream.X])
+    Y = np.concatenate([stream.init_Y, stream.Y])
+    rows: list[tuple[int, float, float]] = []
+
+    def on_epoch(k: int) -> None:
+        if (k + 1) % eval_every == 0:
+            rows.append((k + 1, *evaluate(model, stream)))
+        if progress is not None:
+            progress(k + 1, max_epochs)
+
+    report = model.fit(X, Y, max_epochs=max_epochs, patience=patience, batch_size=batch_size, on_epoch=on_epoch)
+    epochs = int(report.epochs.max())
+    if not rows or rows[-1][0] != epochs:
+        rows.append((epochs, *evaluate(model, stream)))
+    it = np.array([r[0] for r in rows], float)
+    mse = np.array([r[1] for r in rows])
+    r2 = np.array([r[2] for r in rows])
+    out = {
+        "iteration": it,
+        "mse": mse,
+        "r2": r2,
+        "cumulative_mse": np.full(len(rows), np.nan),
+        "uncertainty": np.full(len(rows), np.nan),
+        "stored": np.ones(len(rows)),
+    }
+    summary = {
+        "min_mse": float(np.nanmin(mse)),
+        "mean_r2": float(r2[-1]),
+        "cumulative_mse": None,
+        "dataset_use": 1.0,
+        "final_mse": float(mse[-1]),
+        "retrains": 1,
+        "wall_s": time.perf_counter() - t0,
+        "epochs": epochs,
+        "iterations": len(X),
+        "nan_rollbacks": model.rollbacks,
+    }
+    return RunResult(metrics=out, summary=summary)

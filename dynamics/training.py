@@ -1,0 +1,168 @@
+"""Warm-started, vectorised mini-batch training of an :class:`~dynamics.nn.MLPStack`.
+
+Adam (PyTorch's formulation, betas 0.9/0.999, eps 1e-7) with its state kept across ``fit`` calls, MSE
+loss, per-member shuffling, and per-member early stopping on the epoch's training loss with Keras's
+semantics (min_delta 0, best weights not restored, so a fit runs at least ``patience + 1`` epochs).
+A member that has stopped is frozen (no parameter or moment update) while the others go on. A
+non-finite epoch loss or parameter rolls that member back to its state at the start of the epoch
+and freezes it for the rest of the fit.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .nn import MLPStack
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FitReport:
+    """What one ``fit`` did. epochs [E]: epochs each member trained; loss [E]: its last good epoch loss."""
+
+    epochs: np.ndarray
+    loss: np.ndarray
+    rollbacks: int
+
+
+class Trainer:
+    """Flat parameters (E members) and Adam moments, trained together; state persists across fits."""
+
+    beta1, beta2, eps = 0.9, 0.999, 1e-7  # Keras's Adam defaults
+
+    def __init__(self, stack: MLPStack, members: int, gen: torch.Generator, lr: float) -> None:
+        self.stack, self.gen, self.lr = stack, gen, float(lr)
+        self.members = members
+        self.theta = stack.init(gen, members)  # [E * P], parameter-major
+        self.grad = torch.zeros_like(self.theta)
+        self.m = torch.zeros_like(self.theta)
+        self.v = torch.zeros_like(self.theta)
+        self.steps = torch.zeros(members, dtype=torch.float64)  # Adam step count per member
+        self.params = stack.bind(self.theta, members)  # layer views, valid as theta changes in place
+        self._grads = stack.bind(self.grad, members)
+        self._member = stack.member_index(members)
+        self.rollbacks = 0  # over the trainer's life
+
+    def _per_element(self, per_member: torch.Tensor) -> torch.Tensor:
+        """Broadcast [..., E] per-member values to the flat parameter layout [..., E * P]."""
+        lead = per_member.shape[:-1]
+        e = self.members
+        return torch.cat(
+            [per_member.unsqueeze(-1).expand(*lead, e, n).reshape(*lead, e * n) for n in self.stack.numel], dim=-1
+        )
+
+    def _schedule(self, n_batches: int, active: torch.Tensor) -> torch.Tensor:
+        """Adam step sizes lr * sqrt(1 - b2^t) / (1 - b1^t) of the coming epoch's batches, per element
+        and zero for frozen members: [n_batches, E * P]."""
+        k = torch.arange(1, n_batches + 1, dtype=torch.float64).view(-1, 1)
+        t = (self.steps + k * active).clamp_min(1.0)  # [n_batches, E]
+        lr_t = self.lr * torch.sqrt(1 - self.beta2**t) / (1 - self.beta1**t) * active
+        return self._per_element(lr_t.float())
+
+    def _member_finite(self) -> list[bool]:
+        """Whether every parameter of each member is finite: [E] (NaN/inf propagate into the sums)."""
+        total = torch.zeros(self.members)
+        for layer in self.params:
+            for p in layer:
+                total += p.sum(dim=tuple(range(1, p.ndim)))
+        return torch.isfinite(total).tolist()
+
+    def _roll_back(self, i: int, saved: tuple[torch.Tensor, ...], why) -> int:
+        """Restore member i to the state at the start of the fit; returns 1 (one rollback)."""
+        sel = self._member == i
+        for buf, old in zip((self.theta, self.m, self.v), saved[:3]):
+            buf[sel] = old[sel]
+        self.steps[i] = saved[3][i]
+        log.warning("member %d: non-finite training loss (%s); rolled back to the last good weights", i, why)
+        return 1
+
+    @torch.inference_mode()
+    def fit(
+        self,
+        x: torch.Tensor,
+        y: torch.Tensor,
+        batch_size: int,
+        max_epochs: int,
+        patience: int,
+        on_epoch: Callable[[int], None] | None = None,
+    ) -> FitReport:
+        """Train on x [N, in], y [N, out] (standardised); ``on_epoch(k)`` runs after epoch k."""
+        e, n = self.members, x.shape[0]
+        d_in, d_out = x.shape[1], y.shape[1]
+        stack, params, grads = self.stack, self.params, self._grads
+        theta, m, v, grad = self.theta, self.m, self.v, self.grad
+        bs = max(1, min(int(batch_size), n))
+        full, rest = divmod(n, bs)
+        n_batches = full + (rest > 0)
+        kl_weight = 1.0 / n_batches
+        active = torch.ones(e, dtype=torch.float64)
+        running = [True] * e
+        best = [math.inf] * e
+        wait = [0] * e
+        epochs = np.zeros(e, dtype=np.int64)
+        last_loss = np.full(e, np.nan)
+        rollbacks = 0
+        # residuals of the epoch (for its loss), batch-major so that every batch is contiguous
+        d_full, d_rest = torch.empty(full, e, bs, d_out), torch.empty(e, rest, d_out)
+        saved = (theta.clone(), m.clone(), v.clone(), self.steps.clone())  # the last good state
+        changed = True
+        for epoch in range(max_epochs):
+            if changed:  # moment rates, zero for frozen members
+                a1 = self._per_element((1 - self.beta1) * active.float())
+                a2 = self._per_element((1 - self.beta2) * active.float())
+                changed = False
+            lr_t = self._schedule(n_batches, active)
+            perm = torch.argsort(torch.rand(e, n, generator=self.gen), dim=1)  # each member its own order
+            xp, yp = x[perm], y[perm]  # [E, N, .]
+            xf = xp[:, : full * bs].reshape(e, full, bs, d_in).transpose(0, 1).contiguous()
+            yf = yp[:, : full * bs].reshape(e, full, bs, d_out).transpose(0, 1).contiguous()
+            batches = [(xf[j], yf[j], d_full[j]) for j in range(full)]
+            if rest:
+                batches.append((xp[:, full * bs :].contiguous(), yp[:, full * bs :].contiguous(), d_rest))
+            kl_sum = torch.zeros(e) if stack.spec.flipout else None
+            for j, (xb, yb, db) in enumerate(batches):
+                out, caches = stack.forward(params, xb, self.gen)
+                torch.sub(out, yb, out=db)
+                stack.backward(params, caches, db * (2.0 / db[0].numel()), grads)
+                kl = stack.penalty(params, grads, kl_weight)
+                if kl is not None:
+                    kl_sum.add_(kl, alpha=xb.shape[1] / n)
+                m.lerp_(grad, a1)
+                v.lerp_(grad.square_(), a2)
+                theta.sub_(m * lr_t[j] / v.sqrt().add_(self.eps))
+            self.steps += n_batches * active
+            loss = (d_full.square().sum(dim=(0, 2, 3)) + d_rest.square().sum(dim=(1, 2))) / (n * d_out)
+            if kl_sum is not None:
+                loss += kl_weight * kl_sum
+            epoch_loss = loss.tolist()
+            for i in range(e):
+                if not running[i]:
+                    continue
+                epochs[i] += 1
+                li = epoch_loss[i]
+                if not math.isfinite(li):
+                    rollbacks += self._roll_back(i, saved, li)
+                    running[i] = False
+                elif li < best[i]:
+                    best[i], wait[i], last_loss[i] = li, 0, li
+                else:
+                    wait[i], last_loss[i] = wait[i] + 1, li
+                    running[i] = wait[i] < patience
+                if not running[i]:
+                    active[i], changed = 0.0, True
+            if on_epoch is not None:
+                on_epoch(epoch)
+            if not any(running):
+                break
+        for i, ok in enumerate(self._member_finite()):  # a last step may have overflowed
+            if not ok:
+                rollbacks += self._roll_back(i, saved, "non-finite weights")
+        self.rollbacks += rollbacks
+        return FitReport(epochs=epochs, loss=last_loss, rollbacks=rollbacks)

@@ -1,0 +1,1 @@
+"""State estimation with the learned model (issue: uncertainty-aware UKF)."""

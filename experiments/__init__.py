@@ -1,0 +1,1 @@
+"""The `auv` command line: replay, sweeps, result files and figures."""

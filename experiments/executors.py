@@ -1,0 +1,103 @@
+"""One ``concurrent.futures.Executor`` for every sweep: a local process pool (one torch thread per
+worker) or, with ``--scheduler ADDR``, a Dask distributed cluster through ``Client.get_executor()``.
+
+Workers report progress through a queue (a multiprocessing manager queue locally, a
+``distributed.Queue`` on Dask) that the parent drains to draw the progress bars.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+import queue as queue_mod
+import uuid
+from collections.abc import Iterator
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from dataclasses import dataclass
+
+
+def _init_worker(threads: int) -> None:
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+class Reporter:
+    """Picklable progress callback: ``reporter(done, total)`` sends (key, done, total) every ``every`` steps."""
+
+    def __init__(self, channel, key: str, every: int = 25) -> None:
+        self.channel, self.key, self.every = channel, key, every
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.channel is not None and (done % self.every == 0 or done == total):
+            with contextlib.suppress(Exception):  # progress must never kill a run
+                self.channel.put((self.key, done, total))
+
+
+class InlineExecutor(Executor):
+    """Runs each task in the calling process at submit time (``--workers 0``: debugging, tests)."""
+
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        f: Future = Future()
+        try:
+            f.set_result(fn(*args, **kwargs))
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller through the future
+            if isinstance(exc, KeyboardInterrupt):
+                raise
+            f.set_exception(exc)
+        return f
+
+
+@dataclass
+class Pool:
+    """An executor plus its progress channel (``drain()`` returns the queued progress messages)."""
+
+    executor: Executor
+    channel: object
+    kind: str
+
+    def drain(self) -> list[tuple[str, int, int]]:
+        out = []
+        if self.channel is None:
+            return out
+        while True:
+            try:
+                if self.kind == "dask":
+                    out.append(tuple(self.channel.get(timeout=0.001)))
+                else:
+                    out.append(self.channel.get_nowait())
+            except (queue_mod.Empty, TimeoutError, Exception):
+                return out
+
+
+@contextlib.contextmanager
+def make_pool(workers: int = 2, scheduler: str | None = None, threads_per_worker: int = 1) -> Iterator[Pool]:
+    """A local pool of ``workers`` processes (0: run inline in this process), or the Dask cluster at
+    ``scheduler`` (e.g. tcp://host:8786)."""
+    if scheduler:
+        try:
+            from distributed import Client, Queue
+        except ImportError as exc:  # pragma: no cover - dask is a declared dependency
+            raise RuntimeError("--scheduler needs dask[distributed] installed") from exc
+        client = Client(scheduler, timeout=10)
+        try:
+            client.run(_init_worker, threads_per_worker)
+            channel = Queue(f"auv-progress-{uuid.uuid4().hex}", client=client)
+            yield Pool(client.get_executor(pure=False), channel, "dask")
+        finally:
+            client.close()
+        return
+    if workers == 0:
+        yield Pool(InlineExecutor(), queue_mod.Queue(), "inline")
+        return
+    ctx = mp.get_context("spawn")  # fork after torch's thread pools start is not safe
+    with ctx.Manager() as manager:
+        channel = manager.Queue()
+        ex = ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, initializer=_init_worker,
+                                 initargs=(threads_per_worker,))
+        try:
+            yield Pool(ex, channel, "local")
+        finally:
+            ex.shutdown(wait=True, cancel_futures=True)

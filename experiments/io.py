@@ -1,0 +1,94 @@
+"""Atomic result files: a reader never sees a half-written file, and a killed run loses nothing
+that was already finished."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write to a temporary file in the same folder, fsync, then rename over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _jsonable(x):
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else None  # JSON has no NaN; null reads as "not available"
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    return x
+
+
+def atomic_write_json(path: str | os.PathLike, obj) -> None:
+    atomic_write_text(path, json.dumps(_jsonable(obj), indent=2, sort_keys=False) + "\n")
+
+
+def read_json(path: str | os.PathLike):
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def atomic_write_csv(path: str | os.PathLike, columns: Mapping[str, Sequence] | None = None,
+                     rows: Sequence[Sequence] | None = None, header: Sequence[str] | None = None) -> None:
+    """Write either named equal-length columns or a header plus rows."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    if columns is not None:
+        names = list(columns)
+        w.writerow(names)
+        n = len(next(iter(columns.values()))) if names else 0
+        cols = [np.asarray(columns[c]) for c in names]
+        for i in range(n):
+            w.writerow([_cell(c[i]) for c in cols])
+    else:
+        w.writerow(list(header or []))
+        for r in rows or []:
+            w.writerow([_cell(v) for v in r])
+    atomic_write_text(path, buf.getvalue())
+
+
+def _cell(v):
+    """Floats as their shortest round-trip text (integral ones without '.0'); NaN as empty."""
+    if isinstance(v, (bool, np.bool_)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        if not math.isfinite(v):
+            return ""
+        return str(int(v)) if v.is_integer() and abs(v) < 1e15 else repr(v)
+    if isinstance(v, np.integer):
+        return str(int(v))
+    return v

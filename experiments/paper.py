@@ -1,0 +1,60 @@
+"""The paper's figures and its strategy parameters (Tešnar et al. 2025, Table "consolidated results")."""
+
+from __future__ import annotations
+
+STRATEGY_ORDER = (
+    "offline", "fifo", "firo", "riro", "greedy", "threshold", "threshold-greedy", "reservoir", "adaptive-threshold",
+)
+PAPER_STRATEGIES = ("offline", "fifo", "firo", "riro", "greedy", "threshold", "threshold-greedy")
+
+# Strategy parameters the paper ran with, per uncertainty method: p (RIRO) and t (thresholds).
+DEFAULT_PARAMS = {
+    "ensemble": {"riro": {"p": 0.2}, "threshold": {"t": 0.0156}, "threshold-greedy": {"t": 0.0228}},
+    "dropout": {"riro": {"p": 0.3}, "threshold": {"t": 0.018}, "threshold-greedy": {"t": 0.018}},
+    "flipout": {"riro": {"p": 0.7}, "threshold": {"t": 0.02}, "threshold-greedy": {"t": 0.02}},
+}
+
+METRICS = ("min_mse", "mean_r2", "cumulative_mse", "dataset_use")
+METRIC_LABELS = {
+    "min_mse": "minimum MSE",
+    "mean_r2": "mean R²",
+    "cumulative_mse": "cumulative MSE",
+    "dataset_use": "% dataset use",
+}
+
+_S = ("fifo", "firo", "riro", "greedy", "threshold", "threshold-greedy")
+_TABLE = {
+    "ensemble": {
+        "min_mse": (0.0036, 0.0029, 0.0012, 0.0016, 0.0013, 0.0023),
+        "mean_r2": (0.06, 0.37, 0.52, 0.63, 0.55, 0.52),
+        "cumulative_mse": (45.87, 32.44, 28.61, 23.01, 21.50, 24.93),
+        "dataset_use": (None, None, 20.5, 97.4, 28.5, 9.3),
+    },
+    "dropout": {
+        "min_mse": (0.0053, 0.0042, 0.0033, 0.0035, 0.0030, 0.0036),
+        "mean_r2": (-0.29, 0.10, -0.10, -0.17, -0.52, -0.05),
+        "cumulative_mse": (70.28, 50.99, 40.63, 54.78, 46.04, 42.82),
+        "dataset_use": (None, None, 30.4, 81.0, 10.8, 7.4),
+    },
+    "flipout": {
+        "min_mse": (0.0350, 0.0251, 0.0524, 0.0356, 0.0544, 0.0556),
+        "mean_r2": (-0.12, 0.13, -0.21, 0.00, -0.37, -0.66),
+        "cumulative_mse": (387.81, 291.74, 406.27, 347.49, 446.12, 520.70),
+        "dataset_use": (None, None, 69.2, 98.9, 100.0, 99.9),
+    },
+}
+OFFLINE_TEST_MSE = 0.000237
+
+
+def paper_value(uq: str, strategy: str, metric: str) -> float | None:
+    """The paper's figure (dataset use in percent), or None where it reports none."""
+    if strategy == "offline":
+        return OFFLINE_TEST_MSE if (uq == "ensemble" and metric == "min_mse") else None
+    table = _TABLE.get(uq, {}).get(metric)
+    if table is None or strategy not in _S:
+        return None
+    return table[_S.index(strategy)]
+
+
+def default_params(uq: str, strategy: str) -> dict:
+    return dict(DEFAULT_PARAMS.get(uq, {}).get(strategy, {}))

@@ -1,0 +1,200 @@
+"""`auv replay`: the paper's online-learning experiment on a logged stream, many runs in parallel.
+
+A run is (uq, strategy, seed); it writes ``DIR/<uq>/<strategy>/seed<k>/metrics.csv`` and
+``summary.json`` (summary last, both atomically). A run whose summary exists with the same config is
+skipped, so a killed sweep resumes where it stopped; ``force`` redoes it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, wait
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dynamics.buffers import make_strategy
+from dynamics.data import load_dagon
+from dynamics.models import ModelConfig, make_model
+from dynamics.online import METRIC_COLUMNS, OnlineLearner, RunResult, make_stream, run_offline, run_stream
+
+from .executors import Pool, Reporter, make_pool
+from .io import atomic_write_csv, atomic_write_json, read_json
+from .progress import Bars
+
+
+@dataclass(frozen=True)
+class OfflineConfig:
+    """How the Offline upper bound trains: once on all training data until early stopping fires."""
+
+    max_epochs: int = 1000
+    patience: int = 20
+    batch_size: int = 32
+    eval_every: int = 10
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything that determines one run's numbers (and nothing that does not)."""
+
+    uq: str
+    strategy: str
+    seed: int
+    params: dict
+    model: dict
+    buffer: int
+    data: str
+    data_sha256: str
+    split: str = "subsampled_sequential"
+    limit: int | None = None
+    offline: dict = field(default_factory=dict)
+
+    @property
+    def key(self) -> str:
+        return f"{self.uq}/{self.strategy}/seed{self.seed}"
+
+    def config(self) -> dict:
+        """The run's identity, stored in summary.json and compared on resume (the path may differ)."""
+        d = asdict(self)
+        d.pop("data")
+        if self.strategy != "offline":
+            d.pop("offline")
+        return d
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def run_dir(out: Path, spec: RunSpec) -> Path:
+    return out / spec.uq / spec.strategy / f"seed{spec.seed}"
+
+
+def execute(spec: RunSpec, report: Callable[[int, int], None] | None = None) -> RunResult:
+    """Run one replay in this process (the worker side). Deterministic given the spec."""
+    data = load_dagon(spec.data)
+    stream = make_stream(data, buffer=spec.buffer, split=spec.split, limit=spec.limit)
+    cfg = ModelConfig(**{**spec.model, "hidden": tuple(spec.model["hidden"])})
+    model = make_model(spec.uq, data.X.shape[1], data.Y.shape[1], cfg, seed=spec.seed)
+    if spec.strategy == "offline":
+        off = OfflineConfig(**spec.offline)
+        result = run_offline(model, stream, off.max_epochs, off.patience, off.batch_size, off.eval_every, report)
+    else:
+        rng = np.random.default_rng([spec.seed, 7919])
+        strategy = make_strategy(spec.strategy, rng, **spec.params)
+        learner = OnlineLearner(model, strategy, spec.buffer, data.X.shape[1], data.Y.shape[1])
+        result = run_stream(learner, stream, report)
+    result.summary["config"] = spec.config()
+    return result
+
+
+def _run_task(spec: RunSpec, reporter: Reporter | None) -> RunResult:
+    return execute(spec, reporter)
+
+
+def write_result(out: Path, spec: RunSpec, result: RunResult) -> Path:
+    d = run_dir(out, spec)
+    atomic_write_csv(d / "metrics.csv", columns={c: result.metrics[c] for c in METRIC_COLUMNS})
+    atomic_write_json(d / "summary.json", result.summary)  # last: its presence marks the run done
+    return d
+
+
+class ConfigMismatch(ValueError):
+    pass
+
+
+def load_done(out: Path, spec: RunSpec) -> dict | None:
+    """The stored summary of a finished run with the same config, None if not finished."""
+    path = run_dir(out, spec) / "summary.json"
+    if not path.is_file():
+        return None
+    try:
+        summary = read_json(path)
+    except (OSError, ValueError):
+        return None  # unreadable: redo it
+    if _normalise(summary.get("config")) != _normalise(spec.config()):
+        raise ConfigMismatch(
+            f"{path}: this run was made with another configuration; use --force to redo it or another --out"
+        )
+    return summary
+
+
+def _normalise(x):
+    return json.loads(json.dumps(x, default=str))
+
+
+@dataclass
+class SweepResult:
+    summaries: dict[str, dict]  # key -> summary
+    failed: dict[str, str]  # key -> one-line error
+    skipped: list[str]
+
+
+def sweep(
+    specs: Sequence[RunSpec],
+    out: Path,
+    workers: int = 2,
+    scheduler: str | None = None,
+    force: bool = False,
+    show_progress: bool = True,
+    pool: Pool | None = None,
+) -> SweepResult:
+    """Run every spec (skipping finished ones), writing each result as it completes."""
+    summaries: dict[str, dict] = {}
+    skipped: list[str] = []
+    todo: list[RunSpec] = []
+    for spec in specs:
+        done = None if force else load_done(out, spec)
+        if done is not None:
+            summaries[spec.key] = done
+            skipped.append(spec.key)
+        else:
+            todo.append(spec)
+    failed: dict[str, str] = {}
+    if not todo:
+        return SweepResult(summaries, failed, skipped)
+    bars = Bars(total_runs=len(todo), enabled=show_progress)
+    try:
+        if pool is None:
+            with make_pool(workers, scheduler) as p:
+                _drive(p, todo, out, bars, summaries, failed)
+        else:
+            _drive(pool, todo, out, bars, summaries, failed)
+    finally:
+        bars.close()
+    return SweepResult(summaries, failed, skipped)
+
+
+def _drive(pool: Pool, todo, out, bars, summaries, failed) -> None:
+    futures = {}
+    for spec in todo:
+        rep = Reporter(pool.channel, spec.key)
+        futures[pool.executor.submit(_run_task, spec, rep)] = spec
+        if pool.kind == "inline":
+            bars.update(pool.drain())
+    pending = set(futures)
+    while pending:
+        finished, pending = wait(pending, timeout=0.25, return_when=FIRST_COMPLETED)
+        bars.update(pool.drain())
+        for f in finished:
+            spec = futures[f]
+            try:
+                result = f.result()
+            except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others
+                failed[spec.key] = f"{type(exc).__name__}: {exc}".splitlines()[0]
+                bars.finish(spec.key, ok=False)
+                continue
+            write_result(out, spec, result)
+            summaries[spec.key] = result.summary
+            bars.finish(spec.key, ok=True)
+    if failed:
+        for key, msg in failed.items():
+            print(f"auv replay: run {key} failed: {msg}", file=sys.stderr)

@@ -1,0 +1,1 @@
+"""Surge, sway and yaw-rate tracking controllers (issue: model-predictive tracking)."""

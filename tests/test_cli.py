@@ -1,0 +1,168 @@
+"""The `auv replay` / `auv toy` commands: one-line errors, result files, resume, determinism."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from experiments.cli import main
+
+FAST = ["--hidden", "8", "--members", "3", "--patience", "2", "--max-epochs", "5", "--batch-size", "16"]
+
+
+def run_main(capsys, *argv):
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--buffer", "0"], "--buffer must be a positive integer (got 0)"),
+    (["--threshold", "-1"], "--threshold must be >= 0 (got -1.0)"),
+    (["--accept-prob", "0"], "--accept-prob must be in (0, 1] (got 0.0)"),
+    (["--accept-prob", "1.5"], "--accept-prob must be in (0, 1] (got 1.5)"),
+    (["--strategy", "lifo"], "--strategy: unknown name 'lifo'"),
+    (["--uq", "bayes"], "--uq: unknown name 'bayes'"),
+    (["--seeds", "a,b"], "--seeds: expected comma-separated integers"),
+    (["--buffer", "x"], "argument --buffer: invalid int value: 'x'"),
+    (["--limit", "0"], "--limit must be >= 1"),
+    (["--hidden", "0,4"], "--hidden: units must be positive"),
+    (["--bogus"], "unrecognized arguments: --bogus"),
+])
+def test_bad_options_one_line_exit_2(capsys, dagon_csv, tmp_path, argv, fragment):
+    code, out, err = run_main(capsys, "replay", "--data", str(dagon_csv), "--out", str(tmp_path), *argv)
+    assert code == 2
+    assert fragment in err
+    assert err.startswith("auv replay: error:") and err.count("\n") == 1
+    assert "Traceback" not in err
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_unreadable_data_names_the_file(capsys, tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("u,v,r,th1,th2,th3,udot,vdot,rdot\n1,2,3,4,5,6,7,8,oops\n")
+    code, _, err = run_main(capsys, "replay", "--data", str(bad), "--out", str(tmp_path / "o"))
+    assert code == 2 and f"{bad}:2:9: column 'rdot': not a number: 'oops'" in err
+    code, _, err = run_main(capsys, "replay", "--data", str(tmp_path / "missing.csv"))
+    assert code == 2 and "no such file" in err
+
+
+def _numbers(summary):
+    return {k: v for k, v in summary.items() if k not in ("wall_s",)}
+
+
+def test_replay_writes_runs_tables_and_figures(capsys, dagon_csv, tmp_path):
+    out = tmp_path / "r"
+    code, stdout, _ = run_main(capsys, "replay", "--data", str(dagon_csv), "--strategy", "fifo,threshold,offline",
+                               "--limit", "30", "--seeds", "0,1", "--workers", "0", "--offline-epochs", "3",
+                               "--out", str(out), "--no-progress", *FAST)
+    assert code == 0
+    for strategy in ("fifo", "threshold", "offline"):
+        for seed in (0, 1):
+            d = out / "ensemble" / strategy / f"seed{seed}"
+            summary = json.loads((d / "summary.json").read_text())
+            assert {"min_mse", "mean_r2", "cumulative_mse", "dataset_use", "final_mse", "retrains", "wall_s",
+                    "config"} <= set(summary)
+            assert 0.0 <= summary["dataset_use"] <= 1.0
+            header = (d / "metrics.csv").read_text().splitlines()[0]
+            assert header == "iteration,mse,r2,cumulative_mse,uncertainty,stored"
+    fifo = json.loads((out / "ensemble/fifo/seed0/summary.json").read_text())
+    assert fifo["dataset_use"] == 1.0 and fifo["retrains"] == 30
+    thr = json.loads((out / "ensemble/threshold/seed0/summary.json").read_text())
+    assert thr["config"]["params"] == {"t": 0.0156}  # the paper's ensemble threshold
+    rows = (out / "metrics.csv") if False else (out / "ensemble/fifo/seed0/metrics.csv").read_text().splitlines()
+    assert len(rows) == 31
+    md = (out / "table.md").read_text()
+    assert "| metric | offline | fifo | threshold |" in md and "cumulative MSE" in md and "(45.87)" in md
+    csv_lines = (out / "table.csv").read_text().splitlines()
+    assert csv_lines[0] == "uq,metric,offline,fifo,threshold" and len(csv_lines) == 5
+    assert "cumulative MSE" in stdout and "(21.50)" in stdout
+    for fig in ("mse", "r2", "uncertainty", "cumulative_mse"):
+        assert (out / "ensemble" / f"{fig}.png").stat().st_size > 1000
+
+
+def test_same_command_twice_same_numbers(capsys, dagon_csv, tmp_path):
+    args = ["replay", "--data", str(dagon_csv), "--strategy", "riro,greedy", "--limit", "25", "--workers", "0",
+            "--no-progress", *FAST]
+    assert run_main(capsys, *args, "--out", str(tmp_path / "a"))[0] == 0
+    assert run_main(capsys, *args, "--out", str(tmp_path / "b"))[0] == 0
+    for s in ("riro", "greedy"):
+        a = json.loads((tmp_path / f"a/ensemble/{s}/seed0/summary.json").read_text())
+        b = json.loads((tmp_path / f"b/ensemble/{s}/seed0/summary.json").read_text())
+        assert _numbers(a) == _numbers(b)
+        assert (tmp_path / f"a/ensemble/{s}/seed0/metrics.csv").read_text() == \
+               (tmp_path / f"b/ensemble/{s}/seed0/metrics.csv").read_text()
+
+
+def test_rerun_skips_finished_runs_and_refuses_a_changed_config(capsys, dagon_csv, tmp_path):
+    out = tmp_path / "r"
+    args = ["replay", "--data", str(dagon_csv), "--strategy", "fifo,firo", "--limit", "20", "--workers", "0",
+            "--no-progress", "--out", str(out), *FAST]
+    assert run_main(capsys, *args)[0] == 0
+    done = out / "ensemble/fifo/seed0/summary.json"
+    stamp = done.stat().st_mtime_ns
+    (out / "ensemble/firo/seed0/summary.json").unlink()  # as if killed before firo finished
+    code, _, err = run_main(capsys, *args)
+    assert code == 0 and "resumed: 1 finished run(s)" in err
+    assert done.stat().st_mtime_ns == stamp  # not redone
+    assert (out / "ensemble/firo/seed0/summary.json").is_file()
+    code, _, err = run_main(capsys, *args, "--force")
+    assert code == 0 and done.stat().st_mtime_ns != stamp
+    code, _, err = run_main(capsys, *args, "--lr", "0.01")
+    assert code == 2 and "another configuration" in err and "summary.json" in err
+
+
+def test_killed_sweep_resumes_with_nothing_lost(dagon_csv, tmp_path):
+    """A real interruption: SIGINT the command once the first run is written, then run it again."""
+    out = tmp_path / "r"
+    cmd = [sys.executable, "-m", "experiments.cli", "replay", "--data", str(dagon_csv), "--strategy",
+           "fifo,firo,riro,reservoir", "--limit", "60", "--workers", "1", "--no-progress", "--out", str(out), *FAST]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = out / "ensemble/fifo/seed0/summary.json"
+    deadline = time.time() + 120
+    while not first.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    assert first.exists()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    finished = sorted(p.parent.parent.name for p in out.glob("ensemble/*/seed0/summary.json"))
+    if proc.returncode != 0:  # interrupted before the end
+        assert proc.returncode == 130 and "resume" in err and "Traceback" not in err
+    assert "fifo" in finished
+    stamp = first.stat().st_mtime_ns
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert first.stat().st_mtime_ns == stamp
+    assert len(list(out.glob("ensemble/*/seed0/summary.json"))) == 4
+    assert not list(out.rglob("*.tmp"))  # no half-written file left behind
+
+
+def test_replay_through_the_console_script_with_a_process_pool(dagon_csv, tmp_path):
+    """The CI replay on the real file: --limit 200 through the installed `auv` and two workers."""
+    out = tmp_path / "ci"
+    auv = Path(sys.executable).parent / "auv"  # the console script installed beside this interpreter
+    assert auv.is_file(), "install the project first (pip install -e .)"
+    res = subprocess.run([str(auv), "replay", "--data", str(dagon_csv), "--strategy", "fifo,threshold-greedy",
+                          "--limit", "200", "--workers", "2", "--out", str(out)],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    s = json.loads((out / "ensemble/fifo/seed0/summary.json").read_text())
+    assert s["config"]["limit"] == 200 and s["retrains"] == 200
+    assert 0 < s["min_mse"] < 0.01  # better than predicting the mean (0.0099) already
+    assert "minimum MSE" in res.stdout
+
+
+def test_toy_writes_a_gif_per_strategy(capsys, tmp_path):
+    code, out, _ = run_main(capsys, "toy", "--strategy", "fifo,greedy,offline", "--points", "40", "--frames", "3",
+                            "--out", str(tmp_path))
+    assert code == 0
+    for s in ("fifo", "greedy", "offline"):
+        data = (tmp_path / f"{s}.gif").read_bytes()
+        assert data[:6] in (b"GIF89a", b"GIF87a")
+    assert run_main(capsys, "toy", "--points", "5", "--buffer", "10")[0] == 2
