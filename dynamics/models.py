@@ -163,19 +163,24 @@ class _NetModel:
         """Standardised inputs [N, d_in] -> standardised outputs of every copy [S, N, d_out]."""
         raise NotImplementedError
 
-    def sample(self, X: np.ndarray) -> np.ndarray:
-        """Predictions of each member / stochastic pass in original units: [S, N, d_out]."""
+    def _copies(self, X: np.ndarray) -> torch.Tensor:
         if self.x_scaler is None:
             raise RuntimeError("the model has not been fitted yet")
-        X = self._check(X, "X", self.d_in)
+        return self._forward_std(self._xt(self._check(X, "X", self.d_in)))
+
+    def sample(self, X: np.ndarray) -> np.ndarray:
+        """Predictions of each member / stochastic pass in original units: [S, N, d_out]."""
         with torch.inference_mode():
-            out = self._forward_std(self._xt(X)).double().numpy()
+            out = self._copies(X).double().numpy()
         return out * self.y_scaler.std + self.y_scaler.mean
 
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(mean [N, d_out], std [N, d_out]) over the members / passes, original units."""
-        s = self.sample(X)
-        return s.mean(axis=0), s.std(axis=0)
+        """(mean [N, d_out], std [N, d_out]) over the members / passes (population std), original units."""
+        with torch.inference_mode():
+            out = self._copies(X)
+            std, mean = torch.std_mean(out, dim=0, correction=0)
+        return (mean.double().numpy() * self.y_scaler.std + self.y_scaler.mean,
+                std.double().numpy() * self.y_scaler.std)
 
     def uncertainty(self, X: np.ndarray) -> np.ndarray:
         """Mean over the outputs of the predictive std: [N]."""

@@ -95,8 +95,17 @@ class Stream:
     test_Y: np.ndarray
 
 
-def make_stream(data: Dataset, buffer: int = 100, split: str = "subsampled_sequential", limit: int | None = None) -> Stream:
-    """The first ``buffer`` training rows start the buffer; the rest of the training rows stream in."""
+def make_stream(
+    data: Dataset,
+    buffer: int = 100,
+    split: str = "subsampled_sequential",
+    limit: int | None = None,
+    evaluate_on: str = "test",
+) -> Stream:
+    """The first ``buffer`` training rows start the buffer; the rest of the training rows stream in.
+    Metrics are computed on the test rows, or on the validation rows (``evaluate_on="val"``, for tuning)."""
+    if evaluate_on not in ("test", "val"):
+        raise ValueError(f"evaluate_on must be 'test' or 'val', got {evaluate_on!r}")
     s = make_split(split, len(data))
     if len(s.train) <= buffer:
         raise ValueError(f"--buffer {buffer} leaves no stream: the training split has {len(s.train)} rows")
@@ -107,8 +116,8 @@ def make_stream(data: Dataset, buffer: int = 100, split: str = "subsampled_seque
         init_Y=data.Y[tr[:buffer]],
         X=data.X[stream],
         Y=data.Y[stream],
-        test_X=data.X[s.test],
-        test_Y=data.Y[s.test],
+        test_X=data.X[s.test if evaluate_on == "test" else s.val],
+        test_Y=data.Y[s.test if evaluate_on == "test" else s.val],
     )
 
 

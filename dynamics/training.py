@@ -49,6 +49,7 @@ class Trainer:
         self._grads = stack.bind(self.grad, members)
         self._member = stack.member_index(members)
         self.rollbacks = 0  # over the trainer's life
+        self._flat_lr: tuple | None = None
 
     def _per_element(self, per_member: torch.Tensor) -> torch.Tensor:
         """Broadcast [..., E] per-member values to the flat parameter layout [..., E * P]."""
@@ -58,9 +59,18 @@ class Trainer:
             [per_member.unsqueeze(-1).expand(*lead, e, n).reshape(*lead, e * n) for n in self.stack.numel], dim=-1
         )
 
+    # Past this many steps both bias corrections equal 1 in float32 (beta2^t < 2^-24).
+    saturated_steps = 17_000
+
     def _schedule(self, n_batches: int, active: torch.Tensor) -> torch.Tensor:
         """Adam step sizes lr * sqrt(1 - b2^t) / (1 - b1^t) of the coming epoch's batches, per element
-        and zero for frozen members: [n_batches, E * P]."""
+        and zero for frozen members: [n_batches, E * P] (or [1, E * P] once every active member's
+        bias correction is exactly 1 in float32; cached per set of active members)."""
+        if bool((self.steps[active > 0] >= self.saturated_steps).all()):
+            key = tuple(active.tolist())
+            if self._flat_lr is None or self._flat_lr[0] != key:
+                self._flat_lr = (key, self._per_element((self.lr * active).float()).unsqueeze(0))
+            return self._flat_lr[1].expand(n_batches, -1)
         k = torch.arange(1, n_batches + 1, dtype=torch.float64).view(-1, 1)
         t = (self.steps + k * active).clamp_min(1.0)  # [n_batches, E]
         lr_t = self.lr * torch.sqrt(1 - self.beta2**t) / (1 - self.beta1**t) * active
@@ -93,7 +103,12 @@ class Trainer:
         patience: int,
         on_epoch: Callable[[int], None] | None = None,
     ) -> FitReport:
-        """Train on x [N, in], y [N, out] (standardised); ``on_epoch(k)`` runs after epoch k."""
+        """Train on x [N, in], y [N, out] (standardised); ``on_epoch(k)`` runs after epoch k.
+
+        Denormal floats are flushed to zero (as TensorFlow does by default): Adam's first moment of
+        a dead ReLU unit decays into the denormal range, where CPU arithmetic is ~20x slower.
+        """
+        torch.set_flush_denormal(True)
         e, n = self.members, x.shape[0]
         d_in, d_out = x.shape[1], y.shape[1]
         stack, params, grads = self.stack, self.params, self._grads
@@ -111,6 +126,12 @@ class Trainer:
         rollbacks = 0
         # residuals of the epoch (for its loss), batch-major so that every batch is contiguous
         d_full, d_rest = torch.empty(full, e, bs, d_out), torch.empty(e, rest, d_out)
+        d_views = list(d_full.unbind(0)) + ([d_rest] if rest else [])
+        scales = [2.0 / (bs * d_out)] * full + ([2.0 / (rest * d_out)] if rest else [])
+        weights = [bs / n] * full + ([rest / n] if rest else [])
+        step = stack.residual_step(params, grads, self.gen)
+        flipout = stack.spec.flipout
+        eps = self.eps
         saved = (theta.clone(), m.clone(), v.clone(), self.steps.clone())  # the last good state
         changed = True
         for epoch in range(max_epochs):
@@ -118,25 +139,22 @@ class Trainer:
                 a1 = self._per_element((1 - self.beta1) * active.float())
                 a2 = self._per_element((1 - self.beta2) * active.float())
                 changed = False
-            lr_t = self._schedule(n_batches, active)
+            lr_rows = self._schedule(n_batches, active).unbind(0)
             perm = torch.argsort(torch.rand(e, n, generator=self.gen), dim=1)  # each member its own order
             xp, yp = x[perm], y[perm]  # [E, N, .]
-            xf = xp[:, : full * bs].reshape(e, full, bs, d_in).transpose(0, 1).contiguous()
-            yf = yp[:, : full * bs].reshape(e, full, bs, d_out).transpose(0, 1).contiguous()
-            batches = [(xf[j], yf[j], d_full[j]) for j in range(full)]
+            xs = list(xp[:, : full * bs].reshape(e, full, bs, d_in).transpose(0, 1).contiguous().unbind(0))
+            ys = list(yp[:, : full * bs].reshape(e, full, bs, d_out).transpose(0, 1).contiguous().unbind(0))
             if rest:
-                batches.append((xp[:, full * bs :].contiguous(), yp[:, full * bs :].contiguous(), d_rest))
-            kl_sum = torch.zeros(e) if stack.spec.flipout else None
-            for j, (xb, yb, db) in enumerate(batches):
-                out, caches = stack.forward(params, xb, self.gen)
-                torch.sub(out, yb, out=db)
-                stack.backward(params, caches, db * (2.0 / db[0].numel()), grads)
-                kl = stack.penalty(params, grads, kl_weight)
-                if kl is not None:
-                    kl_sum.add_(kl, alpha=xb.shape[1] / n)
+                xs.append(xp[:, full * bs :].contiguous())
+                ys.append(yp[:, full * bs :].contiguous())
+            kl_sum = torch.zeros(e) if flipout else None
+            for xb, yb, db, scale, lr_j, w_j in zip(xs, ys, d_views, scales, lr_rows, weights):
+                step(xb, yb, db, scale)
+                if flipout:
+                    kl_sum.add_(stack.penalty(params, grads, kl_weight), alpha=w_j)
                 m.lerp_(grad, a1)
                 v.lerp_(grad.square_(), a2)
-                theta.sub_(m * lr_t[j] / v.sqrt().add_(self.eps))
+                theta.sub_(m * lr_j / v.sqrt().add_(eps))
             self.steps += n_batches * active
             loss = (d_full.square().sum(dim=(0, 2, 3)) + d_rest.square().sum(dim=(1, 2))) / (n * d_out)
             if kl_sum is not None:

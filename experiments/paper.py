@@ -58,3 +58,12 @@ def paper_value(uq: str, strategy: str, metric: str) -> float | None:
 
 def default_params(uq: str, strategy: str) -> dict:
     return dict(DEFAULT_PARAMS.get(uq, {}).get(strategy, {}))
+
+
+# Model hyperparameters per (uq, strategy), chosen like the paper (tuned per strategy, inside its search
+# space) but on the validation split; see README "Model presets". Keys missing here use ModelConfig().
+MODEL_PRESETS: dict[tuple[str, str], dict] = {}
+
+
+def model_preset(uq: str, strategy: str) -> dict:
+    return dict(MODEL_PRESETS.get((uq, strategy), MODEL_PRESETS.get((uq, "*"), {})))

@@ -50,6 +50,7 @@ class RunSpec:
     data: str
     data_sha256: str
     split: str = "subsampled_sequential"
+    eval_split: str = "test"
     limit: int | None = None
     offline: dict = field(default_factory=dict)
 
@@ -81,7 +82,7 @@ def run_dir(out: Path, spec: RunSpec) -> Path:
 def execute(spec: RunSpec, report: Callable[[int, int], None] | None = None) -> RunResult:
     """Run one replay in this process (the worker side). Deterministic given the spec."""
     data = load_dagon(spec.data)
-    stream = make_stream(data, buffer=spec.buffer, split=spec.split, limit=spec.limit)
+    stream = make_stream(data, buffer=spec.buffer, split=spec.split, limit=spec.limit, evaluate_on=spec.eval_split)
     cfg = ModelConfig(**{**spec.model, "hidden": tuple(spec.model["hidden"])})
     model = make_model(spec.uq, data.X.shape[1], data.Y.shape[1], cfg, seed=spec.seed)
     if spec.strategy == "offline":
@@ -105,6 +106,11 @@ def write_result(out: Path, spec: RunSpec, result: RunResult) -> Path:
     atomic_write_csv(d / "metrics.csv", columns={c: result.metrics[c] for c in METRIC_COLUMNS})
     atomic_write_json(d / "summary.json", result.summary)  # last: its presence marks the run done
     return d
+
+
+# rough share of stream points each strategy retrains on (scheduling order only)
+EXPECTED_COST = {"fifo": 1.0, "firo": 1.0, "greedy": 0.97, "offline": 0.9, "threshold": 0.3, "riro": 0.25,
+                 "adaptive-threshold": 0.25, "threshold-greedy": 0.1, "reservoir": 0.05}
 
 
 class ConfigMismatch(ValueError):
@@ -161,6 +167,7 @@ def sweep(
     failed: dict[str, str] = {}
     if not todo:
         return SweepResult(summaries, failed, skipped)
+    todo.sort(key=lambda sp: EXPECTED_COST.get(sp.strategy, 0.5), reverse=True)  # longest first: less idle tail
     bars = Bars(total_runs=len(todo), enabled=show_progress)
     try:
         if pool is None:

@@ -14,35 +14,46 @@ from dynamics.online import make_stream
 from . import tables
 from .cli import CLIError, int_list, name_list, require
 from .io import atomic_write_csv, atomic_write_text
-from .paper import PAPER_STRATEGIES, STRATEGY_ORDER, default_params
+from .paper import PAPER_STRATEGIES, STRATEGY_ORDER, default_params, model_preset
 from .plots import replay_figures
 from .replay import ConfigMismatch, OfflineConfig, RunSpec, file_sha256, run_dir, sweep
 
-DEFAULT_MODEL = ModelConfig()
-
-
 def add_model_options(p) -> None:
-    g = p.add_argument_group("model (defaults: see README)")
-    g.add_argument("--hidden", default=",".join(map(str, DEFAULT_MODEL.hidden)), help="hidden units per layer, e.g. 32,32")
-    g.add_argument("--lr", type=float, default=DEFAULT_MODEL.lr, help="Adam learning rate")
-    g.add_argument("--batch-size", type=int, default=DEFAULT_MODEL.batch_size)
-    g.add_argument("--patience", type=int, default=DEFAULT_MODEL.patience, help="early-stopping patience (epochs)")
-    g.add_argument("--max-epochs", type=int, default=DEFAULT_MODEL.max_epochs, help="epochs per retrain at most")
-    g.add_argument("--members", type=int, default=DEFAULT_MODEL.members, help="ensemble size E")
-    g.add_argument("--samples", type=int, default=DEFAULT_MODEL.samples, help="stochastic passes (dropout, flipout)")
+    g = p.add_argument_group("model (default: the preset of each uq and strategy, see README; "
+                             "an option given here applies to every run)")
+    g.add_argument("--hidden", default=None, help="hidden units per layer, e.g. 32,32")
+    g.add_argument("--lr", type=float, default=None, help="Adam learning rate")
+    g.add_argument("--batch-size", type=int, default=None)
+    g.add_argument("--patience", type=int, default=None, help="early-stopping patience (epochs)")
+    g.add_argument("--max-epochs", type=int, default=None, help="epochs per retrain at most")
+    g.add_argument("--members", type=int, default=None, help="ensemble size E")
+    g.add_argument("--samples", type=int, default=None, help="stochastic passes (dropout, flipout)")
 
 
-def model_config(args) -> ModelConfig:
-    hidden = int_list("--hidden", args.hidden)
-    require(all(h > 0 for h in hidden), f"--hidden: units must be positive, got {args.hidden!r}")
-    require(args.lr > 0, f"--lr must be > 0 (got {args.lr})")
-    require(args.batch_size >= 1, f"--batch-size must be >= 1 (got {args.batch_size})")
-    require(args.patience >= 1, f"--patience must be >= 1 (got {args.patience})")
-    require(args.max_epochs >= 1, f"--max-epochs must be >= 1 (got {args.max_epochs})")
-    require(args.members >= 2, f"--members must be >= 2 (got {args.members})")
-    require(args.samples >= 2, f"--samples must be >= 2 (got {args.samples})")
-    return ModelConfig(hidden=tuple(hidden), lr=args.lr, batch_size=args.batch_size, patience=args.patience,
-                       max_epochs=args.max_epochs, members=args.members, samples=args.samples)
+def model_overrides(args) -> dict:
+    """The model options the user gave explicitly, validated."""
+    out: dict = {}
+    if args.hidden is not None:
+        hidden = int_list("--hidden", args.hidden)
+        require(all(h > 0 for h in hidden), f"--hidden: units must be positive, got {args.hidden!r}")
+        out["hidden"] = tuple(hidden)
+    checks = {
+        "lr": (args.lr, lambda v: v > 0, "--lr must be > 0"),
+        "batch_size": (args.batch_size, lambda v: v >= 1, "--batch-size must be >= 1"),
+        "patience": (args.patience, lambda v: v >= 1, "--patience must be >= 1"),
+        "max_epochs": (args.max_epochs, lambda v: v >= 1, "--max-epochs must be >= 1"),
+        "members": (args.members, lambda v: v >= 2, "--members must be >= 2"),
+        "samples": (args.samples, lambda v: v >= 2, "--samples must be >= 2"),
+    }
+    for key, (value, ok, msg) in checks.items():
+        if value is not None:
+            require(ok(value), f"{msg} (got {value})")
+            out[key] = value
+    return out
+
+
+def model_config(uq: str, strategy: str, overrides: dict) -> ModelConfig:
+    return ModelConfig(**{**model_preset(uq, strategy), **overrides})
 
 
 def add_parser(sub) -> None:
@@ -61,6 +72,8 @@ def add_parser(sub) -> None:
     p.add_argument("--seeds", default="0", help="comma-separated seeds, e.g. 0,1,2")
     p.add_argument("--limit", type=int, default=None, help="stream only the first N points (default: all)")
     p.add_argument("--split", default="subsampled_sequential", choices=["subsampled_sequential", "sequential"])
+    p.add_argument("--eval-split", default="test", choices=["test", "val"],
+                   help="rows the metrics are computed on (val: for tuning presets without touching test)")
     p.add_argument("--offline-epochs", type=int, default=OfflineConfig.max_epochs)
     p.add_argument("--offline-patience", type=int, default=OfflineConfig.patience)
     p.add_argument("--offline-batch-size", type=int, default=OfflineConfig.batch_size)
@@ -88,7 +101,7 @@ def build_specs(args) -> tuple[list[RunSpec], list[str], list[str]]:
     require(args.offline_epochs >= 1 and args.offline_patience >= 1 and args.offline_batch_size >= 1,
             "--offline-epochs, --offline-patience and --offline-batch-size must be >= 1")
     seeds = int_list("--seeds", args.seeds)
-    cfg = model_config(args)
+    overrides = model_overrides(args)
     path = resolve_path(args.data)
     data = load_dagon(path)  # validates the whole file before any run starts
     try:
@@ -108,9 +121,11 @@ def build_specs(args) -> tuple[list[RunSpec], list[str], list[str]]:
             if strategy == "adaptive-threshold":
                 params = {"q": args.quantile, "window": args.window}
             for seed in seeds:
+                cfg = model_config(uq, strategy, overrides)
                 specs.append(RunSpec(
                     uq=uq, strategy=strategy, seed=seed, params=params, model=cfg.to_dict(), buffer=args.buffer,
-                    data=str(path.resolve()), data_sha256=sha, split=args.split, limit=args.limit,
+                    data=str(path.resolve()), data_sha256=sha, split=args.split, eval_split=args.eval_split,
+                    limit=args.limit,
                     offline=vars(offline) if strategy == "offline" else {},
                 ))
     return specs, uqs, strategies

@@ -114,3 +114,20 @@ def test_trainer_adam_matches_torch_adam_on_one_member():
             lr_t = 1e-2 * (1 - 0.999**k) ** 0.5 / (1 - 0.9**k)
             t -= lr_t * m / (v.sqrt() + 1e-7)
     torch.testing.assert_close(tr.theta.double(), t.detach(), rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("hidden", [(8,), (16, 16), (4, 8, 4)])
+def test_unrolled_dense_step_equals_the_layer_path(hidden):
+    """The ensemble's fast training step gives the same residual and gradient as forward/backward."""
+    stack = stack_from(6, 3, hidden)
+    E, N = 4, 13
+    theta = stack.init(torch.Generator().manual_seed(0), E).double()
+    x, y = torch.randn(E, N, 6).double(), torch.randn(E, N, 3).double()
+    params = stack.bind(theta, E)
+    g_fast, g_ref = torch.zeros_like(theta), torch.zeros_like(theta)
+    d = torch.empty(E, N, 3).double()
+    stack.residual_step(params, stack.bind(g_fast, E), torch.Generator())(x, y, d, 0.5)
+    out, caches = stack.forward(params, x, torch.Generator())
+    stack.backward(params, caches, (out - y) * 0.5, stack.bind(g_ref, E))
+    torch.testing.assert_close(d, out - y)
+    torch.testing.assert_close(g_fast, g_ref, rtol=1e-12, atol=1e-14)
