@@ -232,24 +232,30 @@ class Reservoir(_Base):
 @STRATEGIES.register("adaptive-threshold")
 @dataclass
 class AdaptiveThreshold(_Base):
-    """Store when u exceeds the q-quantile of the last ``window`` incoming uncertainties (no tuned t);
-    drop the least uncertain stored point. Until ``window`` uncertainties have been seen the
-    quantile is taken over those available (at least one)."""
+    """Store when u exceeds the q-quantile of the last ``window`` incoming uncertainties (no tuned t),
+    so about a share 1 - q of the stream is stored whatever the units or the scale of u. ``drop``:
+    ``random`` (as Threshold) or ``least-uncertain`` (as Threshold-Greedy). Until ``window``
+    uncertainties have been seen the quantile is taken over those available."""
 
     q: float = 0.8
     window: int = 100
+    drop: str = "random"
     name: ClassVar[str] = "adaptive-threshold"
-    needs_uncertainty: ClassVar[bool] = True
+    needs_uncertainty: ClassVar[bool] = False
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.q < 1.0:
             raise ValueError(f"quantile q must be in [0, 1), got {self.q}")
         if self.window < 1:
             raise ValueError(f"window must be >= 1, got {self.window}")
+        if self.drop not in ("random", "least-uncertain"):
+            raise ValueError(f"drop must be 'random' or 'least-uncertain', got {self.drop!r}")
+        # an instance attribute shadows the class default: only least-uncertain reads the buffer's u
+        self.needs_uncertainty = self.drop == "least-uncertain"
         self._recent: deque[float] = deque(maxlen=int(self.window))
 
     def params(self) -> dict:
-        return {"q": self.q, "window": self.window}
+        return {"q": self.q, "window": self.window, "drop": self.drop}
 
     def select(self, buffer: Buffer, u: float) -> int | None:
         recent = self._recent
@@ -257,11 +263,13 @@ class AdaptiveThreshold(_Base):
         recent.append(u)
         if u <= level:
             return None
+        if self.drop == "random":
+            return int(self.rng.integers(buffer.size))
         return int(np.argmin(buffer.uncertainty))
 
 
 def make_strategy(name: str, rng: np.random.Generator, **params) -> SelectionStrategy:
-    """Build a strategy by name, passing only the parameters it takes (p, t, q, window)."""
+    """Build a strategy by name, passing only the parameters it takes (p, t, q, window, drop)."""
     cls = STRATEGIES.get(name)
     fields = getattr(cls, "__dataclass_fields__", {})
     kwargs = {k: v for k, v in params.items() if k in fields and v is not None and k != "rng"}

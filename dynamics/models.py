@@ -30,7 +30,7 @@ class ModelConfig:
     hidden: tuple[int, ...] = (32, 32)
     lr: float = 1e-3
     batch_size: int = 16
-    patience: int = 5
+    patience: int = 3
     max_epochs: int = 100
     members: int = 10  # ensemble size E
     samples: int = 10  # stochastic passes for dropout / flipout prediction

@@ -31,8 +31,8 @@ from .progress import Bars
 class OfflineConfig:
     """How the Offline upper bound trains: once on all training data until early stopping fires."""
 
-    max_epochs: int = 1000
-    patience: int = 20
+    max_epochs: int = 3000
+    patience: int = 30
     batch_size: int = 32
     eval_every: int = 10
 

@@ -69,6 +69,8 @@ def add_parser(sub) -> None:
     p.add_argument("--accept-prob", type=float, default=None, help="p of riro (default: the paper's)")
     p.add_argument("--quantile", type=float, default=0.8, help="q of adaptive-threshold")
     p.add_argument("--window", type=int, default=100, help="recent uncertainties adaptive-threshold looks at")
+    p.add_argument("--adaptive-drop", default="random", choices=["random", "least-uncertain"],
+                   help="which stored point adaptive-threshold drops")
     p.add_argument("--seeds", default="0", help="comma-separated seeds, e.g. 0,1,2")
     p.add_argument("--limit", type=int, default=None, help="stream only the first N points (default: all)")
     p.add_argument("--split", default="subsampled_sequential", choices=["subsampled_sequential", "sequential"])
@@ -119,7 +121,7 @@ def build_specs(args) -> tuple[list[RunSpec], list[str], list[str]]:
             if strategy == "riro" and args.accept_prob is not None:
                 params["p"] = args.accept_prob
             if strategy == "adaptive-threshold":
-                params = {"q": args.quantile, "window": args.window}
+                params = {"q": args.quantile, "window": args.window, "drop": args.adaptive_drop}
             for seed in seeds:
                 cfg = model_config(uq, strategy, overrides)
                 specs.append(RunSpec(
