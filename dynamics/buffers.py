@@ -87,7 +87,9 @@ STRATEGIES: Registry[SelectionStrategy] = Registry("strategy")
 
 
 @dataclass
-class _Base:
+class BaseStrategy:
+    """Common fields of the built-in strategies: the random generator and the registry name."""
+
     rng: np.random.Generator
     name: ClassVar[str] = ""
     needs_uncertainty: ClassVar[bool] = False
@@ -99,7 +101,7 @@ class _Base:
 
 @STRATEGIES.register("offline")
 @dataclass
-class Offline(_Base):
+class Offline(BaseStrategy):
     """Not a streaming policy: the learner trains once on all training data (the upper bound)."""
 
     name: ClassVar[str] = "offline"
@@ -111,7 +113,7 @@ class Offline(_Base):
 
 @STRATEGIES.register("fifo")
 @dataclass
-class FIFO(_Base):
+class FIFO(BaseStrategy):
     """Always store; drop the oldest stored point."""
 
     name: ClassVar[str] = "fifo"
@@ -122,7 +124,7 @@ class FIFO(_Base):
 
 @STRATEGIES.register("firo")
 @dataclass
-class FIRO(_Base):
+class FIRO(BaseStrategy):
     """Always store; drop a uniformly random stored point."""
 
     name: ClassVar[str] = "firo"
@@ -145,7 +147,7 @@ def _check_threshold(t: float) -> float:
 
 @STRATEGIES.register("riro")
 @dataclass
-class RIRO(_Base):
+class RIRO(BaseStrategy):
     """Store with probability p; drop a uniformly random stored point."""
 
     p: float = 0.2
@@ -165,7 +167,7 @@ class RIRO(_Base):
 
 @STRATEGIES.register("greedy")
 @dataclass
-class Greedy(_Base):
+class Greedy(BaseStrategy):
     """Store when u exceeds the smallest stored uncertainty; drop that least uncertain point."""
 
     name: ClassVar[str] = "greedy"
@@ -178,7 +180,7 @@ class Greedy(_Base):
 
 @STRATEGIES.register("threshold")
 @dataclass
-class Threshold(_Base):
+class Threshold(BaseStrategy):
     """Store when u >= t; drop a uniformly random stored point."""
 
     t: float = 0.0156
@@ -196,7 +198,7 @@ class Threshold(_Base):
 
 @STRATEGIES.register("threshold-greedy")
 @dataclass
-class ThresholdGreedy(_Base):
+class ThresholdGreedy(BaseStrategy):
     """Store when u >= t and u exceeds the smallest stored uncertainty; drop that point."""
 
     t: float = 0.0228
@@ -218,7 +220,7 @@ class ThresholdGreedy(_Base):
 
 @STRATEGIES.register("reservoir")
 @dataclass
-class Reservoir(_Base):
+class Reservoir(BaseStrategy):
     """Vitter's algorithm R: the n-th point offered replaces slot j ~ U{0..n-1} when j < capacity,
     so every point seen is kept with probability capacity / n."""
 
@@ -231,7 +233,7 @@ class Reservoir(_Base):
 
 @STRATEGIES.register("adaptive-threshold")
 @dataclass
-class AdaptiveThreshold(_Base):
+class AdaptiveThreshold(BaseStrategy):
     """Store when u exceeds the q-quantile of the last ``window`` incoming uncertainties (no tuned t),
     so about a share 1 - q of the stream is stored whatever the units or the scale of u. ``drop``:
     ``random`` (as Threshold) or ``least-uncertain`` (as Threshold-Greedy). Until ``window``

@@ -44,6 +44,9 @@ class Registry(Generic[T]):
 
         return deco
 
+    def unregister(self, name: str) -> None:
+        self._items.pop(name.lower(), None)
+
     def get(self, name: str) -> Callable[..., T]:
         try:
             return self._items[name.lower()]

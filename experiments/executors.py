@@ -25,14 +25,30 @@ def _init_worker(threads: int) -> None:
 
 
 class Reporter:
-    """Picklable progress callback: ``reporter(done, total)`` sends (key, done, total) every ``every`` steps."""
+    """Picklable progress callback: ``reporter(done, total)`` sends (key, done, total) every ``every`` steps.
 
-    def __init__(self, channel, key: str, every: int = 25) -> None:
-        self.channel, self.key, self.every = channel, key, every
+    ``channel`` is a queue proxy (local pool); for Dask, ``queue_name`` names a ``distributed.Queue``
+    that is opened on the worker at the first report (a Queue object must not travel in the task
+    graph: the scheduler would open it inside its own event loop)."""
+
+    def __init__(self, channel, key: str, every: int = 25, queue_name: str | None = None) -> None:
+        self.channel, self.key, self.every, self.queue_name = channel, key, every, queue_name
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        if self.queue_name is not None:
+            state["channel"] = None
+        return state
 
     def __call__(self, done: int, total: int) -> None:
-        if self.channel is not None and (done % self.every == 0 or done == total):
-            with contextlib.suppress(Exception):  # progress must never kill a run
+        if done % self.every and done != total:
+            return
+        with contextlib.suppress(Exception):  # progress must never kill a run
+            if self.channel is None and self.queue_name is not None:
+                from distributed import Queue, get_client
+
+                self.channel = Queue(self.queue_name, client=get_client())
+            if self.channel is not None:
                 self.channel.put((self.key, done, total))
 
 
@@ -57,6 +73,12 @@ class Pool:
     executor: Executor
     channel: object
     kind: str
+    queue_name: str | None = None
+
+    def reporter(self, key: str) -> Reporter:
+        if self.kind == "dask":
+            return Reporter(None, key, queue_name=self.queue_name)
+        return Reporter(self.channel, key)
 
     def drain(self) -> list[tuple[str, int, int]]:
         out = []
@@ -84,8 +106,8 @@ def make_pool(workers: int = 2, scheduler: str | None = None, threads_per_worker
         client = Client(scheduler, timeout=10)
         try:
             client.run(_init_worker, threads_per_worker)
-            channel = Queue(f"auv-progress-{uuid.uuid4().hex}", client=client)
-            yield Pool(client.get_executor(pure=False), channel, "dask")
+            name = f"auv-progress-{uuid.uuid4().hex}"
+            yield Pool(client.get_executor(pure=False), Queue(name, client=client), "dask", name)
         finally:
             client.close()
         return

@@ -183,8 +183,7 @@ def sweep(
 def _drive(pool: Pool, todo, out, bars, summaries, failed) -> None:
     futures = {}
     for spec in todo:
-        rep = Reporter(pool.channel, spec.key)
-        futures[pool.executor.submit(_run_task, spec, rep)] = spec
+        futures[pool.executor.submit(_run_task, spec, pool.reporter(spec.key))] = spec
         if pool.kind == "inline":
             bars.update(pool.drain())
     pending = set(futures)

@@ -183,3 +183,24 @@ def test_greedy_never_lowers_the_stored_minimum(us, seed):
         if b.full:
             assert b.uncertainty.min() >= last_min
             last_min = b.uncertainty.min()
+
+
+def test_a_new_strategy_is_one_class_and_one_line(capsys, dagon_csv, tmp_path):
+    """The README's example: register LIFO, then `auv replay --strategy test-lifo` runs it."""
+    from dynamics.buffers import BaseStrategy
+    from experiments.cli import main
+
+    @STRATEGIES.register("test-lifo")
+    class LIFO(BaseStrategy):
+        def select(self, buffer, u):
+            return int(buffer.arrival.argmax())
+
+    try:
+        code = main(["replay", "--data", str(dagon_csv), "--strategy", "test-lifo", "--limit", "15", "--workers",
+                     "0", "--no-progress", "--hidden", "8", "--members", "3", "--max-epochs", "3",
+                     "--out", str(tmp_path)])
+        assert code == 0
+        assert "test-lifo" in capsys.readouterr().out
+        assert (tmp_path / "ensemble/test-lifo/seed0/summary.json").is_file()
+    finally:
+        STRATEGIES.unregister("test-lifo")

@@ -166,3 +166,38 @@ def test_toy_writes_a_gif_per_strategy(capsys, tmp_path):
         data = (tmp_path / f"{s}.gif").read_bytes()
         assert data[:6] in (b"GIF89a", b"GIF87a")
     assert run_main(capsys, "toy", "--points", "5", "--buffer", "10")[0] == 2
+
+
+def test_model_presets_per_strategy_and_explicit_overrides(dagon_csv):
+    from experiments.cli import build_parser
+    from experiments.replay_cmd import build_specs
+
+    def specs(*extra):
+        args = build_parser().parse_args(["replay", "--data", str(dagon_csv), "--strategy", "all", *extra])
+        return {s.strategy: s for s in build_specs(args)[0]}
+
+    s = specs()
+    assert s["fifo"].model["hidden"] == [32, 32] and s["fifo"].model["patience"] == 3
+    assert s["greedy"].model["hidden"] == [8]
+    assert s["threshold-greedy"].model["hidden"] == [16, 16]
+    assert s["offline"].model["hidden"] == [64, 64, 64] and s["offline"].offline["patience"] == 30
+    assert s["adaptive-threshold"].params == {"q": 0.8, "window": 100, "drop": "random"}
+    o = specs("--hidden", "4,4", "--patience", "7", "--threshold", "0.03", "--uq", "dropout")
+    assert all(sp.model["hidden"] == [4, 4] and sp.model["patience"] == 7 for sp in o.values())
+    assert o["threshold"].params == {"t": 0.03} and o["riro"].params == {"p": 0.3}  # dropout's paper p
+    assert o["fifo"].uq == "dropout"
+
+
+def test_dask_scheduler_runs_the_same_sweep(capsys, dagon_csv, tmp_path):
+    """--scheduler ADDR sends the runs to a Dask cluster and gives the numbers of the local pool."""
+    distributed = pytest.importorskip("distributed")
+    args = ["replay", "--data", str(dagon_csv), "--strategy", "fifo,threshold", "--limit", "20", "--no-progress",
+            *FAST]
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as c:
+        code, _, err = run_main(capsys, *args, "--scheduler", c.scheduler_address, "--out", str(tmp_path / "dask"))
+    assert code == 0, err
+    assert run_main(capsys, *args, "--workers", "0", "--out", str(tmp_path / "local"))[0] == 0
+    for s in ("fifo", "threshold"):
+        a = json.loads((tmp_path / f"dask/ensemble/{s}/seed0/summary.json").read_text())
+        b = json.loads((tmp_path / f"local/ensemble/{s}/seed0/summary.json").read_text())
+        assert _numbers(a) == _numbers(b)
