@@ -8,6 +8,9 @@ import sys
 from collections.abc import Sequence
 
 from dynamics.data import DataError
+from dynamics.plant_params import ParamError
+from dynamics.scenarios import ScenarioError
+from dynamics.sensors import SensorError
 from dynamics.registry import UnknownNameError
 
 
@@ -56,10 +59,12 @@ def build_parser() -> Parser:
     parser = Parser(prog="auv", description="Online-learned AUV dynamics: replay, control, estimation.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     sub.required = True
-    from . import replay_cmd, toy_cmd
+    from . import calibrate_cmd, replay_cmd, simulate_cmd, toy_cmd
 
     replay_cmd.add_parser(sub)
     toy_cmd.add_parser(sub)
+    calibrate_cmd.add_parser(sub)
+    simulate_cmd.add_parser(sub)
     return parser
 
 
@@ -72,7 +77,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if extra:
             raise CLIError(f"{prog}: error: unrecognized arguments: {' '.join(extra)}")
         return int(args.run(args) or 0)
-    except (CLIError, DataError, UnknownNameError) as exc:
+    except (CLIError, DataError, UnknownNameError, ParamError, ScenarioError, SensorError) as exc:
         msg = str(exc)
         if not msg.startswith("auv"):
             msg = f"{prog}: error: {msg}"

@@ -1,0 +1,340 @@
+"""The 3-DOF horizontal-plane plant of Dagon in Fossen's form, vectorised over a batch of states.
+
+    M nu_r_dot + C(nu_r) nu_r + D(nu_r) nu_r = e * B g(n) + L(nu_r) nu_r + tau_bias,
+    nu_r = nu - nu_c,   nu_dot = nu_r_dot + (r v_c, -r u_c, 0)
+
+with nu = (u, v, r) over the ground, nu_c the water current in the body frame, e the per-thruster
+efficiency (faults). The same functions take numpy arrays or torch tensors of shape [..., 3], so
+the oracle MPC rolls out thousands of states through exactly this code. Integration is RK4 with
+``params.substeps`` steps per control period; the thruster speeds follow their commands with a
+first-order lag, a rate limit and saturation, held constant inside each RK4 sub-step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .plant_params import PlantParams
+
+
+def _xp(x):
+    return torch if isinstance(x, torch.Tensor) else np
+
+
+@dataclass
+class PlantState:
+    """nu [N, 3] velocities, n [N, 3] actual thruster speeds, pose [N, 3] = (x, y, psi), t [s]."""
+
+    nu: np.ndarray
+    n: np.ndarray
+    pose: np.ndarray
+    t: float = 0.0
+
+    @classmethod
+    def zeros(cls, batch: int = 1) -> PlantState:
+        return cls(np.zeros((batch, 3)), np.zeros((batch, 3)), np.zeros((batch, 3)), 0.0)
+
+    @classmethod
+    def at(cls, nu, n=None) -> PlantState:
+        nu = np.atleast_2d(np.asarray(nu, dtype=float))
+        n = np.zeros_like(nu) if n is None else np.atleast_2d(np.asarray(n, dtype=float))
+        return cls(nu.copy(), n.copy(), np.zeros_like(nu), 0.0)
+
+    def copy(self) -> PlantState:
+        return PlantState(self.nu.copy(), self.n.copy(), self.pose.copy(), self.t)
+
+
+@dataclass(frozen=True)
+class Conditions:
+    """What the environment and the faults impose at one instant.
+
+    efficiency [3]: thrust multiplier per thruster (1 healthy, 0 failed); stuck [3] bool: the speed
+    is held at zero; dM [3, 3] added to M (payload); current (Vx, Vy) in the world frame [m/s];
+    tau_extra [3] extra force (N, N, N m).
+    """
+
+    efficiency: np.ndarray = field(default_factory=lambda: np.ones(3))
+    stuck: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=bool))
+    dM: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    current: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    tau_extra: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+NOMINAL = Conditions()
+
+
+class Plant:
+    """The Dagon plant for one parameter set; see the module docstring for the equations."""
+
+    def __init__(self, params: PlantParams) -> None:
+        self.params = params
+        self.dt = float(params.dt)
+        self.substeps = int(params.substeps)
+        k = np.array([[t.k_fwd_lin, t.k_fwd_quad, t.k_rev_lin, t.k_rev_quad] for t in params.thrusters])
+        self._np = {
+            "M": params.M, "Minv": np.linalg.inv(params.M), "d_lin": params.d_lin, "d_quad": params.d_quad,
+            "lift": params.lift, "B": params.B, "k": k, "bias": params.tau_bias,
+        }
+        self._torch: dict = {}
+        self._mass_cache: dict = {}
+        self._scalar_cache: dict = {}
+        self.n_min = params.n_min
+        self.n_max = params.n_max
+        self.tau_lag = params.thruster_array("tau")
+        self.rate_limit = params.thruster_array("rate_limit")
+
+    # -- constants in the caller's array type ---------------------------------------------------
+    def _c(self, like):
+        if not isinstance(like, torch.Tensor):
+            return self._np
+        key = (like.dtype, like.device)
+        if key not in self._torch:
+            self._torch[key] = {k: torch.as_tensor(v, dtype=like.dtype, device=like.device) for k, v in self._np.items()}
+        return self._torch[key]
+
+    # -- forces -----------------------------------------------------------------------------------
+    def thrust(self, n, efficiency=None):
+        """tau [..., 3] (N, N, N m) from thruster speeds n [..., 3]; ``efficiency`` [3] scales each."""
+        xp, c = _xp(n), self._c(n)
+        k = c["k"]
+        na = xp.abs(n)
+        g = xp.where(n >= 0, k[:, 0] * n + k[:, 1] * n * na, k[:, 2] * n + k[:, 3] * n * na)
+        if efficiency is not None:
+            g = g * (efficiency if xp is np else torch.as_tensor(efficiency, dtype=n.dtype, device=n.device))
+        return g @ c["B"].T
+
+    def forces(self, nu, M=None):
+        """-C(nu) nu - D(nu) nu + L(nu) nu [..., 3] for relative velocities nu [..., 3]."""
+        xp, c = _xp(nu), self._c(nu)
+        M = c["M"] if M is None else M
+        u, v, r = nu[..., 0], nu[..., 1], nu[..., 2]
+        a = nu @ M.T
+        a1, a2 = a[..., 0], a[..., 1]
+        s = nu @ c["lift"].T
+        s1, s2, s3 = s[..., 0], s[..., 1], s[..., 2]
+        coriolis = xp.stack([-a2 * r, a1 * r, a2 * u - a1 * v], -1)
+        lift = xp.stack([s1 * v + s2 * r, -s1 * u + s3 * r, -s2 * u - s3 * v], -1)
+        damping = (c["d_lin"] + c["d_quad"] * xp.abs(nu)) * nu
+        return lift - coriolis - damping
+
+    def accel(self, nu, n, cond: Conditions | None = None, psi=None):
+        """nu_dot [..., 3] at velocities nu [..., 3] and actual thruster speeds n [..., 3].
+
+        ``cond`` adds faults, payload and current (the current needs the heading ``psi`` [...]).
+        """
+        xp, c = _xp(nu), self._c(nu)
+        if cond is None or cond is NOMINAL:
+            rhs = self.thrust(n) + self.forces(nu) + c["bias"]
+            return rhs @ c["Minv"].T
+        conv = (lambda a: a) if xp is np else (lambda a: torch.as_tensor(np.asarray(a, dtype=float), dtype=nu.dtype, device=nu.device))
+        M, Minv = self._mass(cond.dM, conv, c)
+        nu_c = None
+        if np.any(cond.current != 0):
+            psi = xp.zeros_like(nu[..., 0]) if psi is None else psi
+            Vx, Vy = float(cond.current[0]), float(cond.current[1])
+            cp, sp = xp.cos(psi), xp.sin(psi)
+            uc, vc = Vx * cp + Vy * sp, -Vx * sp + Vy * cp
+            nu_c = xp.stack([uc, vc, xp.zeros_like(uc)], -1)
+            nu = nu - nu_c
+        rhs = self.thrust(n, cond.efficiency) + self.forces(nu, M) + c["bias"]
+        if np.any(cond.tau_extra != 0):
+            rhs = rhs + conv(cond.tau_extra)
+        out = rhs @ Minv.T
+        if nu_c is not None:
+            r = nu[..., 2]
+            out = out + xp.stack([r * nu_c[..., 1], -r * nu_c[..., 0], xp.zeros_like(r)], -1)
+        return out
+
+    # -- one state in plain Python floats (the closed loop's hot path; same equations) ------------
+    def _scalars(self, cond: Conditions | None):
+        key = None if cond is None else (cond.efficiency.tobytes(), cond.dM.tobytes(), cond.tau_extra.tobytes())
+        cache = self._scalar_cache
+        if key not in cache:
+            c = self._np
+            M = c["M"] if cond is None else c["M"] + cond.dM
+            Minv = c["Minv"] if cond is None or not np.any(cond.dM) else np.linalg.inv(M)
+            eff = np.ones(3) if cond is None else cond.efficiency
+            Bk = [(tuple(c["B"][:, j] * eff[j]), tuple(c["k"][j])) for j in range(3)]
+            bias = c["bias"] + (0.0 if cond is None else cond.tau_extra)
+            cache[key] = (M.tolist(), Minv.tolist(), c["d_lin"].tolist(), c["d_quad"].tolist(),
+                          c["lift"].tolist(), Bk, bias.tolist())
+            if len(cache) > 64:
+                cache.pop(next(iter(cache)))
+        return cache[key]
+
+    def accel_one(self, nu, n, cond: Conditions | None = None, psi: float = 0.0) -> tuple[float, float, float]:
+        """nu_dot of a single state: nu, n sequences of 3 floats; the same model as :meth:`accel`."""
+        M, Minv, dl, dq, lift, Bk, bias = self._scalars(cond)
+        u, v, r = float(nu[0]), float(nu[1]), float(nu[2])
+        uc = vc = 0.0
+        if cond is not None and (cond.current[0] != 0.0 or cond.current[1] != 0.0):
+            cp, sp = math.cos(psi), math.sin(psi)
+            Vx, Vy = float(cond.current[0]), float(cond.current[1])
+            uc, vc = Vx * cp + Vy * sp, -Vx * sp + Vy * cp
+            u, v = u - uc, v - vc
+        a1 = M[0][0] * u + M[0][1] * v + M[0][2] * r
+        a2 = M[1][0] * u + M[1][1] * v + M[1][2] * r
+        s1 = lift[0][0] * u + lift[0][1] * v + lift[0][2] * r
+        s2 = lift[1][0] * u + lift[1][1] * v + lift[1][2] * r
+        s3 = lift[2][0] * u + lift[2][1] * v + lift[2][2] * r
+        f0 = s1 * v + s2 * r + a2 * r - (dl[0] + dq[0] * abs(u)) * u + bias[0]
+        f1 = -s1 * u + s3 * r - a1 * r - (dl[1] + dq[1] * abs(v)) * v + bias[1]
+        f2 = -s2 * u - s3 * v - (a2 * u - a1 * v) - (dl[2] + dq[2] * abs(r)) * r + bias[2]
+        for j in range(3):
+            (b0, b1, b2), (kf1, kf2, kr1, kr2) = Bk[j]
+            x = float(n[j])
+            g = (kf1 * x + kf2 * x * abs(x)) if x >= 0 else (kr1 * x + kr2 * x * abs(x))
+            f0 += b0 * g
+            f1 += b1 * g
+            f2 += b2 * g
+        out0 = Minv[0][0] * f0 + Minv[0][1] * f1 + Minv[0][2] * f2
+        out1 = Minv[1][0] * f0 + Minv[1][1] * f1 + Minv[1][2] * f2
+        out2 = Minv[2][0] * f0 + Minv[2][1] * f1 + Minv[2][2] * f2
+        if uc or vc:
+            out0 += r * vc
+            out1 -= r * uc
+        return out0, out1, out2
+
+    def _step_one(self, state: PlantState, cmd: np.ndarray, cond: Conditions, dt: float, m: int) -> PlantState:
+        h = dt / m
+        c = None if cond is NOMINAL else cond
+        nu = state.nu[0].tolist()
+        x, y, psi = state.pose[0].tolist()
+        n = state.n
+        f = self.accel_one
+        for _ in range(m):
+            n = self.thruster_update(n, cmd, h, cond)
+            nl = n[0].tolist()
+
+            def d(s):  # (u, v, r, x, y, psi) -> derivative
+                a = f(s[:3], nl, c, s[5])
+                cp, sp = math.cos(s[5]), math.sin(s[5])
+                return (a[0], a[1], a[2], s[0] * cp - s[1] * sp, s[0] * sp + s[1] * cp, s[2])
+
+            s0 = (*nu, x, y, psi)
+            k1 = d(s0)
+            k2 = d([a + 0.5 * h * b for a, b in zip(s0, k1)])
+            k3 = d([a + 0.5 * h * b for a, b in zip(s0, k2)])
+            k4 = d([a + h * b for a, b in zip(s0, k3)])
+            s1 = [a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(s0, k1, k2, k3, k4)]
+            nu, (x, y, psi) = s1[:3], s1[3:]
+        psi = (psi + math.pi) % (2 * math.pi) - math.pi
+        return PlantState(np.array([nu]), n, np.array([[x, y, psi]]), state.t + dt)
+
+    def _mass(self, dM: np.ndarray, conv, c):
+        """(M + dM, its inverse), cached per payload."""
+        if not np.any(dM):
+            return c["M"], c["Minv"]
+        key = dM.tobytes()
+        if key not in self._mass_cache:
+            M = self.params.M + dM
+            self._mass_cache[key] = (M, np.linalg.inv(M))
+        M, Minv = self._mass_cache[key]
+        return conv(M), conv(Minv)
+
+    def thrust_inverse(self, g):
+        """Thruster speeds n [..., 3] whose maps give per-thruster thrust g [..., 3] (no saturation)."""
+        k = self._np["k"]
+        g = np.asarray(g, dtype=float)
+
+        def solve(g, lin, quad):  # quad n^2 + lin n = |g|, n >= 0
+            with np.errstate(divide="ignore", invalid="ignore"):
+                root = np.where(quad > 0, (-lin + np.sqrt(lin ** 2 + 4 * quad * np.abs(g))) / (2 * np.where(quad > 0, quad, 1)),
+                                np.abs(g) / np.where(lin > 0, lin, np.inf))
+            return root
+
+        pos = solve(g, k[:, 0], k[:, 1])
+        neg = solve(g, k[:, 2], k[:, 3])
+        return np.where(g >= 0, pos, -neg)
+
+    def steady_command(self, nu):
+        """Thruster speeds n [..., 3] that hold the velocities nu [..., 3] (nu_dot = 0, nominal)."""
+        tau = -(self.forces(np.asarray(nu, dtype=float)) + self._np["bias"])
+        g = tau @ np.linalg.inv(self._np["B"]).T
+        return self.thrust_inverse(g)
+
+    def reachable(self, nu, margin: float = 1.0):
+        """[...] bool: the steady command for nu is within ``margin`` times the thruster limits."""
+        n = self.steady_command(nu)
+        return np.all((n <= margin * self.n_max) & (n >= margin * self.n_min), axis=-1)
+
+    def kinetic_energy(self, nu):
+        """0.5 nu^T M nu [...]."""
+        c = self._c(nu)
+        return 0.5 * ((nu @ c["M"].T) * nu).sum(-1)
+
+    # -- thrusters ----------------------------------------------------------------------------------
+    def thruster_update(self, n, cmd, h: float, cond: Conditions = NOMINAL):
+        """Actual speeds [N, 3] after h seconds: lag toward the saturated command, rate limit, stuck."""
+        target = np.clip(cmd, self.n_min, self.n_max)
+        with np.errstate(divide="ignore", over="ignore"):
+            alpha = np.where(self.tau_lag > 0, -np.expm1(-h / np.where(self.tau_lag > 0, self.tau_lag, 1.0)), 1.0)
+        step = alpha * (target - n)
+        lim = self.rate_limit * h
+        step = np.clip(step, -lim, lim)
+        out = np.clip(n + step, self.n_min, self.n_max)
+        return np.where(cond.stuck, 0.0, out)
+
+    # -- integration ------------------------------------------------------------------------------
+    def _deriv(self, nu, pose, n, cond):
+        psi = pose[..., 2]
+        nd = self.accel(nu, n, cond, psi)
+        xp = _xp(nu)
+        u, v, r = nu[..., 0], nu[..., 1], nu[..., 2]
+        cp, sp = xp.cos(psi), xp.sin(psi)
+        pd = xp.stack([u * cp - v * sp, u * sp + v * cp, r], -1)
+        return nd, pd
+
+    def rk4(self, nu, n, h: float, cond: Conditions | None = None, pose=None):
+        """One RK4 step of length h for velocities nu [..., 3] with speeds n held.
+
+        Returns (nu, pose); with ``pose`` None only the velocities are integrated (pose None back) and
+        a current is seen at heading 0.
+        """
+        if pose is None:
+            f = lambda x: self.accel(x, n, cond)  # noqa: E731
+            k1 = f(nu)
+            k2 = f(nu + 0.5 * h * k1)
+            k3 = f(nu + 0.5 * h * k2)
+            k4 = f(nu + h * k3)
+            return nu + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), None
+        k1, p1 = self._deriv(nu, pose, n, cond)
+        k2, p2 = self._deriv(nu + 0.5 * h * k1, pose + 0.5 * h * p1, n, cond)
+        k3, p3 = self._deriv(nu + 0.5 * h * k2, pose + 0.5 * h * p2, n, cond)
+        k4, p4 = self._deriv(nu + h * k3, pose + h * p3, n, cond)
+        return nu + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), pose + h / 6 * (p1 + 2 * p2 + 2 * p3 + p4)
+
+    def step(self, state: PlantState, cmd, cond: Conditions = NOMINAL, dt: float | None = None,
+             substeps: int | None = None) -> PlantState:
+        """Advance a batch of states [N, ...] by one control period with thruster commands cmd [N, 3]."""
+        dt = self.dt if dt is None else dt
+        m = self.substeps if substeps is None else substeps
+        h = dt / m
+        cmd = np.broadcast_to(np.asarray(cmd, dtype=float), state.n.shape)
+        if state.nu.shape[0] == 1 and not isinstance(state.nu, torch.Tensor):
+            return self._step_one(state, cmd, cond, dt, m)
+        nu, n, pose = state.nu, state.n, state.pose
+        for _ in range(m):
+            n = self.thruster_update(n, cmd, h, cond)
+            nu, pose = self.rk4(nu, n, h, cond, pose)
+        pose = pose.copy()
+        pose[..., 2] = np.mod(pose[..., 2] + np.pi, 2 * np.pi) - np.pi
+        return PlantState(nu, n, pose, state.t + dt)
+
+    def rollout(self, nu, n_seq, dt: float | None = None, substeps: int | None = None):
+        """Velocities [H + 1, ..., 3] from nu [..., 3] under thruster speeds n_seq [H, ..., 3] (no lag,
+        nominal conditions): the oracle's model, numpy or torch."""
+        dt = self.dt if dt is None else dt
+        m = self.substeps if substeps is None else substeps
+        h = dt / m
+        xp = _xp(nu)
+        out = [nu]
+        for k in range(n_seq.shape[0]):
+            for _ in range(m):
+                nu, _ = self.rk4(nu, n_seq[k], h)
+            out.append(nu)
+        return xp.stack(out, 0)

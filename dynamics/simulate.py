@@ -1,0 +1,164 @@
+"""Open-loop simulation of the plant under a scenario, its thruster input signals, and its log file.
+
+The log has the Dagon CSV's columns (so ``auv replay --data log.csv`` learns from it) plus a time
+column and the truth: ``t, u, v, r, th1, th2, th3, udot, vdot, rdot, u_true, v_true, r_true,
+udot_true, vdot_true, rdot_true``. As in the real log, (u, v, r) are the measured velocities (sensor
+noise and outliers; no gaps, a log row always has a value) and the accelerations are their central
+differences; th1..th3 are the actual thruster speeds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .data import DataError, load_csv
+from .plant import Plant, PlantState
+from .registry import Registry
+from .scenarios import Scenario
+from .sensors import Sensors, SensorSpec
+
+INPUTS: Registry = Registry("input signal")
+
+
+@dataclass(frozen=True)
+class InputSignal:
+    """cmd [T, 3] thruster commands at times t [T]."""
+
+    cmd: np.ndarray
+    name: str
+
+
+def _limits(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
+    return plant.n_min, plant.n_max
+
+
+@INPUTS.register("sinusoid")
+def sinusoid(t: np.ndarray, plant: Plant, rng: np.random.Generator) -> InputSignal:
+    """Per thruster, a large sinusoid (period 20-60 s) plus a smaller one (7-15 s), random phases,
+    driven slightly past the limits and saturated: like the real log, whose thrusters sit near
+    their limits (median |n| about 10) with periods of 20-56 s."""
+    lo, hi = _limits(plant)
+    cmd = np.zeros((len(t), 3))
+    for j in range(3):
+        p1, p2 = rng.uniform(20, 60), rng.uniform(7, 15)
+        x = np.sin(2 * np.pi * t / p1 + rng.uniform(0, 2 * np.pi)) + 0.3 * np.sin(2 * np.pi * t / p2 + rng.uniform(0, 2 * np.pi))
+        x = 1.1 * x / 1.3
+        cmd[:, j] = np.clip(np.where(x >= 0, x * hi[j], -x * lo[j]), lo[j], hi[j])
+    return InputSignal(cmd, "sinusoid")
+
+
+@INPUTS.register("chirp")
+def chirp(t: np.ndarray, plant: Plant, rng: np.random.Generator) -> InputSignal:
+    """A linear frequency sweep 0.005 -> 0.4 Hz on each thruster, phases shifted between thrusters."""
+    lo, hi = _limits(plant)
+    T = max(float(t[-1]), 1e-9)
+    f0, f1 = 0.005, 0.4
+    phase = 2 * np.pi * (f0 * t + 0.5 * (f1 - f0) / T * t ** 2)
+    cmd = np.zeros((len(t), 3))
+    for j in range(3):
+        x = np.sin(phase + rng.uniform(0, 2 * np.pi))
+        cmd[:, j] = np.where(x >= 0, x * hi[j], -x * lo[j]) * 0.8
+    return InputSignal(cmd, "chirp")
+
+
+@INPUTS.register("steps")
+def steps(t: np.ndarray, plant: Plant, rng: np.random.Generator) -> InputSignal:
+    """Piecewise-constant random levels held for 4-20 s, independently per thruster."""
+    lo, hi = _limits(plant)
+    cmd = np.zeros((len(t), 3))
+    for j in range(3):
+        k = 0
+        while k < len(t):
+            hold = max(1, int(rng.uniform(4, 20) / max(t[1] - t[0], 1e-9))) if len(t) > 1 else 1
+            cmd[k:k + hold, j] = rng.uniform(lo[j], hi[j]) * 0.8
+            k += hold
+    return InputSignal(cmd, "steps")
+
+
+def from_file(path: str | Path, t: np.ndarray) -> InputSignal:
+    """Commands from a CSV with columns th1, th2, th3 (and optionally t), resampled onto t."""
+    cols = load_csv(path, ("th1", "th2", "th3"))
+    cmd = np.stack([cols["th1"], cols["th2"], cols["th3"]], 1)
+    try:
+        tt = load_csv(path, ("t",))["t"]
+    except DataError:
+        tt = (t[1] - t[0] if len(t) > 1 else 1.0) * np.arange(len(cmd))
+    out = np.stack([np.interp(t, tt, cmd[:, j]) for j in range(3)], 1)
+    return InputSignal(out, str(path))
+
+
+def make_inputs(spec: str, t: np.ndarray, plant: Plant, seed: int) -> InputSignal:
+    if spec.lower() in INPUTS.names():
+        return INPUTS.create(spec.lower(), t, plant, np.random.default_rng([seed, 1]))
+    return from_file(spec, t)
+
+
+@dataclass
+class SimLog:
+    """t [T]; nu, meas, n, cmd, accel, pose [T, 3] (true velocities, measurements with NaN gaps,
+    actual thruster speeds, commands, true accelerations, (x, y, psi))."""
+
+    t: np.ndarray
+    nu: np.ndarray
+    meas: np.ndarray
+    n: np.ndarray
+    cmd: np.ndarray
+    accel: np.ndarray
+    pose: np.ndarray
+
+    def write_csv(self, path: str | Path, sensors: SensorSpec, seed: int) -> None:
+        """The Dagon-format log: measured velocities at every row (noise, no gaps), central differences."""
+        from experiments.io import atomic_write_csv
+
+        rng = np.random.default_rng([seed, 2])
+        std = np.array([sensors.dvl_std, sensors.dvl_std, sensors.gyro_std])
+        z = self.nu + std * rng.standard_normal(self.nu.shape)
+        out = rng.random(self.nu.shape) < sensors.outlier_prob
+        z = z + out * sensors.outlier_scale * rng.standard_normal(self.nu.shape)
+        acc = np.gradient(z, self.t, axis=0) if len(self.t) > 1 else np.zeros_like(z)
+        cols = {"t": self.t}
+        for j, c in enumerate("uvr"):
+            cols[c] = z[:, j]
+        for j in range(3):
+            cols[f"th{j + 1}"] = self.n[:, j]
+        for j, c in enumerate("uvr"):
+            cols[f"{c}dot"] = acc[:, j]
+        for j, c in enumerate("uvr"):
+            cols[f"{c}_true"] = self.nu[:, j]
+        for j, c in enumerate("uvr"):
+            cols[f"{c}dot_true"] = self.accel[:, j]
+        atomic_write_csv(path, cols)
+
+
+def simulate(plant: Plant, scenario: Scenario, cmd: np.ndarray | Callable[[float, np.ndarray], np.ndarray],
+             duration: float, seed: int = 0, nu0=(0.0, 0.0, 0.0)) -> SimLog:
+    """Run the plant for ``duration`` seconds at its control period under ``scenario``.
+
+    ``cmd`` is an array [T, 3] of commands (T = steps + 1, the last unused) or a function
+    (t, measurement) -> command [3]. Process noise and sensors draw from generators seeded by ``seed``.
+    """
+    scenario.validate(duration)
+    dt = plant.dt
+    T = int(round(duration / dt)) + 1
+    t = dt * np.arange(T)
+    rng = np.random.default_rng([seed, 0])
+    sensors = Sensors(scenario.sensors, dt, seed=seed)
+    state = PlantState.at(nu0)
+    log = SimLog(t, np.zeros((T, 3)), np.zeros((T, 3)), np.zeros((T, 3)), np.zeros((T, 3)), np.zeros((T, 3)),
+                 np.zeros((T, 3)))
+    for k in range(T):
+        cond = scenario.conditions(t[k])
+        log.nu[k], log.n[k], log.pose[k] = state.nu[0], state.n[0], state.pose[0]
+        log.accel[k] = plant.accel(state.nu, state.n, cond, state.pose[:, 2])[0]
+        log.meas[k] = sensors.measure(state.nu[0], k)
+        c = cmd[k] if isinstance(cmd, np.ndarray) else cmd(t[k], log.meas[k])
+        log.cmd[k] = np.clip(c, plant.n_min, plant.n_max)
+        if k + 1 < T:
+            state = plant.step(state, log.cmd[k][None], cond)
+            if np.any(scenario.process_std > 0):
+                state.nu = state.nu + dt * scenario.process_std * rng.standard_normal(3)
+    return log
