@@ -190,6 +190,26 @@ class _NetModel:
     def rollbacks(self) -> int:
         return self.trainer.rollbacks
 
+    @property
+    def copies(self) -> int:
+        """Predictions per input: members of the ensemble, stochastic passes otherwise."""
+        return self.train_copies if self.train_copies > 1 else self.config.samples
+
+    def torch_forward(self, X: torch.Tensor) -> torch.Tensor:
+        """Per-copy inputs X [S, N, d_in] (float32, original units; S = ``copies``, each member may see
+        its own inputs) -> outputs [S, N, d_out] in original units. Differentiable in X; the planners
+        call it inside ``torch.inference_mode`` or with autograd for Jacobians."""
+        if self.x_scaler is None:
+            raise RuntimeError("the model has not been fitted yet")
+        key = id(self.x_scaler)
+        if getattr(self, "_tscale_key", None) != key:
+            f = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+            self._tscale = (f(self.x_scaler.mean), f(self.x_scaler.std), f(self.y_scaler.mean), f(self.y_scaler.std))
+            self._tscale_key = key
+        xm, xs, ym, ys = self._tscale
+        y = self.stack.forward(self.trainer.params, (X - xm) / xs, self.gen)[0]
+        return y * ys + ym
+
 
 @MODELS.register("ensemble")
 class EnsembleModel(_NetModel):

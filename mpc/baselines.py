@@ -1,0 +1,106 @@
+"""Baseline controllers on the calibrated plant's nominal model: per-axis PI(D) and LQR.
+
+Both compute a generalised force (X, Y, N) and allocate it to the thrusters through B^-1 and the
+inverse thrust maps, so they share the plant's thruster limits with every other controller.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from dynamics.plant import Plant
+
+from .base import CONTROLLERS, ControlInfo, Limits, Weights
+
+
+def allocate(plant: Plant, tau: np.ndarray) -> np.ndarray:
+    """Thruster speeds [3] producing the force tau [3] (unsaturated)."""
+    g = np.linalg.solve(plant.params.B, tau)
+    return plant.thrust_inverse(g)
+
+
+@CONTROLLERS.register("pid")
+class PID:
+    """tau_a = kp_a e_a + ki_a int e_a - kd_a d(nu_a)/dt per axis, gains from the plant's inertia m_a
+    and linear damping d_a for a critically damped PI loop of natural frequency ``omega`` [rad/s]:
+    kp = 2 omega m - d, ki = omega^2 m. The integrator stops while the command saturates."""
+
+    def __init__(self, plant: Plant, limits: Limits, omega: float = 0.8, kd: float = 0.0) -> None:
+        self.plant, self.limits, self.dt = plant, limits, plant.dt
+        m = np.diag(plant.params.M)
+        d = plant.params.d_lin
+        self.kp = np.maximum(2 * omega * m - d, 0.1 * m)
+        self.ki = omega ** 2 * m
+        self.kd = kd * m
+        self.reset()
+
+    def reset(self) -> None:
+        self.integral = np.zeros(3)
+        self.prev_state: np.ndarray | None = None
+        self.prev_cmd = np.zeros(3)
+
+    def act(self, state, reference, t: float = 0.0):
+        t0 = time.perf_counter()
+        x = np.asarray(state, dtype=float)
+        r = np.asarray(reference, dtype=float)[0]
+        e = r - x
+        deriv = np.zeros(3) if self.prev_state is None else (x - self.prev_state) / self.dt
+        tau = self.kp * e + self.ki * (self.integral + e * self.dt) - self.kd * deriv
+        raw = allocate(self.plant, tau)
+        cmd = self.limits.clip(raw, self.prev_cmd)
+        if np.allclose(cmd, raw):  # anti-windup: integrate only while unsaturated
+            self.integral += e * self.dt
+        self.prev_state, self.prev_cmd = x, cmd
+        return cmd, ControlInfo(predicted=None, uncertainty=np.zeros(1), cost=float(e @ e),
+                                solve_ms=1e3 * (time.perf_counter() - t0))
+
+
+def linearise(plant: Plant, nu: np.ndarray, n: np.ndarray, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous-time A = d nu_dot / d nu [3, 3], B = d nu_dot / d n [3, 3] by central differences."""
+    A, B = np.zeros((3, 3)), np.zeros((3, 3))
+    for j in range(3):
+        d = np.zeros(3)
+        d[j] = eps
+        A[:, j] = (plant.accel(nu + d, n) - plant.accel(nu - d, n)) / (2 * eps)
+        B[:, j] = (plant.accel(nu, n + d) - plant.accel(nu, n - d)) / (2 * eps)
+    return A, B
+
+
+@CONTROLLERS.register("lqr")
+class LQR:
+    """python-control ``dlqr`` on the plant linearised at ``operating_point`` (u, v, r) and its steady
+    command, discretised (zero-order hold) at the control period; u = n_ss(ref) - K (x - ref) with
+    n_ss the plant's steady command for the set point. Q, R from the MPC weights."""
+
+    def __init__(self, plant: Plant, limits: Limits, weights: Weights = Weights(),
+                 operating_point=(0.15, 0.0, 0.0)) -> None:
+        import control
+
+        self.plant, self.limits = plant, limits
+        op = np.asarray(operating_point, dtype=float)
+        n_op = plant.steady_command(op)
+        A, B = linearise(plant, op, n_op)
+        sys = control.ss(A, B, np.eye(3), np.zeros((3, 3)))
+        sysd = control.c2d(sys, plant.dt, method="zoh")
+        scale = np.maximum(np.abs(limits.n_min), np.abs(limits.n_max))
+        Q = np.diag(weights.q)
+        R = np.diag(weights.r / scale ** 2) + np.diag(weights.rd / scale ** 2)
+        K, _, _ = control.dlqr(sysd.A, sysd.B, Q, R)
+        self.K = np.asarray(K)
+        self.Ad, self.Bd = np.asarray(sysd.A), np.asarray(sysd.B)
+        self.reset()
+
+    def reset(self) -> None:
+        self.prev_cmd = np.zeros(3)
+
+    def act(self, state, reference, t: float = 0.0):
+        t0 = time.perf_counter()
+        r = np.asarray(reference, dtype=float)[0]
+        x = np.asarray(state, dtype=float)
+        raw = self.plant.steady_command(r) - self.K @ (x - r)
+        cmd = self.limits.clip(raw, self.prev_cmd)
+        self.prev_cmd = cmd
+        e = r - x
+        return cmd, ControlInfo(uncertainty=np.zeros(1), cost=float(e @ e), solve_ms=1e3 * (time.perf_counter() - t0))

@@ -1,0 +1,184 @@
+"""Sampling MPC in torch over the ensemble: MPPI (Williams et al. 2017) and CEM.
+
+Each step samples K command sequences [K, H, 3] around the warm-started plan, keeps them inside the
+thruster bounds and rate limits, rolls all of them through every member in one batched call per
+horizon step ([E, K, 3] states; ``propagation="ts1"`` instead gives each sample one random member,
+PETS' TS1), and scores them with
+
+    cost = sum_k  mean_e ||x_e,k - r_k||^2_Q  +  beta * ||std_e x_e,k / s||^2  +  r ||u_k / n_max||^2
+                  + rd ||(u_k - u_{k-1}) / n_max||^2.
+
+MPPI averages the samples with weights softmax(-cost / lambda); CEM refits a Gaussian to the elites.
+The averaged plan stays feasible: the box and rate constraints are convex.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from .base import CONTROLLERS, ControlInfo, Limits, Weights
+from .predictors import rollout
+
+ERROR_SCALE = np.array([0.02, 0.02, 0.05], dtype=np.float32)
+
+
+class SamplingMPC:
+    def __init__(self, predictor, limits: Limits, horizon: int = 20, samples: int = 1024,
+                 weights: Weights = Weights(), sigma: float = 0.3, propagation: str = "all", seed: int = 0,
+                 offset_free: float = 0.05) -> None:
+        if propagation not in ("all", "ts1"):
+            raise ValueError(f"propagation must be 'all' or 'ts1', got {propagation!r}")
+        if horizon < 1 or samples < 2:
+            raise ValueError(f"need horizon >= 1 and samples >= 2 (got {horizon}, {samples})")
+        self.predictor, self.limits = predictor, limits
+        self.H, self.K = int(horizon), int(samples)
+        self.weights, self.propagation = weights, propagation
+        f = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
+        self.lo, self.hi, self.rate = f(limits.n_min), f(limits.n_max), f(limits.rate)
+        self.scale = torch.maximum(self.hi.abs(), self.lo.abs())
+        self.sigma = float(sigma) * self.scale
+        self.q = f(weights.q)
+        self.err_scale = f(ERROR_SCALE)
+        self.gen = torch.Generator().manual_seed(int(seed))
+        self.seed = int(seed)
+        self.offset_free = float(offset_free)
+        self.reset()
+
+    def reset(self) -> None:
+        self.plan = torch.zeros(self.H, 3)
+        self.prev = torch.zeros(3)
+        self.gen.manual_seed(self.seed)
+        self.bias = torch.zeros(3)
+        self._expected: torch.Tensor | None = None
+
+    def update_bias(self, state) -> None:
+        """Offset-free MPC: low-pass filter (gain ``offset_free``) the acceleration the model missed
+        on the last step, and add it to every predicted step. 0 turns it off."""
+        x = torch.as_tensor(np.asarray(state, dtype=np.float32))
+        if self.offset_free > 0 and self._expected is not None:
+            miss = (x - self._expected) / self.predictor.dt
+            self.bias = (1 - self.offset_free) * self.bias + self.offset_free * miss
+            self.bias = torch.clamp(self.bias, -0.2, 0.2)
+
+    # -- pieces ----------------------------------------------------------------------------------------
+    def project(self, U: torch.Tensor) -> torch.Tensor:
+        """Clip sequences U [K, H, 3] into the bounds and, step by step, the rate limits."""
+        U = torch.maximum(torch.minimum(U, self.hi), self.lo)
+        prev = self.prev.expand(U.shape[0], 3)
+        cols = []
+        for k in range(U.shape[1]):
+            u = torch.minimum(torch.maximum(U[:, k], prev - self.rate), prev + self.rate)
+            cols.append(u)
+            prev = u
+        return torch.stack(cols, 1)
+
+    def cost(self, traj: torch.Tensor, U: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+        """traj [C, K, H + 1, 3], U [K, H, 3], ref [H, 3] -> cost [K]."""
+        x = traj[:, :, 1:]
+        if x.shape[0] == 1:
+            total = (((x[0] - ref) ** 2) * self.q).sum((-1, -2))
+        else:  # mean_e ||x_e - r||^2 = ||mean - r||^2 + sum of the variances over members
+            m = x.mean(0)
+            var = ((x * x).mean(0) - m * m).clamp_min_(0.0)
+            total = ((((m - ref) ** 2) + var) * self.q).sum((-1, -2))
+            if self.weights.beta > 0:
+                total = total + self.weights.beta * (var / self.err_scale ** 2).sum((-1, -2))
+        un = U / self.scale
+        d = torch.diff(torch.cat([self.prev.expand(U.shape[0], 1, 3), U], 1), dim=1) / self.scale
+        return total + self.weights.r * (un ** 2).sum((-1, -2)) + self.weights.rd * (d ** 2).sum((-1, -2))
+
+    def simulate(self, x0, U: torch.Tensor) -> torch.Tensor:
+        """[C, K, H + 1, 3] under the propagation mode."""
+        E = self.predictor.copies
+        if self.propagation == "ts1" and E > 1:
+            K = U.shape[0]
+            per = -(-K // E)
+            Up = U[torch.arange(per * E) % K]  # padded by repeating samples
+            member = torch.randperm(per * E, generator=self.gen)
+            Ug = Up[member].reshape(E, per, self.H, 3)
+            x = torch.as_tensor(np.asarray(x0, dtype=np.float32)).reshape(1, 1, 3).expand(E, per, 3)
+            out = [x]
+            for k in range(self.H):
+                x = self.predictor.step(x, Ug[:, :, k])
+                out.append(x)
+            traj = torch.stack(out, 2).reshape(E * per, self.H + 1, 3)
+            inv = torch.empty_like(member)
+            inv[member] = torch.arange(per * E)
+            traj = traj[inv][:K]
+            if self.offset_free > 0:
+                traj = traj + self.predictor.dt * self.bias * torch.arange(self.H + 1).reshape(1, -1, 1)
+            return traj.unsqueeze(0)
+        return rollout(self.predictor, x0, U, bias=self.bias if self.offset_free > 0 else None)
+
+    def sample(self, mean: torch.Tensor, std: torch.Tensor, K: int) -> torch.Tensor:
+        eps = torch.randn(K, self.H, 3, generator=self.gen) * std
+        U = mean + eps
+        U[0] = mean  # the warm-started plan itself
+        U[1] = 0.0  # and doing nothing
+        return self.project(U)
+
+    def finish(self, state, ref: torch.Tensor, plan: torch.Tensor, t0: float, extra: dict) -> tuple[np.ndarray, ControlInfo]:
+        plan = self.project(plan.unsqueeze(0))[0]
+        traj = rollout(self.predictor, state, plan.unsqueeze(0), bias=self.bias if self.offset_free > 0 else None)[:, 0]  # [C, H + 1, 3]
+        cost = float(self.cost(traj.unsqueeze(1), plan.unsqueeze(0), ref)[0])
+        unc = (traj[:, 1:].std(0, correction=0).mean(-1) if traj.shape[0] > 1 else torch.zeros(self.H))
+        cmd = plan[0].clone()
+        self.prev = cmd
+        self._expected = traj[:, 1].mean(0)
+        self.plan = torch.cat([plan[1:], plan[-1:]], 0)
+        info = ControlInfo(predicted=traj.mean(0).double().numpy(), uncertainty=unc.double().numpy(), cost=cost,
+                           solve_ms=1e3 * (time.perf_counter() - t0), status="ok", extra=extra)
+        return cmd.double().numpy(), info
+
+
+@CONTROLLERS.register("mppi")
+class MPPI(SamplingMPC):
+    """Model predictive path integral control; ``temperature`` lambda in cost units."""
+
+    def __init__(self, predictor, limits: Limits, temperature: float = 3.0, **kw) -> None:
+        super().__init__(predictor, limits, **kw)
+        self.lam = float(temperature)
+
+    def act(self, state: np.ndarray, reference: np.ndarray, t: float = 0.0) -> tuple[np.ndarray, ControlInfo]:
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            ref = torch.as_tensor(np.asarray(reference, dtype=np.float32))
+            self.update_bias(state)
+            U = self.sample(self.plan, self.sigma, self.K)
+            c = self.cost(self.simulate(state, U), U, ref)
+            w = torch.softmax(-(c - c.min()) / self.lam, 0)
+            plan = (w[:, None, None] * U).sum(0)
+            ess = float(1.0 / (w ** 2).sum())
+            return self.finish(state, ref, plan, t0, {"ess": ess, "best_cost": float(c.min())})
+
+
+@CONTROLLERS.register("cem")
+class CEM(SamplingMPC):
+    """Cross-entropy method: ``iterations`` rounds of K / iterations samples, refit to the best
+    ``elite`` fraction, std floored at 5% of the initial sigma."""
+
+    def __init__(self, predictor, limits: Limits, iterations: int = 4, elite: float = 0.1, **kw) -> None:
+        super().__init__(predictor, limits, **kw)
+        self.iterations, self.elite = int(iterations), float(elite)
+
+    def act(self, state: np.ndarray, reference: np.ndarray, t: float = 0.0) -> tuple[np.ndarray, ControlInfo]:
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            ref = torch.as_tensor(np.asarray(reference, dtype=np.float32))
+            self.update_bias(state)
+            mean, std = self.plan.clone(), self.sigma.expand(self.H, 3).clone()
+            k = max(2, self.K // self.iterations)
+            n_elite = max(2, int(self.elite * k))
+            best, best_c = mean, float("inf")
+            for _ in range(self.iterations):
+                U = self.sample(mean, std, k)
+                c = self.cost(self.simulate(state, U), U, ref)
+                idx = torch.topk(-c, n_elite).indices
+                el = U[idx]
+                mean, std = el.mean(0), torch.maximum(el.std(0), 0.05 * self.sigma)
+                if float(c[idx[0]]) < best_c:
+                    best, best_c = U[idx[0]], float(c[idx[0]])
+            return self.finish(state, ref, mean, t0, {"best_cost": best_c})

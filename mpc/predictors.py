@@ -1,0 +1,121 @@
+"""What a planner rolls out: the learned model (every member, or one per sample) or the true plant.
+
+A predictor maps states x [C, K, 3] and commands u [K, 3] to next states [C, K, 3], C copies of
+each of K samples: the ensemble's members (or dropout / flipout passes), or 1 for the plant. Rolled
+out over a horizon in torch, float32, one batched model call per step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dynamics.plant import Plant
+
+
+class LearnedPredictor:
+    """nu_{k+1} = nu_k + dt * F(nu_k, n_k) with F the online-learned model, each copy on its own
+    trajectory (``copies`` = E for the ensemble)."""
+
+    def __init__(self, model, dt: float) -> None:
+        self.model = model
+        self.dt = float(dt)
+
+    @property
+    def copies(self) -> int:
+        return self.model.copies
+
+    @property
+    def ready(self) -> bool:
+        return getattr(self.model, "x_scaler", None) is not None
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """x [C, K, 3], u [K, 3] or [C, K, 3] -> [C, K, 3]."""
+        if u.dim() == 2:
+            u = u.unsqueeze(0).expand(x.shape[0], -1, -1)
+        return x + self.dt * self.model.torch_forward(torch.cat([x, u], -1))
+
+    def accel_mean(self, xu: torch.Tensor) -> torch.Tensor:
+        """The mean over copies of F at rows xu [N, 6] -> [N, 3] (differentiable: the linear MPC)."""
+        c = self.copies
+        return self.model.torch_forward(xu.unsqueeze(0).expand(c, -1, -1)).mean(0)
+
+
+class PlantPredictor:
+    """The true plant's nominal dynamics (one RK4 step per control period): the oracle's model."""
+
+    copies = 1
+    ready = True
+
+    def __init__(self, plant: Plant, substeps: int = 1) -> None:
+        self.plant = plant
+        self.dt = plant.dt
+        self.substeps = substeps
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        if u.dim() == 2:
+            u = u.unsqueeze(0).expand(x.shape[0], -1, -1)
+        h = self.dt / self.substeps
+        for _ in range(self.substeps):
+            x, _ = self.plant.rk4(x, u, h)
+        return x
+
+    def accel_mean(self, xu: torch.Tensor) -> torch.Tensor:
+        return self.plant.accel(xu[:, :3], xu[:, 3:])
+
+
+def dense_layers(model):
+    """[(W [E, in, out], b [E, 1, out]), ...] of an ensemble of plain dense ReLU nets, else None."""
+    from dynamics.nn import Dense
+
+    stack = getattr(model, "stack", None)
+    if stack is None or not all(isinstance(layer, Dense) for layer in stack.layers) or model.copies != model.train_copies:
+        return None
+    return [tuple(p) for p in model.trainer.params]
+
+
+def fused_rollout(model, dt: float, x0, U: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """The learned predictor's rollout [E, K, H + 1, 3] for a dense ensemble, with the input
+    standardisation folded into the first layer, the output scaling and dt into the last, and the
+    command part of the first layer computed for the whole horizon in one batched matmul."""
+    layers = dense_layers(model)
+    xm, xs, ym, ys = (torch.as_tensor(a, dtype=torch.float32) for a in
+                      (model.x_scaler.mean, model.x_scaler.std, model.y_scaler.mean, model.y_scaler.std))
+    (W1, b1), *mid, (WL, bL) = layers
+    W1s = W1 / xs[:, None]  # [E, 6, h]
+    b1s = b1 - ((xm / xs) @ W1).unsqueeze(1)  # [E, 1, h]
+    WLs = WL * (ys * dt)
+    bLs = (bL * ys + ym + (0.0 if bias is None else bias)) * dt
+    E = W1.shape[0]
+    K, H, _ = U.shape
+    Uc = torch.baddbmm(b1s, U.transpose(0, 1).reshape(1, H * K, 3).expand(E, -1, -1), W1s[:, 3:])  # [E, H*K, h]
+    Uc = Uc.reshape(E, H, K, -1)
+    x = torch.as_tensor(np.asarray(x0, dtype=np.float32)).reshape(1, 1, 3).expand(E, K, 3)
+    Wx = W1s[:, :3]
+    out = [x]
+    for k in range(H):
+        h = torch.baddbmm(Uc[:, k], x, Wx).relu_()
+        for W, b in mid:
+            h = torch.baddbmm(b, h, W).relu_()
+        x = torch.baddbmm(x + bLs, h, WLs)
+        out.append(x)
+    return torch.stack(out, 2)
+
+
+def rollout(predictor, x0: np.ndarray | torch.Tensor, U: torch.Tensor, copies: int | None = None,
+            bias: torch.Tensor | None = None) -> torch.Tensor:
+    """States [C, K, H + 1, 3] from x0 [3] under command sequences U [K, H, 3]; ``bias`` [3] is an
+    acceleration added at every step (the offset-free MPC's disturbance estimate)."""
+    C = predictor.copies if copies is None else copies
+    if isinstance(predictor, LearnedPredictor) and copies is None and dense_layers(predictor.model) is not None:
+        return fused_rollout(predictor.model, predictor.dt, x0, U, bias)
+    K, H, _ = U.shape
+    x = torch.as_tensor(np.asarray(x0, dtype=np.float32) if not isinstance(x0, torch.Tensor) else x0,
+                        dtype=U.dtype).reshape(1, 1, 3).expand(C, K, 3)
+    out = [x]
+    for k in range(H):
+        x = predictor.step(x, U[:, k])
+        if bias is not None:
+            x = x + predictor.dt * bias
+        out.append(x)
+    return torch.stack(out, 2)

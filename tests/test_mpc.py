@@ -1,0 +1,176 @@
+"""Controllers and the closed loop: limits, cost improvement, fallback, the track command."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dynamics.models import ModelConfig, make_model
+from dynamics.plant import Plant
+from dynamics.plant_params import dagon
+from experiments.cli import main
+from experiments.closed_loop import TrackConfig, run_track, transition
+from mpc.base import Limits
+from mpc.mppi import CEM, MPPI
+from mpc.predictors import LearnedPredictor, PlantPredictor, fused_rollout, rollout
+from mpc.references import REFERENCES, make_reference, window
+
+
+@pytest.fixture(scope="module")
+def plant() -> Plant:
+    return Plant(dagon())
+
+
+@pytest.fixture(scope="module")
+def model(plant):
+    rng = np.random.default_rng(0)
+    X = np.concatenate([rng.uniform(-0.3, 0.3, (300, 3)), rng.uniform(-10, 10, (300, 3))], 1)
+    Y = plant.accel(X[:, :3], X[:, 3:])
+    m = make_model("ensemble", 6, 3, ModelConfig(hidden=(16, 16), members=4), seed=0)
+    m.fit(X, Y, max_epochs=30)
+    return m
+
+
+def test_fused_rollout_equals_the_generic_one(model, plant):
+    U = torch.randn(16, 7, 3) * 5
+    pred = LearnedPredictor(model, plant.dt)
+    x = torch.tensor([[0.1, -0.05, 0.2]]).expand(4, 16, 3)
+    out = [x]
+    for k in range(7):
+        x = pred.step(x, U[:, k])
+        out.append(x)
+    np.testing.assert_allclose(fused_rollout(model, plant.dt, np.array([0.1, -0.05, 0.2]), U).numpy(),
+                               torch.stack(out, 2).numpy(), atol=1e-5)
+
+
+@pytest.mark.parametrize("cls, kw", [(MPPI, {}), (CEM, {"iterations": 3}), (MPPI, {"propagation": "ts1"})])
+def test_sampling_mpc_lowers_the_cost_against_a_zero_plan_and_respects_limits(plant, model, cls, kw):
+    limits = Limits.from_plant(plant)
+    ctrl = cls(LearnedPredictor(model, plant.dt), limits, horizon=10, samples=256, seed=1, **kw)
+    ref = np.tile([0.2, 0.0, 0.1], (10, 1))
+    state = np.zeros(3)
+    cmd, info = ctrl.act(state, ref)
+    zero = torch.zeros(1, 10, 3)
+    with torch.inference_mode():
+        ctrl.prev = torch.zeros(3)
+        c_zero = float(ctrl.cost(ctrl.simulate(state, zero), zero, torch.tensor(ref, dtype=torch.float32))[0])
+    assert info.cost < c_zero
+    assert np.all(cmd <= limits.n_max) and np.all(cmd >= limits.n_min)
+    assert np.all(np.abs(cmd) <= limits.rate + 1e-6)  # from a zero previous command
+    assert info.predicted.shape == (11, 3) and info.uncertainty.shape == (10,)
+
+
+def test_oracle_rollout_matches_the_plant(plant):
+    U = torch.full((2, 5, 3), 4.0, dtype=torch.float64)
+    traj = rollout(PlantPredictor(plant), torch.zeros(3, dtype=torch.float64), U)
+    nu = np.zeros((1, 3))
+    for _ in range(5):
+        nu, _ = plant.rk4(nu, np.full((1, 3), 4.0), plant.dt)
+    np.testing.assert_allclose(traj[0, 0, -1].numpy(), nu[0], rtol=1e-10)
+
+
+def test_references_are_reachable_and_windowed(plant):
+    for name in REFERENCES.names():
+        ref = make_reference(name, 300.0, seed=0)
+        vals = ref(np.arange(0, 300, plant.dt))
+        assert vals.shape[1] == 3 and plant.reachable(vals).mean() > 0.97, name
+    w = window(make_reference("sine"), 10.0, 20, plant.dt)
+    assert w.shape == (20, 3)
+
+
+def test_reference_from_csv(tmp_path):
+    f = tmp_path / "ref.csv"
+    f.write_text("t,u,v,r,other\n0,0.1,0,0,9\n10,0.2,0.05,0.1,9\n")
+    ref = make_reference(str(f))
+    np.testing.assert_allclose(ref([5.0])[0], [0.15, 0.025, 0.05])
+
+
+def test_transition_recovers_the_acceleration_of_a_line():
+    dt = 0.25
+    zs = [np.array([0.1 * k * dt, -0.02 * k * dt, 0.0]) for k in range(8)]
+    cmds = [np.full(3, float(k)) for k in range(8)]
+    x, y = transition(zs[:6], cmds, dt)  # j = 2
+    np.testing.assert_allclose(y, [0.1, -0.02, 0.0], atol=1e-12)
+    np.testing.assert_allclose(x, [0.1 * 2 * dt, -0.02 * 2 * dt, 0.0, 2.0, 2.0, 2.0], atol=1e-12)
+    assert transition(zs[:6], cmds, dt) is not None and transition(zs[:3], cmds, dt) is None
+
+
+@pytest.mark.parametrize("controller", ["pid", "lqr", "mppi"])
+def test_short_closed_loop_stays_within_the_limits(controller):
+    cfg = TrackConfig(controller=controller, duration=40.0, warmup=30.0, samples=128, horizon=8, buffer=40)
+    cols, s = run_track(cfg)
+    plant = Plant(dagon())
+    n = np.stack([cols["n1"], cols["n2"], cols["n3"]], 1)
+    assert np.all(n <= plant.n_max + 1e-9) and np.all(n >= plant.n_min - 1e-9)
+    assert s["violations"] == 0 and s["fallbacks"] == 0
+    assert np.isfinite(s["rmse_total"]) and s["rmse_total"] < 0.2
+    if controller == "mppi":
+        assert s["retrains"] > 0 and 0 < s["dataset_use"] <= 1
+
+
+def test_injected_solver_failure_falls_back_and_is_counted():
+    class Flaky:
+        def __init__(self, inner):
+            self.inner, self.calls = inner, 0
+            self.limits = inner.limits
+
+        @property
+        def plan(self):
+            return self.inner.plan
+
+        def reset(self):
+            self.inner.reset()
+
+        def act(self, state, ref, t):
+            self.calls += 1
+            if self.calls % 5 == 0:
+                raise RuntimeError("solver failed")
+            if self.calls % 7 == 0:
+                return np.full(3, np.nan), None
+            return self.inner.act(state, ref, t)
+
+    cfg = TrackConfig(controller="mppi", duration=40.0, warmup=30.0, samples=64, horizon=6, buffer=40)
+    cols, s = run_track(cfg, controller_hook=Flaky)
+    assert s["fallbacks"] >= 10
+    assert set(cols["status"][cols["status"] != None]) >= {"ok", "fallback-shift"}  # noqa: E711
+    n = np.stack([cols["n1"], cols["n2"], cols["n3"]], 1)
+    assert np.all(np.isfinite(n))
+
+
+def test_track_command_writes_its_files_and_is_reproducible(tmp_path, capsys):
+    args = ["track", "--duration", "35", "--warmup", "30", "--samples", "64", "--horizon", "6", "--buffer", "40",
+            "--no-progress", "--seed", "3"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    assert main(args + ["--out", str(tmp_path / "b")]) == 0
+    s = json.loads((tmp_path / "a" / "summary.json").read_text())
+    for key in ("rmse_u", "rmse_v", "rmse_r", "rmse_total", "effort", "violations", "solve_ms_median", "solve_ms_p95",
+                "realtime_factor", "dataset_use", "retrains", "config"):
+        assert key in s
+    a = (tmp_path / "a" / "timeseries.csv").read_text().splitlines()
+    b = (tmp_path / "b" / "timeseries.csv").read_text().splitlines()
+    header = a[0].split(",")
+    for col in ("t", "ref_u", "u", "est_u", "n1", "unc", "stored", "retrained", "solve_ms"):
+        assert col in header
+    drop = header.index("solve_ms")  # wall-clock time differs; everything else is the same
+    strip = lambda rows: [",".join(c for i, c in enumerate(r.split(",")) if i != drop) for r in rows]  # noqa: E731
+    assert strip(a) == strip(b)
+    assert (tmp_path / "a" / "track.png").stat().st_size > 20_000
+    assert "RMSE total" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [(["track", "--controller", "magic"], "argument --controller: invalid choice: 'magic'"),
+     (["track", "--strategy", "lifo"], "unknown strategy 'lifo'"),
+     (["track", "--scenario", "storm"], "unknown scenario 'storm'"),
+     (["track", "--reference", "zigzag"], "unknown reference 'zigzag'"),
+     (["track", "--horizon", "0"], "--horizon must be >= 1"),
+     (["track", "--scenario", "thruster-degradation", "--duration", "100"], "beyond the duration 100 s")])
+def test_track_bad_options(argv, message, capsys, tmp_path):
+    assert main(argv + ["--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()
