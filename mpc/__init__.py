@@ -2,4 +2,4 @@
 the linearised CasADi MPC and baseline controllers, all behind ``mpc.base.Controller`` and
 registered by name in ``mpc.base.CONTROLLERS``."""
 
-from . import baselines, mppi  # noqa: F401  (registers the controllers)
+from . import baselines, linear, mppi  # noqa: F401  (registers the controllers)
