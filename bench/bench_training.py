@@ -70,26 +70,32 @@ def main() -> None:
     data = load_dagon(args.data)
     stream = make_stream(data, buffer=100, limit=args.points)
 
-    # ours: the full learner loop (uncertainty, selection, retrain, test evaluation)
-    model = make_model("ensemble", 6, 3, cfg, seed=0)
-    learner = OnlineLearner(model, make_strategy("fifo", np.random.default_rng(0)), 100, 6, 3)
-    learner.warm_start(stream.init_X, stream.init_Y)
-    epochs_log, buffers = [], []
-    fit = model.fit
+    # ours: the learner loop (uncertainty, selection, retrain), then the same stream again with the
+    # replay's test-set evaluation after every retrain (same seed: the same epochs and buffers)
+    def run_ours(with_eval: bool):
+        model = make_model("ensemble", 6, 3, cfg, seed=0)
+        learner = OnlineLearner(model, make_strategy("fifo", np.random.default_rng(0)), 100, 6, 3)
+        learner.warm_start(stream.init_X, stream.init_Y)
+        epochs_log, buffers = [], []
+        fit = model.fit
 
-    def logged_fit(X, Y, **kw):
-        r = fit(X, Y, **kw)
-        epochs_log.append(r.epochs.copy())
-        buffers.append((X.copy(), Y.copy()))
-        return r
+        def logged_fit(X, Y, **kw):
+            r = fit(X, Y, **kw)
+            epochs_log.append(r.epochs.copy())
+            buffers.append((X.copy(), Y.copy()))
+            return r
 
-    model.fit = logged_fit
-    t0 = time.perf_counter()
-    for i in range(len(stream.X)):
-        d = learner.observe(stream.X[i], stream.Y[i])
-        if d.retrained:
-            evaluate(model, stream)
-    ours = (time.perf_counter() - t0) / len(stream.X)
+        model.fit = logged_fit
+        t0 = time.perf_counter()
+        for i in range(len(stream.X)):
+            d = learner.observe(stream.X[i], stream.Y[i])
+            if d.retrained and with_eval:
+                evaluate(model, stream)
+        return (time.perf_counter() - t0) / len(stream.X), model, epochs_log, buffers
+
+    ours, model, epochs_log, buffers = run_ours(False)
+    ours_eval, _, epochs_eval, _ = run_ours(True)
+    assert all(np.array_equal(a, b) for a, b in zip(epochs_log, epochs_eval))
 
     # baseline: per-member loop, same buffers and the same epochs per member
     nets, opts = per_member_loop(cfg.members, cfg.hidden, cfg.lr, seed=0)
@@ -106,6 +112,7 @@ def main() -> None:
         "points": len(stream.X),
         "mean_epochs_per_retrain": float(np.mean([e.max() for e in epochs_log])),
         "ours_s_per_point": ours,
+        "ours_with_test_evaluation_s_per_point": ours_eval,
         "per_member_loop_s_per_point": baseline,
         "speedup": baseline / ours,
         "threads": args.threads,
@@ -115,6 +122,7 @@ def main() -> None:
     print(f"stream points timed:            {result['points']}")
     print(f"epochs per retrain (mean):      {result['mean_epochs_per_retrain']:.1f}")
     print(f"ours (vectorised ensemble):     {ours * 1e3:8.1f} ms per stream point")
+    print(f"  plus the replay's test MSE:   {ours_eval * 1e3:8.1f} ms per stream point")
     print(f"per-member torch loop:          {baseline * 1e3:8.1f} ms per stream point")
     print(f"speed-up:                       {result['speedup']:8.1f}x")
     out = Path(args.out)
