@@ -32,6 +32,10 @@ from .paper import default_params, model_preset
 
 LEARNED = ("mppi", "cem", "linear")
 CONTROLLER_NAMES = ("mppi", "cem", "linear", "oracle", "oracle-linear", "pid", "lqr")
+# weight of the command's rate of change (per unit of n / n_max, squared): the QP wants a large one
+# (smooth commands: 0.0098 against 0.0226 RMSE at 0.5 on survey); sampling degrades with it, as its
+# uncorrelated sampling noise then pays the rate cost on every sample
+RATE_WEIGHT = {"linear": 50.0, "mppi": 0.5, "cem": 0.5}
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,7 @@ class TrackConfig:
     horizon: int = 20
     samples: int = 1024
     beta: float = 1.0
+    rate_weight: float | None = None  # None: the controller's default (RATE_WEIGHT)
     propagation: str = "all"
     prior: str = "none"
     data: str | None = None
@@ -62,12 +67,12 @@ def make_controller(cfg: TrackConfig, plant: Plant, model, limits: Limits):
     from mpc.base import CONTROLLERS
     from mpc.predictors import LearnedPredictor, PlantPredictor
 
-    w = Weights(beta=cfg.beta)
     name = cfg.controller
+    kind = {"oracle": "mppi", "oracle-linear": "linear"}.get(name, name)
+    w = Weights(beta=cfg.beta, rd=RATE_WEIGHT.get(kind, 0.5) if cfg.rate_weight is None else cfg.rate_weight)
     if name in ("pid", "lqr"):
         return CONTROLLERS.create(name, plant, limits)
     pred = PlantPredictor(plant) if name.startswith("oracle") else LearnedPredictor(model, plant.dt)
-    kind = {"oracle": "mppi", "oracle-linear": "linear"}.get(name, name)
     kw = dict(horizon=cfg.horizon, weights=w, seed=cfg.seed)
     if kind in ("mppi", "cem"):
         kw.update(samples=cfg.samples, propagation=cfg.propagation)

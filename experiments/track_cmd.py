@@ -37,6 +37,8 @@ def add_parser(sub) -> None:
     p.add_argument("--horizon", type=int, default=20, help="MPC horizon H (steps)")
     p.add_argument("--samples", type=int, default=1024, help="MPPI/CEM samples K")
     p.add_argument("--beta", type=float, default=1.0, help="weight of the predicted uncertainty in the cost")
+    p.add_argument("--rate-weight", type=float, default=None,
+                   help="weight of the command's rate of change (default: linear 50, mppi/cem 0.5)")
     p.add_argument("--propagation", default="all", choices=["all", "ts1"], help="every member per sample, or one (TS1)")
     p.add_argument("--prior", default="none", choices=["none", "dagon"],
                    help="none: random weights and an excitation phase; dagon: pretrained on the real log")
@@ -54,6 +56,7 @@ def config_from_args(args) -> TrackConfig:
     require(args.samples >= 2, f"--samples must be >= 2 (got {args.samples})")
     require(args.buffer >= 2, f"--buffer must be >= 2 (got {args.buffer})")
     require(args.beta >= 0, f"--beta must be >= 0 (got {args.beta})")
+    require(args.rate_weight is None or args.rate_weight >= 0, f"--rate-weight must be >= 0 (got {args.rate_weight})")
     require(args.max_epochs >= 1, f"--max-epochs must be >= 1 (got {args.max_epochs})")
     require(0 <= args.warmup < args.duration, f"--warmup must be in [0, --duration) (got {args.warmup})")
     STRATEGIES.get(args.strategy)
@@ -66,7 +69,7 @@ def config_from_args(args) -> TrackConfig:
         args.data = str(resolve_path(args.data))
     return TrackConfig(controller=args.controller, strategy=args.strategy.lower(), uq=args.uq, scenario=args.scenario,
                        params=args.params, reference=args.reference, duration=args.duration, seed=args.seed,
-                       horizon=args.horizon, samples=args.samples, beta=args.beta, propagation=args.propagation,
+                       horizon=args.horizon, samples=args.samples, beta=args.beta, rate_weight=args.rate_weight, propagation=args.propagation,
                        prior=args.prior, data=args.data, buffer=args.buffer, max_epochs=args.max_epochs,
                        warmup=args.warmup)
 

@@ -75,31 +75,32 @@ def dense_layers(model):
 
 
 def fused_rollout(model, dt: float, x0, U: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
-    """The learned predictor's rollout [E, K, H + 1, 3] for a dense ensemble, with the input
-    standardisation folded into the first layer, the output scaling and dt into the last, and the
-    command part of the first layer computed for the whole horizon in one batched matmul."""
+    """The learned predictor's rollout [E, K, H + 1, 3] for a dense ensemble, computed in a
+    features-by-samples layout (activations [E, features, K]: the small output layer becomes a
+    short-and-wide matmul, the concatenation of state and command a cheap copy), with the input
+    standardisation folded into the first layer and the output scaling, dt and ``bias`` into the last."""
     layers = dense_layers(model)
     xm, xs, ym, ys = (torch.as_tensor(a, dtype=torch.float32) for a in
                       (model.x_scaler.mean, model.x_scaler.std, model.y_scaler.mean, model.y_scaler.std))
     (W1, b1), *mid, (WL, bL) = layers
-    W1s = W1 / xs[:, None]  # [E, 6, h]
-    b1s = b1 - ((xm / xs) @ W1).unsqueeze(1)  # [E, 1, h]
-    WLs = WL * (ys * dt)
-    bLs = (bL * ys + ym + (0.0 if bias is None else bias)) * dt
+    W1t = (W1 / xs[:, None]).transpose(1, 2).contiguous()  # [E, h, 6]
+    b1t = (b1 - ((xm / xs) @ W1).unsqueeze(1)).transpose(1, 2).contiguous()  # [E, h, 1]
+    midt = [(W.transpose(1, 2).contiguous(), b.transpose(1, 2).contiguous()) for W, b in mid]
+    WLt = (WL * (ys * dt)).transpose(1, 2).contiguous()  # [E, 3, h]
+    bLt = ((bL * ys + ym + (0.0 if bias is None else bias)) * dt).transpose(1, 2).contiguous()  # [E, 3, 1]
     E = W1.shape[0]
     K, H, _ = U.shape
-    Uc = torch.baddbmm(b1s, U.transpose(0, 1).reshape(1, H * K, 3).expand(E, -1, -1), W1s[:, 3:])  # [E, H*K, h]
-    Uc = Uc.reshape(E, H, K, -1)
-    x = torch.as_tensor(np.asarray(x0, dtype=np.float32)).reshape(1, 1, 3).expand(E, K, 3)
-    Wx = W1s[:, :3]
-    out = [x]
+    Ut = U.permute(1, 2, 0).unsqueeze(1).expand(H, E, 3, K)  # [H, E, 3, K]
+    x = torch.as_tensor(np.asarray(x0, dtype=np.float32)).reshape(1, 3, 1).expand(E, 3, K)
+    out = torch.empty(E, H + 1, 3, K)
+    out[:, 0] = x
     for k in range(H):
-        h = torch.baddbmm(Uc[:, k], x, Wx).relu_()
-        for W, b in mid:
-            h = torch.baddbmm(b, h, W).relu_()
-        x = torch.baddbmm(x + bLs, h, WLs)
-        out.append(x)
-    return torch.stack(out, 2)
+        h = torch.baddbmm(b1t, W1t, torch.cat([x, Ut[k]], 1)).relu_()
+        for W, b in midt:
+            h = torch.baddbmm(b, W, h).relu_()
+        x = torch.baddbmm(x + bLt, WLt, h)
+        out[:, k + 1] = x
+    return out.permute(0, 3, 1, 2)
 
 
 def rollout(predictor, x0: np.ndarray | torch.Tensor, U: torch.Tensor, copies: int | None = None,
