@@ -174,3 +174,72 @@ def test_track_bad_options(argv, message, capsys, tmp_path):
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "o").exists()
+
+
+def test_linearisation_jacobians_match_finite_differences(model, plant):
+    from mpc.linear import jacobians
+
+    pred = LearnedPredictor(model, plant.dt)
+    g = torch.Generator().manual_seed(0)
+    X = torch.rand(20, 3, generator=g) * 0.4 - 0.2
+    U = torch.rand(20, 3, generator=g) * 16 - 8
+    F, Jx, Ju = jacobians(pred, X, U)
+    xu = torch.cat([X, U], -1).double()
+    f = lambda z: pred.accel_mean(z.float()).double()  # noqa: E731
+    eps = torch.tensor([1e-3] * 3 + [1e-2] * 3, dtype=torch.float64)
+    num = torch.stack([(f(xu + eps[j] * torch.eye(6, dtype=torch.float64)[j]) - f(xu - eps[j] * torch.eye(6, dtype=torch.float64)[j])) / (2 * eps[j])
+                       for j in range(6)], -1)
+    # ReLU kinks make a few rows disagree; the bulk must match
+    err_x = (num[:, :, :3] - Jx.double()).abs().amax(dim=(1, 2))
+    err_u = (num[:, :, 3:] - Ju.double()).abs().amax(dim=(1, 2))
+    assert torch.median(err_x) < 0.02 * Jx.abs().max() and torch.median(err_u) < 0.02 * Ju.abs().max()
+    np.testing.assert_allclose(F.numpy(), pred.accel_mean(torch.cat([X, U], -1)).detach().numpy(), rtol=1e-6)
+
+
+class LinearPredictor:
+    """nu_dot = A nu + B n, Euler over dt: a linear plant for the QP-vs-LQR check."""
+
+    copies = 1
+    ready = True
+
+    def __init__(self, A, B, dt):
+        self.A, self.B, self.dt = torch.tensor(A, dtype=torch.float32), torch.tensor(B, dtype=torch.float32), dt
+
+    def accel_mean(self, xu):
+        return xu[:, :3] @ self.A.T + xu[:, 3:] @ self.B.T
+
+    def step(self, x, u):
+        if u.dim() == 2:
+            u = u.unsqueeze(0).expand(x.shape[0], -1, -1)
+        return x + self.dt * (x @ self.A.T + u @ self.B.T)
+
+
+def test_linear_mpc_on_a_linear_plant_gives_the_lqr_gain():
+    import control
+
+    from mpc.base import Weights
+    from mpc.linear import LinearMPC
+
+    dt = 0.25
+    A = np.array([[-0.2, 0.05, 0.0], [0.0, -0.15, 0.1], [0.02, 0.0, -0.3]])
+    B = np.array([[0.02, 0.01, 0.0], [0.0, 0.015, 0.005], [0.004, -0.004, 0.03]])
+    big = np.full(3, 1e3)
+    limits = Limits(-big, big, np.full(3, 1e5))
+    w = Weights(q=(100.0, 100.0, 30.0), r=2e4, rd=0.0, beta=0.0)
+    ctrl = LinearMPC(LinearPredictor(A, B, dt), limits, horizon=80, weights=w, offset_free=0.0)
+    Ad, Bd = np.eye(3) + dt * A, dt * B
+    K, _, _ = control.dlqr(Ad, Bd, np.diag(w.q), w.r * np.eye(3) / 1e6)
+    for x0 in (np.array([0.1, -0.05, 0.2]), np.array([-0.2, 0.1, 0.0])):
+        ctrl.reset()
+        cmd, info = ctrl.act(x0, np.zeros((80, 3)))
+        np.testing.assert_allclose(cmd, -K @ x0, rtol=2e-3, atol=1e-3 * np.abs(K @ x0).max())
+
+
+def test_linear_mpc_solver_failure_raises_for_the_loop_to_catch(plant, model):
+    from mpc.linear import LinearMPC, SolverFailure
+
+    ctrl = LinearMPC(LearnedPredictor(model, plant.dt), Limits.from_plant(plant), horizon=5)
+    ctrl.solver = lambda **kw: {"x": np.full(ctrl.lbx.shape, np.nan), "f": np.nan}
+    ctrl.solver.stats = lambda: {"success": False, "return_status": "injected"}
+    with pytest.raises(SolverFailure, match="injected"):
+        ctrl.act(np.zeros(3), np.zeros((5, 3)))
