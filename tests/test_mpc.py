@@ -243,3 +243,22 @@ def test_linear_mpc_solver_failure_raises_for_the_loop_to_catch(plant, model):
     ctrl.solver.stats = lambda: {"success": False, "return_status": "injected"}
     with pytest.raises(SolverFailure, match="injected"):
         ctrl.act(np.zeros(3), np.zeros((5, 3)))
+
+
+def test_compare_runs_resumes_and_tabulates(tmp_path, capsys):
+    args = ["compare", "--strategies", "fifo", "--controllers", "linear", "--baselines", "pid",
+            "--scenarios", "nominal", "--seeds", "0,1", "--duration", "65", "--out", str(tmp_path), "--workers", "0",
+            "--no-progress"]
+    assert main(args) == 0
+    table = (tmp_path / "table.md").read_text()
+    assert "| linear | fifo |" in table and "| pid | - |" in table and "±" in table
+    summary = tmp_path / "nominal" / "linear" / "fifo" / "seed1" / "summary.json"
+    before = summary.stat().st_mtime_ns
+    assert main(args) == 0  # resumes: nothing is redone
+    assert summary.stat().st_mtime_ns == before
+    s0 = json.loads((tmp_path / "nominal" / "linear" / "fifo" / "seed0" / "summary.json").read_text())
+    assert s0["rmse_total"] != json.loads(summary.read_text())["rmse_total"]  # seeds differ
+    assert (tmp_path / "compare.png").is_file() and (tmp_path / "table.csv").is_file()
+    changed = [("70" if a == "65" else a) for a in args]
+    assert main(changed) == 2
+    assert "another configuration" in capsys.readouterr().err
