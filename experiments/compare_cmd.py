@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import sys
-from concurrent.futures import FIRST_COMPLETED, wait
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,7 @@ from dynamics.buffers import STRATEGIES
 
 from .cli import CLIError, int_list, name_list, require
 from .closed_loop import CONTROLLER_NAMES, LEARNED, TrackConfig, run_track
-from .executors import Reporter, make_pool
+from .executors import Reporter, make_pool, run_jobs
 from .io import atomic_write_csv, atomic_write_json, atomic_write_text
 from .paper import STRATEGY_ORDER
 from .progress import Bars
@@ -112,29 +111,15 @@ def run(args) -> int:
         bars = Bars(total_runs=len(todo), enabled=not args.no_progress)
         try:
             with make_pool(args.workers, args.scheduler) as pool:
-                futures = {}
-                for cfg in todo:
-                    key = str(run_path(out, cfg).relative_to(out))
-                    futures[pool.executor.submit(_task, cfg, pool.reporter(key))] = (cfg, key)
-                    if pool.kind == "inline":
-                        bars.update(pool.drain())
-                pending = set(futures)
-                while pending:
-                    finished, pending = wait(pending, timeout=0.25, return_when=FIRST_COMPLETED)
-                    bars.update(pool.drain())
-                    for f in finished:
-                        cfg, key = futures[f]
-                        try:
-                            cols, summary = f.result()
-                        except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others
-                            failed[key] = f"{type(exc).__name__}: {exc}".splitlines()[0]
-                            bars.finish(key, ok=False)
-                            continue
-                        d = run_path(out, cfg)
-                        atomic_write_csv(d / "timeseries.csv", cols)
-                        atomic_write_json(d / "summary.json", summary)
-                        done[d] = summary
-                        bars.finish(key, ok=True)
+                def finished(key, cfg, result):
+                    cols, summary = result
+                    d = run_path(out, cfg)
+                    atomic_write_csv(d / "timeseries.csv", cols)
+                    atomic_write_json(d / "summary.json", summary)
+                    done[d] = summary
+
+                jobs = [(str(run_path(out, cfg).relative_to(out)), cfg) for cfg in todo]
+                failed = run_jobs(pool, jobs, _task, bars, finished)
         finally:
             bars.close()
     for key, msg in failed.items():

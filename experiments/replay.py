@@ -11,7 +11,6 @@ import hashlib
 import json
 import sys
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from dynamics.data import load_dagon
 from dynamics.models import ModelConfig, make_model
 from dynamics.online import METRIC_COLUMNS, OnlineLearner, RunResult, make_stream, run_offline, run_stream
 
-from .executors import Pool, Reporter, make_pool
+from .executors import Pool, Reporter, make_pool, run_jobs
 from .io import atomic_write_csv, atomic_write_json, read_json
 from .progress import Bars
 
@@ -181,26 +180,11 @@ def sweep(
 
 
 def _drive(pool: Pool, todo, out, bars, summaries, failed) -> None:
-    futures = {}
-    for spec in todo:
-        futures[pool.executor.submit(_run_task, spec, pool.reporter(spec.key))] = spec
-        if pool.kind == "inline":
-            bars.update(pool.drain())
-    pending = set(futures)
-    while pending:
-        finished, pending = wait(pending, timeout=0.25, return_when=FIRST_COMPLETED)
-        bars.update(pool.drain())
-        for f in finished:
-            spec = futures[f]
-            try:
-                result = f.result()
-            except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others
-                failed[spec.key] = f"{type(exc).__name__}: {exc}".splitlines()[0]
-                bars.finish(spec.key, ok=False)
-                continue
-            write_result(out, spec, result)
-            summaries[spec.key] = result.summary
-            bars.finish(spec.key, ok=True)
+    def done(key, spec, result):
+        write_result(out, spec, result)
+        summaries[key] = result.summary
+
+    failed.update(run_jobs(pool, [(spec.key, spec) for spec in todo], _run_task, bars, done))
     if failed:
         for key, msg in failed.items():
             print(f"auv replay: run {key} failed: {msg}", file=sys.stderr)

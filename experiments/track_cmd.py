@@ -8,7 +8,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from dynamics import scenarios
 from dynamics.buffers import STRATEGIES

@@ -183,7 +183,7 @@ class CEM(SamplingMPC):
             mean, std = self.plan.clone(), self.sigma.expand(self.H, 3).clone()
             k = max(2, self.K // self.iterations)
             n_elite = max(2, int(self.elite * k))
-            best, best_c = mean, float("inf")
+            best_c = float("inf")
             for _ in range(self.iterations):
                 U = self.sample(mean, std, k)
                 c = self.cost(self.simulate(state, U), U, ref)
@@ -191,5 +191,5 @@ class CEM(SamplingMPC):
                 el = U[idx]
                 mean, std = el.mean(0), torch.maximum(el.std(0), 0.05 * self.sigma)
                 if float(c[idx[0]]) < best_c:
-                    best, best_c = U[idx[0]], float(c[idx[0]])
+                    best_c = float(c[idx[0]])
             return self.finish(state, ref, mean, t0, {"best_cost": best_c})
