@@ -10,7 +10,7 @@ differences; th1..th3 are the actual thruster speeds.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -114,11 +114,10 @@ class SimLog:
         """The Dagon-format log: measured velocities at every row (noise, no gaps), central differences."""
         from experiments.io import atomic_write_csv
 
-        rng = np.random.default_rng([seed, 2])
-        std = np.array([sensors.dvl_std, sensors.dvl_std, sensors.gyro_std])
-        z = self.nu + std * rng.standard_normal(self.nu.shape)
-        out = rng.random(self.nu.shape) < sensors.outlier_prob
-        z = z + out * sensors.outlier_scale * rng.standard_normal(self.nu.shape)
+        # the same sensor model as the loop's, at every row: a log row always has a value
+        every_row = Sensors(replace(sensors, dvl_rate=0.0, gyro_rate=0.0, dvl_dropouts=()),
+                            dt=float(self.t[1] - self.t[0]) if len(self.t) > 1 else 1.0, seed=seed + 2 ** 20)
+        z = np.stack([every_row.measure(nu, k) for k, nu in enumerate(self.nu)])
         acc = np.gradient(z, self.t, axis=0) if len(self.t) > 1 else np.zeros_like(z)
         cols = {"t": self.t}
         for j, c in enumerate("uvr"):

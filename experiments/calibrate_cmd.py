@@ -66,9 +66,8 @@ def run(args) -> int:
     onestep = cal.onestep_r2(params, X[split.test], Y[split.test])
     onestep_train = cal.onestep_r2(params, X[split.train], Y[split.train])
 
-    held = split.test if args.split == "sequential" else np.arange(len(X))
-    if args.split == "sequential":
-        held = np.concatenate([split.val, split.test])
+    # the subsampled split interleaves its held-out rows, so its free runs cover the whole log
+    held = np.concatenate([split.val, split.test]) if args.split == "sequential" else np.arange(len(X))
     segs = segments(np.sort(held), args.segment)
     require(len(segs) > 0, f"--segment {args.segment}: no held-out stretch that long")
     seg_out = []

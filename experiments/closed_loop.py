@@ -2,8 +2,9 @@
 
 Each control period k: the sensors measure the plant; the estimate is the measurement (a missing
 one holds the last value; the UKF issue replaces this); the controller plans on the learned model;
-the plant steps under the scenario; the transition (z_k, n_k) -> (z_{k+1} - z_k) / dt, with z the
-measured velocities and n the command held over the period (what the planner's Euler step assumes),
+the plant steps under the scenario; the transition of step j (three steps back), x = (nu_j, n_j)
+with n_j the command held over the period (what the planner's Euler step assumes) and y its mean
+acceleration, both from a least-squares line through the measurements around it (``transition``),
 is offered to the selection strategy, and the model retrains when it is stored.
 """
 
@@ -160,8 +161,7 @@ def run_track(cfg: TrackConfig, progress: Callable[[int, int], None] | None = No
     controller = make_controller(cfg, plant, model, limits)
     if controller_hook is not None:
         controller = controller_hook(controller)
-    excite_steps = cfg.buffer + 8 if (learner is not None and cfg.prior == "none") else 0
-    excitation = excitation_signal(T, plant, cfg.seed) if excite_steps else None
+    excitation = excitation_signal(T, plant, cfg.seed) if (learner is not None and cfg.prior == "none") else None
 
     cols = {k: np.full(T, np.nan) for k in
             ("t", "ref_u", "ref_v", "ref_r", "u", "v", "r", "est_u", "est_v", "est_r", "n1", "n2", "n3",
@@ -187,14 +187,14 @@ def run_track(cfg: TrackConfig, progress: Callable[[int, int], None] | None = No
         point = transition(z_hist, cmd_hist, dt)
         if point is not None:
             x_prev, y = point
-            if learner is not None and excite_steps and len(warm_X) < cfg.buffer:
+            if excitation is not None and len(warm_X) < cfg.buffer:
                 warm_X.append(x_prev)
                 warm_Y.append(y)
                 if len(warm_X) == cfg.buffer:
                     learner.warm_start(np.array(warm_X), np.array(warm_Y))
                     # the first fit is not capped by the real-time budget: train until it converges
                     model.fit(learner.buffer.X, learner.buffer.Y, max_epochs=500, patience=20)
-            elif learner is not None and (learner.fitted or cfg.prior != "none"):
+            elif learner is not None and learner.fitted:
                 d = learner.observe(x_prev, y)
                 cols["stored"][k - 3], cols["retrained"][k - 3] = d.stored, d.retrained
                 cols["uncertainty_in"][k - 3] = d.uncertainty
@@ -217,7 +217,7 @@ def run_track(cfg: TrackConfig, progress: Callable[[int, int], None] | None = No
         cmd = limits.clip(cmd, prev_cmd)
         # record
         cols["t"][k] = t
-        cols["ref_u"][k], cols["ref_v"][k], cols["ref_r"][k] = refw[0] if k == 0 else ref(t)[0]
+        cols["ref_u"][k], cols["ref_v"][k], cols["ref_r"][k] = ref(t)[0]
         cols["u"][k], cols["v"][k], cols["r"][k] = state.nu[0]
         cols["est_u"][k], cols["est_v"][k], cols["est_r"][k] = est
         cols["n1"][k], cols["n2"][k], cols["n3"][k] = cmd
@@ -237,7 +237,6 @@ def run_track(cfg: TrackConfig, progress: Callable[[int, int], None] | None = No
         if progress is not None:
             progress(k + 1, T)
     wall = time.perf_counter() - wall0
-    cols["ref_u"][0], cols["ref_v"][0], cols["ref_r"][0] = ref(0.0)[0]
     cols["status"] = status
     return cols, summarise(cfg, cols, plant, limits, learner, events, wall)
 
@@ -259,7 +258,7 @@ def summarise(cfg, cols, plant, limits, learner, events, wall) -> dict:
     scale = np.maximum(np.abs(limits.n_min), np.abs(limits.n_max))
     violations = int(np.sum((n > limits.n_max + 1e-9) | (n < limits.n_min - 1e-9)))
     solve = cols["solve_ms"][cols["status"] != "open-loop"]
-    offered = np.isfinite(cols["uncertainty_in"]) | (cols["stored"] == 1) | (cols["stored"] == 0)
+    offered = np.isfinite(cols["stored"])  # NaN where no point was offered
     summary = {
         **rmse(cols, t >= cfg.warmup),
         "effort": float(np.mean((n / scale) ** 2)),

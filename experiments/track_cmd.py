@@ -83,17 +83,18 @@ def run(args) -> int:
     make_reference(cfg.reference, 1.0)  # refuse a bad reference before the run starts
     out = Path(args.out)
     bar = None
-    if not args.no_progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=int(round(cfg.duration / 0.2524)), desc=f"track {cfg.controller}", unit="step", file=sys.stderr)
 
     def progress(done: int, total: int) -> None:
-        if bar is not None:
-            bar.total = total
-            bar.n = done
-            if done % 20 == 0 or done == total:
-                bar.refresh()
+        nonlocal bar
+        if args.no_progress:
+            return
+        if bar is None:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=total, desc=f"track {cfg.controller}", unit="step", file=sys.stderr)
+        bar.n = done
+        if done % 20 == 0 or done == total:
+            bar.refresh()
 
     cols, summary = run_track(cfg, progress)
     if bar is not None:

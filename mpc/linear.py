@@ -97,7 +97,6 @@ class LinearMPC:
 
     def reset(self) -> None:
         self.plan = np.zeros((self.H, 3))
-        self.states: np.ndarray | None = None
         self.prev = np.zeros(3)
         self.bias = np.zeros(3)
         self._expected: np.ndarray | None = None
@@ -107,8 +106,7 @@ class LinearMPC:
         """A [H, 3, 3], B [H, 3, 3], c [H, 3] along the rollout of ``plan`` from x0."""
         U = torch.as_tensor(plan, dtype=torch.float32)
         with torch.no_grad():
-            traj = rollout(self.predictor, x0, U.unsqueeze(0), copies=1 if self.predictor.copies == 1 else None)
-            Xbar = traj.mean(0)[0, :-1]  # [H, 3] states at which each step starts
+            Xbar = rollout(self.predictor, x0, U.unsqueeze(0)).mean(0)[0, :-1]  # [H, 3] states at which each step starts
         F, Jx, Ju = jacobians(self.predictor, Xbar, U)
         F, Jx, Ju = F.double().numpy(), Jx.double().numpy(), Ju.double().numpy()
         Xb, Ub = Xbar.double().numpy(), plan
@@ -145,7 +143,6 @@ class LinearMPC:
         self.prev = cmd
         self._expected = Xs[0]
         self.plan = np.vstack([plan[1:], plan[-1:]])
-        self.states = Xs
         cost = float(sol["f"])
         return cmd, ControlInfo(predicted=np.vstack([x0, Xs]), uncertainty=self.uncertainty(x0, plan), cost=cost,
                                 solve_ms=1e3 * (time.perf_counter() - t0), status="ok",

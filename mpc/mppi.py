@@ -28,7 +28,7 @@ ERROR_SCALE = np.array([0.02, 0.02, 0.05], dtype=np.float32)
 class SamplingMPC:
     def __init__(self, predictor, limits: Limits, horizon: int = 20, samples: int = 1024,
                  weights: Weights = Weights(), sigma: float = 0.3, propagation: str = "all", seed: int = 0,
-                 offset_free: float = 0.05, smoothness: float = 0.0) -> None:
+                 offset_free: float = 0.05) -> None:
         if propagation not in ("all", "ts1"):
             raise ValueError(f"propagation must be 'all' or 'ts1', got {propagation!r}")
         if horizon < 1 or samples < 2:
@@ -45,7 +45,6 @@ class SamplingMPC:
         self.gen = torch.Generator().manual_seed(int(seed))
         self.seed = int(seed)
         self.offset_free = float(offset_free)
-        self.smoothness = float(smoothness)
         self.reset()
 
     def reset(self) -> None:
@@ -115,18 +114,8 @@ class SamplingMPC:
         return rollout(self.predictor, x0, U, bias=self.bias if self.offset_free > 0 else None)
 
     def sample(self, mean: torch.Tensor, std: torch.Tensor, K: int) -> torch.Tensor:
-        """K sequences around ``mean``: AR(1) noise along the horizon (correlation ``smoothness``,
-        unit variance), so a sample is a smooth deviation rather than white chatter."""
-        white = torch.randn(K, self.H, 3, generator=self.gen)
-        a = self.smoothness
-        if a > 0:
-            cols = [white[:, 0]]
-            c = (1 - a * a) ** 0.5
-            for k in range(1, self.H):
-                cols.append(a * cols[-1] + c * white[:, k])
-            white = torch.stack(cols, 1)
-        eps = white * std
-        U = mean + eps
+        """K sequences around ``mean`` (Gaussian noise of std ``std``), projected onto the limits."""
+        U = mean + torch.randn(K, self.H, 3, generator=self.gen) * std
         U[0] = mean  # the warm-started plan itself
         U[1] = 0.0  # and doing nothing
         return self.project(U)
