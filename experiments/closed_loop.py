@@ -1,11 +1,14 @@
 """The closed loop: measure, estimate, act, step the plant, learn; one run of ``auv track``.
 
-Each control period k: the sensors measure the plant; the estimate is the measurement (a missing
-one holds the last value; the UKF issue replaces this); the controller plans on the learned model;
-the plant steps under the scenario; the transition of step j (three steps back), x = (nu_j, n_j)
-with n_j the command held over the period (what the planner's Euler step assumes) and y its mean
-acceleration, both from a least-squares line through the measurements around it (``transition``),
-is offered to the selection strategy, and the model retrains when it is stored.
+Each control period k: the sensors measure the plant; the estimator (``ukf-learned-q`` by default:
+the UKF on the learned model with its own uncertainty as process noise; ``raw``: the measurement)
+turns the measurement into the state the controller acts on; the controller plans on the learned
+model; the plant steps under the scenario; the transition of step j (three steps back),
+x = (nu_j, n_j) with n_j the command held over the period (what the planner's Euler step assumes)
+and y its mean acceleration, both from a least-squares line through the measurements around it
+(``dynamics.targets``), is offered to the selection strategy, and the model retrains when it is
+stored. The model learns from the measurements, never from the estimate (no feedback of the filter
+into its own model). A controller with no learned model still gets one for a learned estimator.
 """
 
 from __future__ import annotations
@@ -20,16 +23,15 @@ import numpy as np
 import torch
 
 from dynamics import scenarios
-from dynamics.buffers import make_strategy
-from dynamics.models import ModelConfig, make_model
-from dynamics.online import OnlineLearner
 from dynamics.plant import Plant, PlantState
 from dynamics.plant_params import PlantParams
 from dynamics.sensors import Sensors
+from dynamics.targets import MeasuredLearning
+from estimation.estimators import NEEDS_MODEL, EstimatorContext, make_estimator
 from mpc.base import ControlInfo, Limits, Weights
 from mpc.references import make_reference, window
 
-from .paper import default_params, model_preset
+from .learning import build_learner
 
 LEARNED = ("mppi", "cem", "linear")
 CONTROLLER_NAMES = ("mppi", "cem", "linear", "oracle", "oracle-linear", "pid", "lqr")
@@ -59,6 +61,7 @@ class TrackConfig:
     buffer: int = 100
     max_epochs: int | None = 20
     warmup: float = 60.0
+    estimator: str = "ukf-learned-q"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -89,26 +92,6 @@ def safe_command(controller, prev: np.ndarray, limits: Limits) -> tuple[np.ndarr
         if np.all(np.isfinite(p)):
             return limits.clip(p, prev), "fallback-shift"
     return limits.clip(0.5 * np.nan_to_num(prev), prev), "fallback-safe"
-
-
-SLOPE_TAU = np.arange(-2.5, 3.0)  # sample times of the 6-point window around j + 1/2, in steps
-
-
-def transition(z_hist: list, cmd_hist: list, dt: float) -> tuple[np.ndarray, np.ndarray] | None:
-    """The learning point of step j = len(z_hist) - 4: x = (nu_j, n_j), y = the mean acceleration over
-    [t_j, t_j+1], both from a least-squares line through the measurements z_{j-2} .. z_{j+3} (noise
-    std 0.24 sigma / dt instead of 1.41 sigma / dt for a plain difference). None while the window
-    is incomplete or has a gap."""
-    j = len(z_hist) - 4
-    if j < 2 or j >= len(cmd_hist):
-        return None
-    w = np.array(z_hist[j - 2:j + 4])
-    if not np.all(np.isfinite(w)):
-        return None
-    mean = w.mean(0)
-    slope = (SLOPE_TAU @ (w - mean)) / (SLOPE_TAU @ SLOPE_TAU) / dt
-    nu_j = mean - 0.5 * dt * slope
-    return np.concatenate([nu_j, cmd_hist[j]]), slope
 
 
 def excitation_signal(steps: int, plant: Plant, seed: int) -> np.ndarray:
@@ -145,64 +128,51 @@ def run_track(cfg: TrackConfig, progress: Callable[[int, int], None] | None = No
     sensors = Sensors(scen.sensors, dt, seed=cfg.seed)
     rng = np.random.default_rng([cfg.seed, 5])
 
-    model = learner = None
-    if cfg.controller in LEARNED:
-        mcfg = ModelConfig(**model_preset(cfg.uq, cfg.strategy))
-        model = make_model(cfg.uq, 6, 3, mcfg, seed=cfg.seed)
-        strat = make_strategy(cfg.strategy, np.random.default_rng([cfg.seed, 6]), **default_params(cfg.uq, cfg.strategy))
-        learner = OnlineLearner(model, strat, cfg.buffer, 6, 3, max_epochs=cfg.max_epochs)
-        if cfg.prior == "dagon":
-            from dynamics.data import load_dagon, subsampled_sequential
-
-            data = load_dagon(cfg.data)
-            tr = subsampled_sequential(len(data)).train
-            model.fit(data.X[tr], data.Y[tr], max_epochs=30)
-            learner.fitted = True
+    model = learner = stream = None
+    needs_model = cfg.controller in LEARNED or cfg.estimator in NEEDS_MODEL
+    if needs_model:
+        learner = build_learner(cfg.uq, cfg.strategy, cfg.buffer, cfg.seed, cfg.max_epochs, cfg.prior, cfg.data)
+        model = learner.model
+        stream = MeasuredLearning(learner, dt, warm=not learner.fitted)
     controller = make_controller(cfg, plant, model, limits)
     if controller_hook is not None:
         controller = controller_hook(controller)
-    excitation = excitation_signal(T, plant, cfg.seed) if (learner is not None and cfg.prior == "none") else None
+    # a learned controller with no prior drives the plant open loop until its first fit
+    excitation = excitation_signal(T, plant, cfg.seed) if (cfg.controller in LEARNED and cfg.prior == "none") else None
+    R = scen.sensors.R
+    estimator = make_estimator(cfg.estimator, EstimatorContext(dt=dt, R=R, model=model, plant=plant))
+    estimator.reset(np.zeros(3), np.diag(np.diag(R)) * 4 + 1e-4 * np.eye(3))
 
     cols = {k: np.full(T, np.nan) for k in
             ("t", "ref_u", "ref_v", "ref_r", "u", "v", "r", "est_u", "est_v", "est_r", "n1", "n2", "n3",
-             "pred_u", "pred_v", "pred_r", "unc", "uncertainty_in", "stored", "retrained", "solve_ms")}
+             "std_u", "std_v", "std_r", "pred_u", "pred_v", "pred_r", "unc", "uncertainty_in", "stored", "retrained",
+             "solve_ms", "estimate_ms")}
     status = np.empty(T, dtype=object)
     state = PlantState.zeros(1)
     est = np.zeros(3)
     prev_cmd = np.zeros(3)
-    z_hist: list = []
-    cmd_hist: list = []
-    warm_X: list = []
-    warm_Y: list = []
     events = {"fallbacks": 0, "nan_estimates": 0}
     wall0 = time.perf_counter()
     for k in range(T):
         t = k * dt
         z = sensors.measure(state.nu[0], k)
-        if np.any(np.isnan(z)):
-            events["nan_estimates"] += int(np.isnan(z).all())
-        est = np.where(np.isfinite(z), z, est)
+        events["nan_estimates"] += int(np.isnan(z).all())
+        t_est = time.perf_counter()
+        est, P = estimator.step(prev_cmd, z)
+        cols["estimate_ms"][k] = 1e3 * (time.perf_counter() - t_est)
+        cols["std_u"][k], cols["std_v"][k], cols["std_r"][k] = np.sqrt(np.diag(P))
         # learn from the transition of step j = k - 3, its acceleration from the measurements around it
-        z_hist.append(z)
-        point = transition(z_hist, cmd_hist, dt)
-        if point is not None:
-            x_prev, y = point
-            if excitation is not None and len(warm_X) < cfg.buffer:
-                warm_X.append(x_prev)
-                warm_Y.append(y)
-                if len(warm_X) == cfg.buffer:
-                    learner.warm_start(np.array(warm_X), np.array(warm_Y))
-                    # the first fit is not capped by the real-time budget: train until it converges
-                    model.fit(learner.buffer.X, learner.buffer.Y, max_epochs=500, patience=20)
-            elif learner is not None and learner.fitted:
-                d = learner.observe(x_prev, y)
-                cols["stored"][k - 3], cols["retrained"][k - 3] = d.stored, d.retrained
-                cols["uncertainty_in"][k - 3] = d.uncertainty
+        if stream is not None:
+            offer = stream.push_measurement(z)
+            if offer is not None and offer.decision is not None:
+                d = offer.decision
+                cols["stored"][offer.step], cols["retrained"][offer.step] = d.stored, d.retrained
+                cols["uncertainty_in"][offer.step] = d.uncertainty
         # act
         refw = window(ref, t, cfg.horizon, dt)
         info = ControlInfo()
         t_act = time.perf_counter()
-        if excitation is not None and (learner is None or not learner.fitted):
+        if excitation is not None and not learner.fitted:
             cmd, info.status = limits.clip(excitation[k], prev_cmd), "open-loop"
         else:
             try:
@@ -232,7 +202,8 @@ def run_track(cfg: TrackConfig, progress: Callable[[int, int], None] | None = No
         state = plant.step(state, cmd[None], cond)
         if np.any(scen.process_std > 0):
             state.nu = state.nu + dt * scen.process_std * rng.standard_normal(3)
-        cmd_hist.append(cmd)
+        if stream is not None:
+            stream.push_command(cmd)
         prev_cmd = cmd
         if progress is not None:
             progress(k + 1, T)
@@ -261,6 +232,9 @@ def summarise(cfg, cols, plant, limits, learner, events, wall) -> dict:
     offered = np.isfinite(cols["stored"])  # NaN where no point was offered
     summary = {
         **rmse(cols, t >= cfg.warmup),
+        **{f"estimate_{k}": v for k, v in rmse({**{a: cols[f"est_{a}"] for a in "uvr"},
+                                                 **{f"ref_{a}": cols[a] for a in "uvr"}}, t >= cfg.warmup).items()},
+        "estimate_ms_median": float(np.median(cols["estimate_ms"])),
         "effort": float(np.mean((n / scale) ** 2)),
         "violations": violations,
         "solve_ms_median": float(np.median(solve)) if len(solve) else float("nan"),

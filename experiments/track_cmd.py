@@ -12,6 +12,7 @@ from pathlib import Path
 from dynamics import scenarios
 from dynamics.buffers import STRATEGIES
 from dynamics.models import MODELS
+from estimation.estimators import ESTIMATORS
 
 from .cli import require
 from .closed_loop import CONTROLLER_NAMES, TrackConfig, run_track
@@ -45,6 +46,8 @@ def add_parser(sub) -> None:
     p.add_argument("--buffer", type=int, default=100)
     p.add_argument("--max-epochs", type=int, default=20, help="cap on epochs per retrain (real-time budget)")
     p.add_argument("--warmup", type=float, default=60.0, help="seconds left out of the RMSE")
+    p.add_argument("--estimator", default="ukf-learned-q",
+                   help=f"state the controller acts on ({', '.join(ESTIMATORS.names())})")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=run)
 
@@ -59,6 +62,7 @@ def config_from_args(args) -> TrackConfig:
     require(args.max_epochs >= 1, f"--max-epochs must be >= 1 (got {args.max_epochs})")
     require(0 <= args.warmup < args.duration, f"--warmup must be in [0, --duration) (got {args.warmup})")
     STRATEGIES.get(args.strategy)
+    ESTIMATORS.get(args.estimator.lower())
     require(not STRATEGIES.get(args.strategy).offline, "--strategy offline has no online loop; pick an online strategy")
     scen = scenarios.load(args.scenario)
     scen.validate(args.duration)
@@ -70,7 +74,7 @@ def config_from_args(args) -> TrackConfig:
                        params=args.params, reference=args.reference, duration=args.duration, seed=args.seed,
                        horizon=args.horizon, samples=args.samples, beta=args.beta, rate_weight=args.rate_weight, propagation=args.propagation,
                        prior=args.prior, data=args.data, buffer=args.buffer, max_epochs=args.max_epochs,
-                       warmup=args.warmup)
+                       warmup=args.warmup, estimator=args.estimator.lower())
 
 
 def run(args) -> int:
@@ -121,7 +125,8 @@ def print_summary(s: dict) -> None:
             ("RMSE total", s["rmse_total"]), ("effort", s["effort"]), ("solve ms (median)", s["solve_ms_median"]),
             ("solve ms (p95)", s["solve_ms_p95"]), ("real-time factor", s["realtime_factor"]),
             ("dataset use", s["dataset_use"]), ("retrains", s["retrains"]), ("limit violations", s["violations"]),
-            ("fallbacks", s["fallbacks"])]
+            ("fallbacks", s["fallbacks"]), (f"estimate RMSE ({c['estimator']})", s["estimate_rmse_total"]),
+            ("estimate ms (median)", s["estimate_ms_median"])]
     if "after_fault_rmse_total" in s:
         rows.append((f"RMSE total, 60 s after t={s['fault_time']:g}", s["after_fault_rmse_total"]))
     w = max(len(r[0]) for r in rows)

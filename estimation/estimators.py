@@ -1,0 +1,193 @@
+"""Estimators by name, behind one protocol: ``reset(x0, P0)``, ``step(u, z) -> (x [3], P [3, 3])``.
+
+- ``ukf-learned-q`` (the mission): the learned mean as process model, Q_k = diag(dt^2 sigma^2) + Q_floor
+  from the ensemble's own predicted std (``q="sigma"``: the spread through the sigma points);
+- ``ukf-fixed-q``: the learned mean with a fixed Q (chosen by ``estimation.tuning`` on a calibration run);
+- ``ukf-physics``: the calibrated plant as process model, fixed Q;
+- ``random-walk``: no model (nu stays), fixed Q;
+- ``raw``: the measurement itself, holding the last value where one is missing, P = R (a
+  missing axis keeps its last variance plus ``Q`` per step).
+
+The learned filters predict with the random walk (and its Q) until the model has been fitted.
+u [3] is the thruster input held over the step that ends at z [3] (NaN: missing).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from dynamics.registry import Registry
+
+from .process import LearnedProcess, PlantProcess, RandomWalk
+from .ukf import UKF
+
+# defaults where no calibration run picks them (``auv track``): what the calibration of ``auv estimate``
+# picks on the simulated Dagon (README). Fixed Q as an acceleration std per axis [m/s^2, m/s^2,
+# rad/s^2], Q = diag(dt^2 g^2); the learned filter's floor under its own Q (what the ensemble
+# cannot know: sensor-noise-driven fit error, process noise, the thruster lag) and the scale of
+# its variance.
+DEFAULT_G = np.array([0.02, 0.02, 0.045])
+DEFAULT_FLOOR_G = np.array([0.02, 0.02, 0.04])
+DEFAULT_INFLATION = np.array([16.0, 16.0, 2.0])
+
+
+@dataclass
+class EstimatorContext:
+    """What an estimator may use: dt, R [3, 3]; model (the online-learned one) and plant (the
+    calibrated one) where there are; g [3] the fixed-Q acceleration std; UKF settings."""
+
+    dt: float
+    R: np.ndarray
+    model: object | None = None
+    plant: object | None = None
+    g: np.ndarray = field(default_factory=lambda: DEFAULT_G.copy())
+    floor_g: np.ndarray = field(default_factory=lambda: DEFAULT_FLOOR_G.copy())
+    q_mode: str = "estimate"
+    inflation: object = field(default_factory=lambda: DEFAULT_INFLATION.copy())  # scale of the learned variance [3]
+    alpha: float = 0.5
+    beta: float = 2.0
+    kappa: float = 0.0
+    cross_update: bool = False  # False: a partial measurement corrects only its own components
+
+    def Q(self, g=None) -> np.ndarray:
+        g = self.g if g is None else np.asarray(g, dtype=float)
+        return np.diag((self.dt * g) ** 2)
+
+
+@runtime_checkable
+class Estimator(Protocol):
+    name: str
+    repairs: int
+
+    def reset(self, x0: np.ndarray, P0: np.ndarray) -> None: ...
+
+    def step(self, u: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+ESTIMATORS: Registry = Registry("estimator")
+
+
+class _UKFEstimator:
+    """A UKF whose process model falls back to the random walk while ``process.ready`` is False."""
+
+    name = ""
+
+    def __init__(self, ctx: EstimatorContext, process, Q: np.ndarray | None) -> None:
+        self.ctx, self.process = ctx, process
+        self.fallback = RandomWalk()
+        self.Q_fixed = ctx.Q() if Q is None else Q
+        self.ukf = UKF(self._fx, ctx.dt, ctx.R, Q=self.Q_fixed, alpha=ctx.alpha, beta=ctx.beta, kappa=ctx.kappa,
+                       cross_update=ctx.cross_update)
+        if isinstance(process, LearnedProcess):
+            process.weights = self.ukf.kf.Wc
+
+    def _fx(self, sigmas, dt, u):
+        if getattr(self.process, "ready", True):
+            return self.process(sigmas, dt, u)
+        return self.fallback(sigmas, dt, u)[0], self.ctx.Q()
+
+    @property
+    def repairs(self) -> int:
+        return self.ukf.repairs
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.ukf.x
+
+    @property
+    def P(self) -> np.ndarray:
+        return self.ukf.P
+
+    @property
+    def nis(self) -> float:
+        return self.ukf.nis
+
+    @property
+    def nz(self) -> int:
+        return self.ukf.nz
+
+    def reset(self, x0, P0) -> None:
+        self.ukf.kf.x = np.asarray(x0, dtype=float).copy()
+        self.ukf.kf.P = np.asarray(P0, dtype=float).copy()
+
+    def step(self, u, z):
+        return self.ukf.step(u, z)
+
+
+@ESTIMATORS.register("ukf-learned-q")
+class LearnedQ(_UKFEstimator):
+    name = "ukf-learned-q"
+
+    def __init__(self, ctx: EstimatorContext) -> None:
+        if ctx.model is None:
+            raise ValueError("estimator 'ukf-learned-q' needs a learned model")
+        proc = LearnedProcess(ctx.model, q=ctx.q_mode, q_floor=ctx.Q(ctx.floor_g), inflation=ctx.inflation)
+        super().__init__(ctx, proc, None)
+
+
+@ESTIMATORS.register("ukf-fixed-q")
+class FixedQ(_UKFEstimator):
+    name = "ukf-fixed-q"
+
+    def __init__(self, ctx: EstimatorContext) -> None:
+        if ctx.model is None:
+            raise ValueError("estimator 'ukf-fixed-q' needs a learned model")
+        super().__init__(ctx, LearnedProcess(ctx.model, q="fixed"), None)
+
+
+@ESTIMATORS.register("ukf-physics")
+class Physics(_UKFEstimator):
+    name = "ukf-physics"
+
+    def __init__(self, ctx: EstimatorContext) -> None:
+        if ctx.plant is None:
+            raise ValueError("estimator 'ukf-physics' needs the calibrated plant")
+        super().__init__(ctx, PlantProcess(ctx.plant), None)
+
+
+@ESTIMATORS.register("random-walk")
+class Walk(_UKFEstimator):
+    name = "random-walk"
+
+    def __init__(self, ctx: EstimatorContext) -> None:
+        super().__init__(ctx, RandomWalk(), None)
+
+
+@ESTIMATORS.register("raw")
+class Raw:
+    """The measurement as the estimate (what ``auv track`` did before the filter)."""
+
+    name = "raw"
+    repairs = 0
+    nis = float("nan")
+    nz = 0
+
+    def __init__(self, ctx: EstimatorContext) -> None:
+        self.ctx = ctx
+        self.reset(np.zeros(3), ctx.R.copy())
+
+    def reset(self, x0, P0) -> None:
+        self.x = np.asarray(x0, dtype=float).copy()
+        self.P = np.asarray(P0, dtype=float).copy()
+
+    def step(self, u, z):
+        z = np.asarray(z, dtype=float)
+        have = np.isfinite(z)
+        self.nz = int(have.sum())
+        d = np.diag(self.P) + np.diag(self.ctx.Q())
+        d = np.where(have, np.diag(self.ctx.R), d)
+        self.x = np.where(have, z, self.x)
+        self.P = np.diag(d)
+        return self.x.copy(), self.P.copy()
+
+
+NEEDS_MODEL = ("ukf-learned-q", "ukf-fixed-q")
+FIXED_Q = ("ukf-fixed-q", "ukf-physics", "random-walk")
+TUNED = ("ukf-learned-q",) + FIXED_Q  # a calibration run picks their fixed Q (learned-q: its floor)
+
+
+def make_estimator(name: str, ctx: EstimatorContext) -> Estimator:
+    return ESTIMATORS.create(name.lower(), ctx)

@@ -1,0 +1,68 @@
+"""Process models for the UKF: fx(sigmas [S, 3], dt, u [3]) -> (next sigmas [S, 3], Q [3, 3] or None).
+
+- ``LearnedProcess``: nu + dt * mean_e F_e(nu, u) with the online-learned model; all sigma points
+  through every member in one batched call. Its Q is its own: ``q="estimate"`` gives
+  diag(dt^2 sigma^2(x_hat, u)) + Q_floor with sigma the members' std at the estimate (the mean
+  sigma point); ``q="sigma"`` the members' variance averaged over the sigma points with the UT
+  weights (the spread pushed through the sigma points); ``q="fixed"`` returns None (the filter's Q).
+- ``PlantProcess``: one RK4 step of the calibrated plant (nominal conditions).
+- ``RandomWalk``: nu stays (no model).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dynamics.plant import Plant
+
+Q_MODES = ("estimate", "sigma", "fixed")
+
+
+class LearnedProcess:
+    def __init__(self, model, q: str = "estimate", q_floor: np.ndarray | None = None, inflation=1.0,
+                 weights: np.ndarray | None = None) -> None:
+        if q not in Q_MODES:
+            raise ValueError(f"learned process noise: q must be one of {', '.join(Q_MODES)}, got {q!r}")
+        self.model, self.q = model, q
+        self.inflation = np.broadcast_to(np.asarray(inflation, dtype=float), (3,)).copy()  # [3]
+        self.q_floor = np.zeros((3, 3)) if q_floor is None else np.asarray(q_floor, dtype=float)
+        self.weights = weights  # Wc of the sigma points, for q="sigma"
+        self.last_std = np.full(3, np.nan)  # sigma(x_hat, u) of the last call [3]
+
+    @property
+    def ready(self) -> bool:
+        return getattr(self.model, "x_scaler", None) is not None
+
+    def __call__(self, sigmas: np.ndarray, dt: float, u: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        S = len(sigmas)
+        X = np.concatenate([sigmas, np.broadcast_to(u, (S, 3))], 1)
+        F = self.model.sample(X)  # [E, S, 3]: one batched call
+        mean = F.mean(0)
+        var = F.var(0)
+        self.last_std = np.sqrt(var[0])
+        nxt = sigmas + dt * mean
+        if self.q == "fixed":
+            return nxt, None
+        if self.q == "sigma" and self.weights is not None:
+            v = np.clip(self.weights, 0, None) @ var / max(np.clip(self.weights, 0, None).sum(), 1e-12)
+        else:
+            v = var[0]
+        return nxt, np.diag(self.inflation * dt ** 2 * v) + self.q_floor
+
+
+class PlantProcess:
+    ready = True
+
+    def __init__(self, plant: Plant) -> None:
+        self.plant = plant
+
+    def __call__(self, sigmas: np.ndarray, dt: float, u: np.ndarray) -> tuple[np.ndarray, None]:
+        nxt, _ = self.plant.rk4(np.asarray(sigmas, dtype=float), np.broadcast_to(u, sigmas.shape), dt)
+        return np.asarray(nxt, dtype=float), None
+
+
+class RandomWalk:
+    ready = True
+
+    def __call__(self, sigmas: np.ndarray, dt: float, u: np.ndarray) -> tuple[np.ndarray, None]:
+        return np.array(sigmas, dtype=float), None

@@ -1,0 +1,58 @@
+"""The filters' fixed process noise, by grid search on a calibration record.
+
+Q = diag((dt g)^2) with g [3] an acceleration std per axis: the whole Q of the fixed-Q filters, the
+floor Q_floor under the learned Q of ``ukf-learned-q``. Each grid value G_GRID[i] is run as
+g = (G, G, G) on the calibration record (all candidates side by side, the model learned along the
+record once); per axis the g with the lowest RMSE of that axis is kept. The axes are chosen
+independently: Q and R are diagonal and the axes' coupling is weak, so one pass of len(G_GRID)
+filters replaces a len(G_GRID)^3 grid. The RMSE is taken outside the record's DVL dropouts.
+
+The learned variance is an uncalibrated signal; its scale c [3] (Q = diag(c dt^2 sigma^2) + Q_floor)
+is the smallest of C_GRID whose 2-sigma band covers the truth on 95% of the calibration record's
+dropout steps, per axis (variance calibration, as temperature scaling is for classifiers).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from .estimators import make_estimator
+
+G_GRID = tuple(float(x) for x in np.logspace(-3.5, -1, 8))  # m/s^2 (rad/s^2 for r)
+C_GRID = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)  # inflation of the learned variance
+COVERAGE = 0.95  # the target on the calibration record (above the 0.9 asked of the test record)
+
+
+def tune_fixed_q(record, names: list[str], context: Callable[[str, np.ndarray], object], stream=None,
+                 warmup: float = 30.0, grid=G_GRID) -> dict[str, np.ndarray]:
+    """{estimator name: g [3]} minimising the per-axis RMSE after ``warmup`` s on ``record``."""
+    from experiments.estimate import run_filters
+
+    filters = {f"{n}@{i}": make_estimator(n, context(n, np.full(3, g), 1.0)) for n in names for i, g in enumerate(grid)}
+    learned = "ukf-learned-q" in names
+    if learned:
+        filters.update({f"c@{i}": make_estimator("ukf-learned-q", context("ukf-learned-q", None, c))
+                        for i, c in enumerate(C_GRID)})
+    res = run_filters(record, filters, stream)
+    keep = (record.t >= warmup) & ~record.dropout
+    out = {}
+    for n in names:
+        rmse = np.array([np.sqrt(np.mean((res[f"{n}@{i}"]["x"][keep] - record.truth[keep]) ** 2, 0))
+                         for i in range(len(grid))])  # [G, 3]
+        out[n] = np.asarray(grid)[np.argmin(rmse, 0)]
+    if learned:
+        out["inflation"] = np.full(3, C_GRID[-1])
+        inside = (record.t >= warmup) & record.dropout
+        if inside.any():
+            for j in range(3):
+                for i, c in enumerate(C_GRID):
+                    r = res[f"c@{i}"]
+                    e = np.abs(r["x"][inside, j] - record.truth[inside, j])
+                    if np.mean(e <= 2 * np.sqrt(r["P"][inside, j, j])) >= COVERAGE:
+                        out["inflation"][j] = c
+                        break
+        else:
+            out["inflation"] = np.ones(3)
+    return out
