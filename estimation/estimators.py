@@ -1,7 +1,8 @@
 """Estimators by name, behind one protocol: ``reset(x0, P0)``, ``step(u, z) -> (x [3], P [3, 3])``.
 
-- ``ukf-learned-q`` (the mission): the learned mean as process model, Q_k = diag(dt^2 sigma^2) + Q_floor
-  from the ensemble's own predicted std (``q="sigma"``: the spread through the sigma points);
+- ``ukf-learned-q`` (the mission): the learned mean as process model, Q_k = diag(c dt^2 sigma^2) + Q_floor
+  from the ensemble's own predicted std (``q="sigma"``: the spread through the sigma points), c
+  larger on an axis with no measurement this step (``estimation.process``);
 - ``ukf-fixed-q``: the learned mean with a fixed Q (chosen by ``estimation.tuning`` on a calibration run);
 - ``ukf-physics``: the calibrated plant as process model, fixed Q;
 - ``random-walk``: no model (nu stays), fixed Q;
@@ -31,7 +32,7 @@ from .ukf import UKF
 # its variance.
 DEFAULT_G = np.array([0.02, 0.02, 0.045])
 DEFAULT_FLOOR_G = np.array([0.02, 0.02, 0.04])
-DEFAULT_INFLATION = np.array([16.0, 16.0, 2.0])
+DEFAULT_DROPOUT_INFLATION = np.array([16.0, 16.0, 2.0])
 
 
 @dataclass
@@ -46,7 +47,8 @@ class EstimatorContext:
     g: np.ndarray = field(default_factory=lambda: DEFAULT_G.copy())
     floor_g: np.ndarray = field(default_factory=lambda: DEFAULT_FLOOR_G.copy())
     q_mode: str = "estimate"
-    inflation: object = field(default_factory=lambda: DEFAULT_INFLATION.copy())  # scale of the learned variance [3]
+    inflation: object = 1.0  # scale of the learned variance on a measured axis, scalar or [3]
+    dropout_inflation: object = field(default_factory=lambda: DEFAULT_DROPOUT_INFLATION.copy())  # ... on a missing one
     alpha: float = 0.5
     beta: float = 2.0
     kappa: float = 0.0
@@ -114,6 +116,8 @@ class _UKFEstimator:
         self.ukf.kf.P = np.asarray(P0, dtype=float).copy()
 
     def step(self, u, z):
+        if hasattr(self.process, "missing"):
+            self.process.missing = ~np.isfinite(np.asarray(z, dtype=float))
         return self.ukf.step(u, z)
 
 
@@ -124,7 +128,8 @@ class LearnedQ(_UKFEstimator):
     def __init__(self, ctx: EstimatorContext) -> None:
         if ctx.model is None:
             raise ValueError("estimator 'ukf-learned-q' needs a learned model")
-        proc = LearnedProcess(ctx.model, q=ctx.q_mode, q_floor=ctx.Q(ctx.floor_g), inflation=ctx.inflation)
+        proc = LearnedProcess(ctx.model, q=ctx.q_mode, q_floor=ctx.Q(ctx.floor_g), inflation=ctx.inflation,
+                              dropout_inflation=ctx.dropout_inflation)
         super().__init__(ctx, proc, None)
 
 

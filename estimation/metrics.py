@@ -2,7 +2,9 @@
 
 Shapes: truth, x [T, 3]; P [T, 3, 3]; nis [T] (NaN where no update) with nz [T] its dimension.
 Bounds are two-sided 95% chi-square intervals: per step for n = 3 NEES in [0.216, 9.348]; over a
-window of N steps the mean NEES in chi2(0.025, nN) / N .. chi2(0.975, nN) / N (Bar-Shalom).
+window of N steps the mean NIS in chi2(0.025, nN) / N .. chi2(0.975, nN) / N (Bar-Shalom's
+time-average test; it holds for the innovations, which are white, not for the time-correlated
+estimation errors of the NEES).
 """
 
 from __future__ import annotations
@@ -48,7 +50,6 @@ def consistency(truth, x, P, nis=None, nz=None, mask=None, window: int = 20) -> 
     lo, hi = chi2_bounds(3)
     out["nees_mean"] = float(np.mean(v))
     out["nees_in_bounds"] = float(np.mean((v >= lo) & (v <= hi)))
-    out["nees_window_in_bounds"] = window_fraction(v, 3, window)
     sd = np.sqrt(np.clip(np.einsum("tii->ti", Pm), 0, None))
     cov = np.abs(e) <= 2 * sd
     out["coverage_2sigma"] = {a: float(cov[:, j].mean()) for j, a in enumerate("uvr")}
@@ -61,4 +62,6 @@ def consistency(truth, x, P, nis=None, nz=None, mask=None, window: int = 20) -> 
             inb = [b[k][0] <= val <= b[k][1] for val, k in zip(s[ok], d[ok])]
             out["nis_mean"] = float(np.mean(s[ok] / d[ok]))
             out["nis_in_bounds"] = float(np.mean(inb))
+            full = s[ok & (d == 3)]  # innovations are white: their window means follow chi2(3N) / N
+            out["nis_window_in_bounds"] = window_fraction(full, 3, window)
     return out

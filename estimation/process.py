@@ -2,9 +2,13 @@
 
 - ``LearnedProcess``: nu + dt * mean_e F_e(nu, u) with the online-learned model; all sigma points
   through every member in one batched call. Its Q is its own: ``q="estimate"`` gives
-  diag(dt^2 sigma^2(x_hat, u)) + Q_floor with sigma the members' std at the estimate (the mean
+  diag(c dt^2 sigma^2(x_hat, u)) + Q_floor with sigma the members' std at the estimate (the mean
   sigma point); ``q="sigma"`` the members' variance averaged over the sigma points with the UT
   weights (the spread pushed through the sigma points); ``q="fixed"`` returns None (the filter's Q).
+  c [3] is ``inflation`` on an axis that is measured this step and ``dropout_inflation`` on one
+  that is not: the model's error is correlated in time, so over a run of steps with no correction
+  it adds up faster than a white per-step variance says; the scale is calibrated
+  (``estimation.tuning``).
 - ``PlantProcess``: one RK4 step of the calibrated plant (nominal conditions).
 - ``RandomWalk``: nu stays (no model).
 """
@@ -20,11 +24,13 @@ Q_MODES = ("estimate", "sigma", "fixed")
 
 class LearnedProcess:
     def __init__(self, model, q: str = "estimate", q_floor: np.ndarray | None = None, inflation=1.0,
-                 weights: np.ndarray | None = None) -> None:
+                 dropout_inflation=1.0, weights: np.ndarray | None = None) -> None:
         if q not in Q_MODES:
             raise ValueError(f"learned process noise: q must be one of {', '.join(Q_MODES)}, got {q!r}")
         self.model, self.q = model, q
         self.inflation = np.broadcast_to(np.asarray(inflation, dtype=float), (3,)).copy()  # [3]
+        self.dropout_inflation = np.broadcast_to(np.asarray(dropout_inflation, dtype=float), (3,)).copy()  # [3]
+        self.missing = np.zeros(3, bool)  # [3]: axes with no measurement this step (set by the filter)
         self.q_floor = np.zeros((3, 3)) if q_floor is None else np.asarray(q_floor, dtype=float)
         self.weights = weights  # Wc of the sigma points, for q="sigma"
         self.last_std = np.full(3, np.nan)  # sigma(x_hat, u) of the last call [3]
@@ -47,7 +53,8 @@ class LearnedProcess:
             v = np.clip(self.weights, 0, None) @ var / max(np.clip(self.weights, 0, None).sum(), 1e-12)
         else:
             v = var[0]
-        return nxt, np.diag(self.inflation * dt ** 2 * v) + self.q_floor
+        c = np.where(self.missing, self.dropout_inflation, self.inflation)
+        return nxt, np.diag(c * dt ** 2 * v) + self.q_floor
 
 
 class PlantProcess:

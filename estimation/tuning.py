@@ -7,9 +7,10 @@ record once); per axis the g with the lowest RMSE of that axis is kept. The axes
 independently: Q and R are diagonal and the axes' coupling is weak, so one pass of len(G_GRID)
 filters replaces a len(G_GRID)^3 grid. The RMSE is taken outside the record's DVL dropouts.
 
-The learned variance is an uncalibrated signal; its scale c [3] (Q = diag(c dt^2 sigma^2) + Q_floor)
-is the smallest of C_GRID whose 2-sigma band covers the truth on 95% of the calibration record's
-dropout steps, per axis (variance calibration, as temperature scaling is for classifiers).
+The learned variance is an uncalibrated signal; its scale on steps with no measurement of an axis,
+c [3] (Q = diag(c dt^2 sigma^2) + Q_floor there), is the smallest of C_GRID whose 2-sigma band
+covers the truth on 95% of the calibration record's dropout steps, per axis (variance calibration,
+as temperature scaling is for classifiers). On measured steps the scale is 1.
 """
 
 from __future__ import annotations
@@ -33,17 +34,20 @@ def tune_fixed_q(record, names: list[str], context: Callable[[str, np.ndarray], 
     filters = {f"{n}@{i}": make_estimator(n, context(n, np.full(3, g), 1.0)) for n in names for i, g in enumerate(grid)}
     learned = "ukf-learned-q" in names
     if learned:
-        filters.update({f"c@{i}": make_estimator("ukf-learned-q", context("ukf-learned-q", None, c))
+        filters.update({f"c@{i}": make_estimator("ukf-learned-q", context("ukf-learned-q", None, c))  # c: dropout_inflation
                         for i, c in enumerate(C_GRID)})
     res = run_filters(record, filters, stream)
+    warmup = min(warmup, 0.25 * float(record.t[-1]))  # a short record keeps three quarters
     keep = (record.t >= warmup) & ~record.dropout
+    if not keep.any():
+        keep = ~record.dropout if (~record.dropout).any() else np.ones(len(record.t), bool)
     out = {}
     for n in names:
         rmse = np.array([np.sqrt(np.mean((res[f"{n}@{i}"]["x"][keep] - record.truth[keep]) ** 2, 0))
                          for i in range(len(grid))])  # [G, 3]
         out[n] = np.asarray(grid)[np.argmin(rmse, 0)]
     if learned:
-        out["inflation"] = np.full(3, C_GRID[-1])
+        out["dropout_inflation"] = np.full(3, C_GRID[-1])
         inside = (record.t >= warmup) & record.dropout
         if inside.any():
             for j in range(3):
@@ -51,8 +55,8 @@ def tune_fixed_q(record, names: list[str], context: Callable[[str, np.ndarray], 
                     r = res[f"c@{i}"]
                     e = np.abs(r["x"][inside, j] - record.truth[inside, j])
                     if np.mean(e <= 2 * np.sqrt(r["P"][inside, j, j])) >= COVERAGE:
-                        out["inflation"][j] = c
+                        out["dropout_inflation"][j] = c
                         break
         else:
-            out["inflation"] = np.ones(3)
+            out["dropout_inflation"] = np.ones(3)
     return out

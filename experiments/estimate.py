@@ -142,7 +142,7 @@ def tuned_kwargs(name: str, g: dict) -> dict:
     if name not in g:
         return {}
     if name == "ukf-learned-q":
-        return {"floor_g": g[name], "inflation": g.get("inflation", np.ones(3))}
+        return {"floor_g": g[name], "dropout_inflation": g.get("dropout_inflation", np.ones(3))}
     return {"g": g[name]}
 
 
@@ -166,7 +166,7 @@ def run_estimate(cfg: EstimateConfig, progress: Callable[[int, int], None] | Non
         def context(name, gg, c):
             cm = cstream.learner.model if cstream else None
             if name == "ukf-learned-q":
-                return EstimatorContext(dt=plant.dt, R=R, model=cm, plant=plant, q_mode=cfg.q_mode, inflation=c,
+                return EstimatorContext(dt=plant.dt, R=R, model=cm, plant=plant, q_mode=cfg.q_mode, dropout_inflation=c,
                                         **({} if gg is None else {"floor_g": gg}))
             return EstimatorContext(dt=plant.dt, R=R, model=cm, plant=plant, g=gg)
 

@@ -152,10 +152,10 @@ def test_track_command_writes_its_files_and_is_reproducible(tmp_path, capsys):
     a = (tmp_path / "a" / "timeseries.csv").read_text().splitlines()
     b = (tmp_path / "b" / "timeseries.csv").read_text().splitlines()
     header = a[0].split(",")
-    for col in ("t", "ref_u", "u", "est_u", "n1", "unc", "stored", "retrained", "solve_ms"):
+    for col in ("t", "ref_u", "u", "est_u", "std_u", "n1", "unc", "stored", "retrained", "solve_ms"):
         assert col in header
-    drop = header.index("solve_ms")  # wall-clock time differs; everything else is the same
-    strip = lambda rows: [",".join(c for i, c in enumerate(r.split(",")) if i != drop) for r in rows]  # noqa: E731
+    drop = {header.index("solve_ms"), header.index("estimate_ms")}  # wall-clock times differ; the rest is the same
+    strip = lambda rows: [",".join(c for i, c in enumerate(r.split(",")) if i not in drop) for r in rows]  # noqa: E731
     assert strip(a) == strip(b)
     assert (tmp_path / "a" / "track.png").stat().st_size > 20_000
     assert "RMSE total" in capsys.readouterr().out

@@ -1,0 +1,236 @@
+"""The UKF and the estimators: equality with the linear Kalman filter, repairs, missing data, NEES
+consistency, the learned process noise, the Q grid and the estimate command."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+
+from dynamics.models import ModelConfig, make_model
+from dynamics.plant import Plant
+from dynamics.plant_params import dagon
+from estimation.estimators import ESTIMATORS, EstimatorContext, make_estimator
+from estimation.metrics import chi2_bounds, consistency, nees, window_fraction
+from estimation.process import LearnedProcess
+from estimation.ukf import UKF
+from experiments.cli import main
+
+A = np.array([[0.95, 0.02, 0.0], [0.0, 0.9, 0.05], [0.01, 0.0, 0.97]])
+B = 0.01 * np.eye(3)
+Q = np.diag([1e-4, 2e-4, 3e-4])
+R = np.diag([0.01, 0.02, 0.005])
+
+
+def linear_fx(s, dt, u):
+    return s @ A.T + u @ B.T, None
+
+
+def simulate_linear(steps, rng):
+    x = np.zeros(3)
+    xs, zs, us = [], [], []
+    for _ in range(steps):
+        u = rng.normal(size=3)
+        x = A @ x + B @ u + rng.multivariate_normal(np.zeros(3), Q)
+        xs.append(x)
+        us.append(u)
+        zs.append(x + rng.multivariate_normal(np.zeros(3), R))
+    return np.array(xs), np.array(zs), np.array(us)
+
+
+@pytest.fixture(scope="module")
+def model():
+    plant = Plant(dagon())
+    rng = np.random.default_rng(0)
+    X = np.concatenate([rng.uniform(-0.3, 0.3, (300, 3)), rng.uniform(-10, 10, (300, 3))], 1)
+    m = make_model("ensemble", 6, 3, ModelConfig(hidden=(16, 16), members=4), seed=0)
+    m.fit(X, plant.accel(X[:, :3], X[:, 3:]), max_epochs=20)
+    return m
+
+
+def test_ukf_equals_the_kalman_filter_on_a_linear_gaussian_model(rng):
+    xs, zs, us = simulate_linear(300, rng)
+    zs[50:60] = np.nan  # predict only
+    ukf = UKF(linear_fx, 0.25, R, Q=Q, P0=0.1 * np.eye(3), cross_update=True)
+    kf = KalmanFilter(dim_x=3, dim_z=3)
+    kf.F, kf.B, kf.H, kf.Q, kf.R, kf.P, kf.x = A, B, np.eye(3), Q, R, 0.1 * np.eye(3), np.zeros(3)
+    for z, u in zip(zs, us):
+        x, P = ukf.step(u, z)
+        kf.predict(u=u)
+        if np.all(np.isfinite(z)):
+            kf.update(z)
+        np.testing.assert_allclose(x, kf.x.ravel(), rtol=0, atol=1e-8)
+        np.testing.assert_allclose(P, kf.P, rtol=0, atol=1e-8)
+    assert ukf.repairs == 0
+
+
+def test_a_partial_measurement_updates_the_present_subset(rng):
+    for cross in (True, False):
+        ukf = UKF(linear_fx, 0.25, R, Q=Q, P0=0.1 * np.eye(3) + 0.02, cross_update=cross)
+        ukf.predict(np.zeros(3))
+        x0, P0 = ukf.x.copy(), ukf.P.copy()
+        ukf.update(np.array([np.nan, np.nan, 0.5]))
+        assert ukf.nz == 1 and np.isfinite(ukf.nis)
+        # the measured component moves toward z by the scalar Kalman gain
+        k = P0[2, 2] / (P0[2, 2] + R[2, 2])
+        assert ukf.x[2] == pytest.approx(x0[2] + k * (0.5 - x0[2]), abs=1e-10)
+        if cross:
+            assert np.all(np.abs(ukf.x[:2] - x0[:2]) > 1e-6)  # correlated components follow
+        else:
+            np.testing.assert_allclose(ukf.x[:2], x0[:2], atol=1e-15)
+            np.testing.assert_allclose(ukf.P[:2, :2], P0[:2, :2], atol=1e-15)
+        assert np.all(np.linalg.eigvalsh(ukf.P) > 0)
+    ukf.update(np.full(3, np.nan))  # nothing measured: nothing changes
+    assert ukf.nz == 0 and np.isnan(ukf.nis)
+
+
+def test_the_repair_path_on_a_non_positive_definite_covariance():
+    ukf = UKF(linear_fx, 0.25, R, Q=Q)
+    ukf.kf.P = np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # eigenvalues 3, 1, -1
+    x, P = ukf.step(np.ones(3), np.array([0.1, 0.2, np.nan]))
+    assert ukf.repairs >= 1
+    assert np.all(np.isfinite(x)) and np.all(np.isfinite(P))
+    assert np.allclose(P, P.T) and np.all(np.linalg.eigvalsh(P) > 0)
+    ukf.kf.P = np.full((3, 3), np.nan)  # garbage: the last good state comes back, never NaN
+    before = ukf.repairs
+    x, P = ukf.step(np.ones(3), np.array([0.1, 0.2, 0.3]))
+    assert ukf.repairs > before and np.all(np.isfinite(x)) and np.all(np.isfinite(P))
+
+
+def test_nees_of_a_consistent_filter_falls_inside_its_bounds():
+    rng = np.random.default_rng(7)
+    xs, zs, us = simulate_linear(3000, rng)
+    ukf = UKF(linear_fx, 0.25, R, Q=Q, P0=1e-6 * np.eye(3))
+    est, nis_values = [], []
+    for u, z in zip(us, zs):
+        est.append(ukf.step(u, z))
+        nis_values.append(ukf.nis)
+    X = np.array([e[0] for e in est])
+    P = np.array([e[1] for e in est])
+    v = nees(xs, X, P)
+    lo, hi = chi2_bounds(3, 100)  # successive NEES are correlated: far fewer than 3000 independent draws
+    assert lo <= v.mean() <= hi
+    m = consistency(xs, X, P)
+    assert 0.93 <= m["nees_in_bounds"] <= 0.97  # 95% per step, +- sampling noise
+    nis = np.array([ukf_nis for ukf_nis in nis_values])
+    assert window_fraction(nis, 3, 20) >= 0.9
+    assert all(0.93 <= c <= 0.97 for c in m["coverage_2sigma"].values())
+
+
+def test_chi_square_bounds_are_the_textbook_ones():
+    assert chi2_bounds(3) == pytest.approx((0.216, 9.348), abs=1e-3)
+    lo, hi = chi2_bounds(3, 50)
+    assert (lo, hi) == pytest.approx((2.360, 3.716), abs=2e-3)  # chi2(0.025 | 0.975, 150) / 50
+
+
+def test_the_learned_process_propagates_every_sigma_point_in_one_call(model):
+    calls = []
+
+    class Counting:
+        x_scaler = model.x_scaler
+
+        def sample(self, X):
+            calls.append(X.shape)
+            return model.sample(X)
+
+    ctx = EstimatorContext(dt=0.25, R=np.diag([2.5e-5, 2.5e-5, 9e-6]), model=Counting(), floor_g=np.zeros(3))
+    est = make_estimator("ukf-learned-q", ctx)
+    x0 = np.array([0.1, 0.0, 0.05])
+    est.reset(x0, 1e-4 * np.eye(3))
+    u = np.array([5.0, -3.0, 2.0])
+    est.step(u, np.full(3, np.nan))
+    assert calls == [(7, 6)]  # 2n + 1 sigma points, one batched call
+    _, std = model.predict(np.concatenate([x0, u])[None])
+    np.testing.assert_allclose(est.process.last_std, std[0], rtol=1e-4)  # sigma at the estimate (sigma point 0)
+
+
+def test_learned_process_noise_is_the_model_variance_plus_floor(model):
+    floor = np.diag([1e-6, 2e-6, 3e-6])
+    proc = LearnedProcess(model, q="estimate", q_floor=floor, inflation=np.array([1.0, 2.0, 4.0]),
+                          dropout_inflation=np.array([10.0, 20.0, 40.0]))
+    sig = np.array([[0.1, 0.0, 0.05]] * 7) + 0.01 * np.arange(7)[:, None]
+    u = np.array([5.0, -3.0, 2.0])
+    nxt, Qk = proc(sig, 0.25, u)
+    X = np.concatenate([sig, np.broadcast_to(u, (7, 3))], 1)
+    mean, std = model.predict(X)
+    np.testing.assert_allclose(nxt, sig + 0.25 * mean, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(Qk, np.diag(0.25 ** 2 * np.array([1.0, 2.0, 4.0]) * std[0] ** 2) + floor, rtol=1e-4)
+    proc.missing = np.array([True, True, False])  # the DVL is out: its axes take the dropout scale
+    _, Qd = proc(sig, 0.25, u)
+    np.testing.assert_allclose(Qd, np.diag(0.25 ** 2 * np.array([10.0, 20.0, 4.0]) * std[0] ** 2) + floor, rtol=1e-4)
+    with pytest.raises(ValueError, match="q must be one of"):
+        LearnedProcess(model, q="magic")
+
+
+def test_every_estimator_is_registered_and_stays_finite(model, rng):
+    plant = Plant(dagon())
+    ctx = EstimatorContext(dt=plant.dt, R=np.diag([2.5e-5, 2.5e-5, 9e-6]), model=model, plant=plant)
+    assert set(ESTIMATORS.names()) >= {"ukf-learned-q", "ukf-fixed-q", "ukf-physics", "random-walk", "raw"}
+    nu = np.array([0.1, 0.0, 0.02])
+    for name in ESTIMATORS.names():
+        est = make_estimator(name, ctx)
+        est.reset(nu, 1e-3 * np.eye(3))
+        for k in range(30):
+            z = nu + 0.005 * rng.standard_normal(3)
+            if k % 4 == 0:
+                z[:2] = np.nan
+            x, P = est.step(np.array([5.0, 5.0, 0.0]), z)
+            assert np.all(np.isfinite(x)) and np.all(np.linalg.eigvalsh(P) > 0), name
+    raw = make_estimator("raw", ctx)
+    raw.reset(np.zeros(3), ctx.R)
+    raw.step(np.zeros(3), np.array([0.3, 0.2, 0.1]))
+    x, P = raw.step(np.zeros(3), np.array([np.nan, np.nan, 0.4]))
+    np.testing.assert_allclose(x, [0.3, 0.2, 0.4])
+    assert P[0, 0] > ctx.R[0, 0] and P[2, 2] == ctx.R[2, 2]
+    with pytest.raises(ValueError, match="needs a learned model"):
+        make_estimator("ukf-learned-q", EstimatorContext(dt=0.25, R=ctx.R))
+
+
+def test_the_q_grid_picks_the_process_noise_of_a_known_random_walk():
+    from estimation.tuning import G_GRID, tune_fixed_q
+    from experiments.estimate import Record
+
+    rng = np.random.default_rng(3)
+    dt, g_true = 0.25, G_GRID[5]
+    truth = np.cumsum(dt * g_true * rng.standard_normal((4000, 3)), 0)
+    Rm = np.diag([1e-4, 1e-4, 1e-4])
+    z = truth + 0.01 * rng.standard_normal((4000, 3))
+    rec = Record(dt * np.arange(4000), truth, np.zeros((4000, 3)), z, np.zeros(4000, bool), dt)
+    g = tune_fixed_q(rec, ["random-walk"], lambda n, gg, c: EstimatorContext(dt=dt, R=Rm, g=gg), warmup=10)
+    assert np.all(np.abs(np.log10(g["random-walk"]) - np.log10(g_true)) <= 0.36)  # within one grid step
+
+
+def test_estimate_command_on_the_real_log(tmp_path, dagon_csv, capsys):
+    out = tmp_path / "e"
+    args = ["estimate", "--source", "dagon", "--data", str(dagon_csv), "--duration", "60", "--calibration", "40",
+            "--dvl-dropout", "30:10", "--no-progress", "--out", str(out)]
+    assert main(args) == 0
+    s = json.loads((out / "summary.json").read_text())
+    for name in ("ukf-learned-q", "ukf-fixed-q", "ukf-physics", "random-walk"):
+        for key in ("rmse_u", "rmse_v", "rmse_r", "nees_mean", "nees_in_bounds", "nis_in_bounds", "coverage_2sigma", "repairs"):
+            assert key in s[name], (name, key)
+        assert s[name]["in_dropout"]["steps"] > 0 and s[name]["outside_dropout"]["steps"] > 0
+        assert s[name]["rmse_r"] < 0.01  # the gyro is there all along
+    header = (out / "timeseries.csv").read_text().splitlines()[0].split(",")
+    assert {"t", "dropout", "true_u", "z_u", "ukf-learned-q:u", "ukf-learned-q:std_u", "ukf-learned-q:nees"} <= set(header)
+    assert (out / "estimate.png").stat().st_size > 20_000
+    assert "ukf-learned-q" in capsys.readouterr().out
+    # the same command again: the finished run is kept, not redone
+    assert main(args) == 0
+    assert "finished earlier" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["estimate", "--dvl-dropout", "abc"], "--dvl-dropout: expected START:LENGTH"),
+    (["estimate", "--dvl-dropout", "10:-1"], "need START >= 0 and LENGTH > 0"),
+    (["estimate", "--estimator", "kalman"], "--estimator: unknown name 'kalman'"),
+    (["estimate", "--duration", "100", "--dvl-dropout", "200:20"], "beyond --duration 100"),
+    (["estimate", "--source", "sim", "--strategy", "lifo"], "unknown strategy 'lifo'"),
+])
+def test_estimate_bad_options(argv, message, capsys, tmp_path):
+    assert main(argv + ["--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()
