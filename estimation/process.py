@@ -31,6 +31,7 @@ class LearnedProcess:
         self.inflation = np.broadcast_to(np.asarray(inflation, dtype=float), (3,)).copy()  # [3]
         self.dropout_inflation = np.broadcast_to(np.asarray(dropout_inflation, dtype=float), (3,)).copy()  # [3]
         self.missing = np.zeros(3, bool)  # [3]: axes with no measurement this step (set by the filter)
+        self.bias = np.zeros(3)  # [3] an acceleration added to the model (the offset-free MPC's disturbance)
         self.q_floor = np.zeros((3, 3)) if q_floor is None else np.asarray(q_floor, dtype=float)
         self.weights = weights  # Wc of the sigma points, for q="sigma"
         self.last_std = np.full(3, np.nan)  # sigma(x_hat, u) of the last call [3]
@@ -46,7 +47,7 @@ class LearnedProcess:
         mean = F.mean(0)
         var = F.var(0)
         self.last_std = np.sqrt(var[0])
-        nxt = sigmas + dt * mean
+        nxt = sigmas + dt * (mean + self.bias)
         if self.q == "fixed":
             return nxt, None
         if self.q == "sigma" and self.weights is not None:

@@ -62,6 +62,7 @@ class TrackConfig:
     max_epochs: int | None = 20
     warmup: float = 60.0
     estimator: str = "ukf-learned-q"
+    excitation: float = 0.0  # s of open-loop random thruster levels at the start (and always until the first fit)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -138,7 +139,8 @@ def run_track(cfg: TrackConfig, progress: Callable[[int, int], None] | None = No
     if controller_hook is not None:
         controller = controller_hook(controller)
     # a learned controller with no prior drives the plant open loop until its first fit
-    excitation = excitation_signal(T, plant, cfg.seed) if (cfg.controller in LEARNED and cfg.prior == "none") else None
+    excite_steps = int(round(cfg.excitation / dt))
+    excitation = excitation_signal(T, plant, cfg.seed) if (cfg.controller in LEARNED and (cfg.prior == "none" or excite_steps)) else None
     R = scen.sensors.R
     estimator = make_estimator(cfg.estimator, EstimatorContext(dt=dt, R=R, model=model, plant=plant))
     estimator.reset(np.zeros(3), np.diag(np.diag(R)) * 4 + 1e-4 * np.eye(3))
@@ -158,6 +160,11 @@ def run_track(cfg: TrackConfig, progress: Callable[[int, int], None] | None = No
         z = sensors.measure(state.nu[0], k)
         events["nan_estimates"] += int(np.isnan(z).all())
         t_est = time.perf_counter()
+        # offset-free: the filter predicts with the disturbance the controller has estimated, or
+        # it would pull the estimate toward the uncorrected model and hide the miss from the controller
+        proc = getattr(estimator, "process", None)
+        if cfg.controller in LEARNED and hasattr(proc, "bias") and getattr(controller, "bias", None) is not None:
+            proc.bias = np.asarray(controller.bias, dtype=float).reshape(3)
         est, P = estimator.step(prev_cmd, z)
         cols["estimate_ms"][k] = 1e3 * (time.perf_counter() - t_est)
         cols["std_u"][k], cols["std_v"][k], cols["std_r"][k] = np.sqrt(np.diag(P))
@@ -172,7 +179,7 @@ def run_track(cfg: TrackConfig, progress: Callable[[int, int], None] | None = No
         refw = window(ref, t, cfg.horizon, dt)
         info = ControlInfo()
         t_act = time.perf_counter()
-        if excitation is not None and not learner.fitted:
+        if excitation is not None and (k < excite_steps or not learner.fitted):
             cmd, info.status = limits.clip(excitation[k], prev_cmd), "open-loop"
         else:
             try:

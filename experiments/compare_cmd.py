@@ -38,6 +38,9 @@ def add_parser(sub) -> None:
     p.add_argument("--duration", type=float, default=300.0)
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--uq", default="ensemble")
+    p.add_argument("--estimator", default="ukf-learned-q", help="the state every controller acts on (as auv track)")
+    p.add_argument("--prior", default="none", choices=["none", "dagon"], help="the learned model's start (as auv track)")
+    p.add_argument("--data", default=None, help="the real log for --prior dagon (default: $AUV_DAGON_CSV)")
     p.add_argument("--out", default="runs/compare")
     p.add_argument("--workers", type=int, default=2, help="local processes (0: inline)")
     p.add_argument("--scheduler", default=None, help="a Dask scheduler address")
@@ -71,16 +74,24 @@ def specs_from_args(args) -> list[TrackConfig]:
         scenarios.load(s).validate(args.duration)
     for s in strategies:
         STRATEGIES.get(s)
+    from estimation.estimators import ESTIMATORS
+
+    ESTIMATORS.get(args.estimator.lower())
+    data = None
+    if args.prior == "dagon":
+        from dynamics.data import resolve_path
+
+        data = str(resolve_path(args.data))
+    common = dict(uq=args.uq, reference=args.reference, duration=args.duration, estimator=args.estimator.lower(),
+                  prior=args.prior, data=data)
     out = []
     for scen in scen_names:
         for seed in seeds:
             for c in controllers:
                 for s in strategies:
-                    out.append(TrackConfig(controller=c, strategy=s, uq=args.uq, scenario=scen,
-                                           reference=args.reference, duration=args.duration, seed=seed))
+                    out.append(TrackConfig(controller=c, strategy=s, scenario=scen, seed=seed, **common))
             for b in baselines:
-                out.append(TrackConfig(controller=b, uq=args.uq, scenario=scen, reference=args.reference,
-                                       duration=args.duration, seed=seed))
+                out.append(TrackConfig(controller=b, scenario=scen, seed=seed, **common))
     return out
 
 

@@ -23,7 +23,7 @@ from dynamics.plant_params import PlantParams
 from dynamics.sensors import Sensors
 from dynamics.targets import MeasuredLearning
 from estimation.estimators import NEEDS_MODEL, TUNED, EstimatorContext, make_estimator
-from estimation.metrics import consistency
+from estimation.metrics import consistency, nees
 
 from .learning import build_learner
 
@@ -46,7 +46,7 @@ class EstimateConfig:
     params: str | None = None
     buffer: int = 100
     max_epochs: int | None = 20
-    calibration: float = 300.0  # seconds of the calibration record for the fixed-Q grid
+    calibration: float = 600.0  # seconds of the calibration record (the fixed-Q grid, the dropout scale)
     q_mode: str = "estimate"
     warmup: float = 30.0  # seconds left out of the metrics
 
@@ -188,8 +188,6 @@ def run_estimate(cfg: EstimateConfig, progress: Callable[[int, int], None] | Non
         for j, a in enumerate("uvr"):
             cols[f"{n}:{a}"] = r["x"][:, j]
             cols[f"{n}:std_{a}"] = np.sqrt(r["P"][:, j, j])
-        from estimation.metrics import nees
-
         cols[f"{n}:nees"] = nees(rec.truth, r["x"], r["P"])
         cols[f"{n}:nis"] = r["nis"]
         m = consistency(rec.truth, r["x"], r["P"], r["nis"], r["nz"], keep)

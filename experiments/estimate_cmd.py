@@ -34,7 +34,7 @@ def add_parser(sub) -> None:
                    help="online: learned along the record; pretrained: on the real log's first 60%% (dagon: tested on the rest)")
     p.add_argument("--dvl-dropout", default=None, help="START:LENGTH[,...] in s (default: 20 s at 30%%, 55%%, 80%% of the run; 'none')")
     p.add_argument("--duration", type=float, default=None, help="seconds (default: sim 600, dagon the whole log)")
-    p.add_argument("--calibration", type=float, default=300.0, help="seconds of the calibration record (fixed-Q grid)")
+    p.add_argument("--calibration", type=float, default=600.0, help="seconds of the calibration record (the Q grid and the dropout scale)")
     p.add_argument("--q-mode", default="estimate", choices=["estimate", "sigma"],
                    help="learned Q from the std at the estimate, or the spread through the sigma points")
     p.add_argument("--seed", default="0", help="one seed or a comma list")

@@ -46,6 +46,8 @@ def add_parser(sub) -> None:
     p.add_argument("--buffer", type=int, default=100)
     p.add_argument("--max-epochs", type=int, default=20, help="cap on epochs per retrain (real-time budget)")
     p.add_argument("--warmup", type=float, default=60.0, help="seconds left out of the RMSE")
+    p.add_argument("--excitation", type=float, default=0.0,
+                   help="seconds of open-loop random thruster levels first (always until the first fit with --prior none)")
     p.add_argument("--estimator", default="ukf-learned-q",
                    help=f"state the controller acts on ({', '.join(ESTIMATORS.names())})")
     p.add_argument("--no-progress", action="store_true")
@@ -61,6 +63,7 @@ def config_from_args(args) -> TrackConfig:
     require(args.rate_weight is None or args.rate_weight >= 0, f"--rate-weight must be >= 0 (got {args.rate_weight})")
     require(args.max_epochs >= 1, f"--max-epochs must be >= 1 (got {args.max_epochs})")
     require(0 <= args.warmup < args.duration, f"--warmup must be in [0, --duration) (got {args.warmup})")
+    require(0 <= args.excitation < args.duration, f"--excitation must be in [0, --duration) (got {args.excitation})")
     STRATEGIES.get(args.strategy)
     ESTIMATORS.get(args.estimator.lower())
     require(not STRATEGIES.get(args.strategy).offline, "--strategy offline has no online loop; pick an online strategy")
@@ -74,7 +77,8 @@ def config_from_args(args) -> TrackConfig:
                        params=args.params, reference=args.reference, duration=args.duration, seed=args.seed,
                        horizon=args.horizon, samples=args.samples, beta=args.beta, rate_weight=args.rate_weight, propagation=args.propagation,
                        prior=args.prior, data=args.data, buffer=args.buffer, max_epochs=args.max_epochs,
-                       warmup=args.warmup, estimator=args.estimator.lower())
+                       warmup=args.warmup, estimator=args.estimator.lower(),
+                       excitation=args.excitation)
 
 
 def run(args) -> int:
