@@ -12,7 +12,8 @@ from dynamics.models import ModelConfig, make_model
 from dynamics.plant import Plant
 from dynamics.plant_params import dagon
 from experiments.cli import main
-from experiments.closed_loop import TrackConfig, run_track, transition
+from dynamics.targets import transition
+from experiments.closed_loop import TrackConfig, run_track
 from mpc.base import Limits
 from mpc.mppi import CEM, MPPI
 from mpc.predictors import LearnedPredictor, PlantPredictor, fused_rollout, rollout
@@ -111,6 +112,20 @@ def test_short_closed_loop_stays_within_the_limits(controller):
         assert s["retrains"] > 0 and 0 < s["dataset_use"] <= 1
 
 
+def test_the_loop_acts_on_the_filter_estimate_or_on_the_raw_measurement():
+    common = dict(controller="linear", duration=45.0, warmup=30.0, horizon=8, buffer=40)
+    cols_f, s_f = run_track(TrackConfig(estimator="ukf-learned-q", **common))
+    cols_r, s_r = run_track(TrackConfig(estimator="raw", **common))
+    # before the first fit both see the same plant; the raw estimate is the measurement, the filter's is not
+    for cols in (cols_f, cols_r):
+        assert np.all(np.isfinite(cols["est_u"])) and np.all(np.isfinite(cols["std_u"])) and np.all(cols["std_u"] > 0)
+    err_f = np.sqrt(np.mean((cols_f["est_u"] - cols_f["u"]) ** 2))
+    err_r = np.sqrt(np.mean((cols_r["est_u"] - cols_r["u"]) ** 2))
+    assert err_r == pytest.approx(0.005, rel=0.15)  # the DVL noise
+    assert err_f < err_r  # the filter removes part of it
+    assert s_f["config"]["estimator"] == "ukf-learned-q" and s_f["estimate_ms_median"] > 0
+
+
 def test_injected_solver_failure_falls_back_and_is_counted():
     class Flaky:
         def __init__(self, inner):
@@ -168,6 +183,7 @@ def test_track_command_writes_its_files_and_is_reproducible(tmp_path, capsys):
      (["track", "--scenario", "storm"], "unknown scenario 'storm'"),
      (["track", "--reference", "zigzag"], "unknown reference 'zigzag'"),
      (["track", "--horizon", "0"], "--horizon must be >= 1"),
+     (["track", "--estimator", "kalman"], "unknown estimator 'kalman'"),
      (["track", "--scenario", "thruster-degradation", "--duration", "100"], "beyond the duration 100 s")])
 def test_track_bad_options(argv, message, capsys, tmp_path):
     assert main(argv + ["--out", str(tmp_path / "o")]) == 2
