@@ -65,8 +65,10 @@ class Record:
 
 
 def default_dropouts(duration: float) -> tuple[tuple[float, float], ...]:
-    """Three 20 s DVL dropouts at 30%, 55% and 80% of the run."""
-    return tuple((round(f * duration, 1), 20.0) for f in (0.3, 0.55, 0.8))
+    """Three 20 s DVL dropouts at 30%, 55% and 80% of the run (shorter in a run under 200 s, so
+    that they stay apart)."""
+    length = min(20.0, round(duration / 10, 1))
+    return tuple((round(f * duration, 1), length) for f in (0.3, 0.55, 0.8))
 
 
 def make_record(cfg: EstimateConfig, plant: Plant, seed: int, duration: float | None = None) -> Record:
