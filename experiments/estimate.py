@@ -71,6 +71,12 @@ def default_dropouts(duration: float) -> tuple[tuple[float, float], ...]:
     return tuple((round(f * duration, 1), length) for f in (0.3, 0.55, 0.8))
 
 
+def calibration_dropouts(duration: float) -> tuple[tuple[float, float], ...]:
+    """The calibration record's DVL dropouts: 20 s every 60 s from 60 s on (more dropouts than a
+    test record has, so that the dropout scale is estimated from several)."""
+    return tuple((float(s), 20.0) for s in np.arange(60.0, duration - 20.0 + 1e-9, 60.0)) or default_dropouts(duration)
+
+
 def make_record(cfg: EstimateConfig, plant: Plant, seed: int, duration: float | None = None) -> Record:
     scen = scenarios.load(cfg.scenario)
     dt = plant.dt
@@ -158,11 +164,12 @@ def run_estimate(cfg: EstimateConfig, progress: Callable[[int, int], None] | Non
     names = tuple(cfg.estimators)
     needs_model = any(n in NEEDS_MODEL for n in names)
     # the fixed Q (and the learned Q's floor and scale): a grid on a calibration record (seed + 1000,
-    # its own dropouts), the model learned along it too
+    # a dropout every 60 s), the model learned along it too
     g: dict[str, np.ndarray] = {}
     tuned = [n for n in names if n in TUNED]
     if tuned:
-        cal = make_record(cfg, plant, cfg.seed + 1000, duration=cfg.calibration)
+        cal = make_record(replace(cfg, dvl_dropouts=calibration_dropouts(cfg.calibration)), plant, cfg.seed + 1000,
+                          duration=cfg.calibration)
         cstream = make_stream(cfg, cfg.seed + 1000) if any(n in NEEDS_MODEL for n in tuned) else None
 
         def context(name, gg, c):
