@@ -53,6 +53,7 @@ class EstimatorContext:
     beta: float = 2.0
     kappa: float = 0.0
     cross_update: bool = False  # False: a partial measurement corrects only its own components
+    central_mean: bool = False  # the predicted mean from the central sigma point (estimation.ukf)
 
     def Q(self, g=None) -> np.ndarray:
         g = self.g if g is None else np.asarray(g, dtype=float)
@@ -82,7 +83,7 @@ class _UKFEstimator:
         self.fallback = RandomWalk()
         self.Q_fixed = ctx.Q() if Q is None else Q
         self.ukf = UKF(self._fx, ctx.dt, ctx.R, Q=self.Q_fixed, alpha=ctx.alpha, beta=ctx.beta, kappa=ctx.kappa,
-                       cross_update=ctx.cross_update)
+                       cross_update=ctx.cross_update, central_mean=ctx.central_mean)
         if isinstance(process, LearnedProcess):
             process.weights = self.ukf.kf.Wc
 

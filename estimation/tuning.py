@@ -9,7 +9,7 @@ filters replaces a len(G_GRID)^3 grid. The RMSE is taken outside the record's DV
 
 The learned variance is an uncalibrated signal; its scale on steps with no measurement of an axis,
 c [3] (Q = diag(c dt^2 sigma^2) + Q_floor there), is the smallest of C_GRID whose 2-sigma band
-covers the truth on 95% of the calibration record's dropout steps, per axis (variance calibration,
+covers the truth on 90% of the calibration record's dropout steps, per axis (variance calibration,
 as temperature scaling is for classifiers). On measured steps the scale is 1.
 """
 
@@ -23,7 +23,7 @@ from .estimators import make_estimator
 
 G_GRID = tuple(float(x) for x in np.logspace(-3.5, -1, 8))  # m/s^2 (rad/s^2 for r)
 C_GRID = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)  # inflation of the learned variance
-COVERAGE = 0.95  # the target on the calibration record (above the 0.9 asked of the test record)
+COVERAGE = 0.9
 
 
 def tune_fixed_q(record, names: list[str], context: Callable[[str, np.ndarray], object], stream=None,

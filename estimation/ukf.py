@@ -5,6 +5,10 @@ State x [3] = (u, v, r); covariance P [3, 3]. The process model maps all 2n+1 si
 point). A measurement z [3] may hold NaN where a sensor gave nothing: the update uses the present
 subset (its rows of R and of the identity measurement map), or is skipped when nothing is there.
 
+``central_mean``: the predicted mean is the central sigma point's image and P the weighted spread of
+the images about it (instead of the weighted mean of the images): for a learned model, whose
+extrapolation a wide P would average in, the prediction stays where the model knows.
+
 After every predict and update P is symmetrised; a square root that fails is repaired (jitter, then
 eigenvalue clipping), and every repair is counted in ``repairs``. A non-finite result restores the
 last good (x, P) and counts a repair: the filter never raises on bad numbers and never returns NaN.
@@ -73,7 +77,8 @@ class UKF:
 
     def __init__(self, fx: Callable, dt: float, R: np.ndarray, Q: np.ndarray | None = None,
                  x0=(0.0, 0.0, 0.0), P0: np.ndarray | None = None,
-                 alpha: float = 0.5, beta: float = 2.0, kappa: float = 0.0, cross_update: bool = True) -> None:
+                 alpha: float = 0.5, beta: float = 2.0, kappa: float = 0.0, cross_update: bool = True,
+                 central_mean: bool = False) -> None:
         self.sqrt = RobustSqrt()
         points = MerweScaledSigmaPoints(3, alpha=alpha, beta=beta, kappa=kappa, sqrt_method=self.sqrt)
         self._fx = fx
@@ -90,6 +95,7 @@ class UKF:
         self.nis: float = float("nan")  # of the last update (NaN when it had no measurement)
         self.nz = 0  # measurements in the last update
         self.cross_update = bool(cross_update)
+        self.central_mean = bool(central_mean)
 
     @property
     def x(self) -> np.ndarray:
@@ -125,7 +131,11 @@ class UKF:
         try:
             kf.compute_process_sigmas(self.dt, u=np.asarray(u, dtype=float))
             Q = self.Q if self._step_Q is None else self._step_Q
-            kf.x, kf.P = unscented_transform(kf.sigmas_f, kf.Wm, kf.Wc, Q)
+            if self.central_mean:  # the mean from the central point, the spread about it
+                d = kf.sigmas_f - kf.sigmas_f[0]
+                kf.x, kf.P = kf.sigmas_f[0].copy(), (kf.Wc[:, None] * d).T @ d + Q
+            else:
+                kf.x, kf.P = unscented_transform(kf.sigmas_f, kf.Wm, kf.Wc, Q)
         except (np.linalg.LinAlgError, ValueError, FloatingPointError):
             kf.x, kf.P = x_old, P_old
             self._bad += 1

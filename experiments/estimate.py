@@ -48,6 +48,7 @@ class EstimateConfig:
     max_epochs: int | None = 20
     calibration: float = 600.0  # seconds of the calibration record (the fixed-Q grid, the dropout scale)
     q_mode: str = "estimate"
+    central_mean: bool = True  # the UKF's predicted mean from the central sigma point (estimation.ukf)
     warmup: float = 30.0  # seconds left out of the metrics
 
     def to_dict(self) -> dict:
@@ -176,14 +177,16 @@ def run_estimate(cfg: EstimateConfig, progress: Callable[[int, int], None] | Non
             cm = cstream.learner.model if cstream else None
             if name == "ukf-learned-q":
                 return EstimatorContext(dt=plant.dt, R=R, model=cm, plant=plant, q_mode=cfg.q_mode, dropout_inflation=c,
+                                        central_mean=cfg.central_mean,
                                         **({} if gg is None else {"floor_g": gg}))
-            return EstimatorContext(dt=plant.dt, R=R, model=cm, plant=plant, g=gg)
+            return EstimatorContext(dt=plant.dt, R=R, model=cm, plant=plant, g=gg, central_mean=cfg.central_mean)
 
         g = tune_fixed_q(cal, tuned, context, cstream, warmup=cfg.warmup)
     rec = make_record(cfg, plant, cfg.seed)
     stream = make_stream(cfg, cfg.seed) if needs_model else None
     model = stream.learner.model if stream else None
     filters = {n: make_estimator(n, EstimatorContext(dt=plant.dt, R=R, model=model, plant=plant, q_mode=cfg.q_mode,
+                                                     central_mean=cfg.central_mean,
                                                      **tuned_kwargs(n, g)))
                for n in names}
     res = run_filters(rec, filters, stream, progress)

@@ -37,6 +37,8 @@ def add_parser(sub) -> None:
     p.add_argument("--calibration", type=float, default=600.0, help="seconds of the calibration record (the Q grid and the dropout scale)")
     p.add_argument("--q-mode", default="estimate", choices=["estimate", "sigma"],
                    help="learned Q from the std at the estimate, or the spread through the sigma points")
+    p.add_argument("--ut-mean", action="store_true",
+                   help="the UKF's predicted mean as the weighted mean of the images (default: the central image)")
     p.add_argument("--seed", default="0", help="one seed or a comma list")
     p.add_argument("--data", default=None, help="the real log (default: $AUV_DAGON_CSV)")
     p.add_argument("--params", default=None, help="plant parameter file (default: the calibrated Dagon set)")
@@ -82,7 +84,8 @@ def configs_from_args(args) -> list[EstimateConfig]:
             require(s < args.duration, f"--dvl-dropout: a window starts at {s:g} s, beyond --duration {args.duration:g}")
     return [EstimateConfig(source=args.source, scenario=args.scenario, estimators=tuple(names), strategy=args.strategy.lower(),
                            uq=args.uq, model=args.model, dvl_dropouts=drop, duration=args.duration, seed=s, data=data,
-                           params=args.params, calibration=args.calibration, q_mode=args.q_mode)
+                           params=args.params, calibration=args.calibration, q_mode=args.q_mode,
+                           central_mean=not args.ut_mean)
             for s in int_list("--seed", args.seed)]
 
 

@@ -50,10 +50,11 @@ def model():
     return m
 
 
-def test_ukf_equals_the_kalman_filter_on_a_linear_gaussian_model(rng):
+@pytest.mark.parametrize("central_mean", [False, True])
+def test_ukf_equals_the_kalman_filter_on_a_linear_gaussian_model(rng, central_mean):
     xs, zs, us = simulate_linear(300, rng)
     zs[50:60] = np.nan  # predict only
-    ukf = UKF(linear_fx, 0.25, R, Q=Q, P0=0.1 * np.eye(3), cross_update=True)
+    ukf = UKF(linear_fx, 0.25, R, Q=Q, P0=0.1 * np.eye(3), cross_update=True, central_mean=central_mean)
     kf = KalmanFilter(dim_x=3, dim_z=3)
     kf.F, kf.B, kf.H, kf.Q, kf.R, kf.P, kf.x = A, B, np.eye(3), Q, R, 0.1 * np.eye(3), np.zeros(3)
     for z, u in zip(zs, us):
