@@ -1,7 +1,8 @@
 """Estimators by name, behind one protocol: ``reset(x0, P0)``, ``step(u, z) -> (x [3], P [3, 3])``.
 
 - ``ukf-learned-q`` (the mission): the learned mean as process model, Q_k = diag(c dt^2 sigma^2) + Q_floor
-  from the ensemble's own predicted std (``q="sigma"``: the spread through the sigma points), c
+  from the ensemble's own predicted std at the estimate (or, with ``q_mode="sigma"``, the spread
+  through the sigma points), c
   larger on an axis with no measurement this step (``estimation.process``);
 - ``ukf-fixed-q``: the learned mean with a fixed Q (chosen by ``estimation.tuning`` on a calibration run);
 - ``ukf-physics``: the calibrated plant as process model, fixed Q;

@@ -3,8 +3,8 @@
 - ``LearnedProcess``: nu + dt * mean_e F_e(nu, u) with the online-learned model; all sigma points
   through every member in one batched call. Its Q is its own: ``q="estimate"`` gives
   diag(c dt^2 sigma^2(x_hat, u)) + Q_floor with sigma the members' std at the estimate (the mean
-  sigma point); ``q="sigma"`` the members' variance averaged over the sigma points with the UT
-  weights (the spread pushed through the sigma points); ``q="fixed"`` returns None (the filter's Q).
+  sigma point); ``q="sigma"`` the members' variance averaged over the sigma points with the
+  positive UT covariance weights (the outer points; the spread pushed through the sigma points); ``q="fixed"`` returns None (the filter's Q).
   c [3] is ``inflation`` on an axis that is measured this step and ``dropout_inflation`` on one
   that is not: the model's error is correlated in time, so over a run of steps with no correction
   it adds up faster than a white per-step variance says; the scale is calibrated

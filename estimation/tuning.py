@@ -10,7 +10,10 @@ filters replaces a len(G_GRID)^3 grid. The RMSE is taken outside the record's DV
 The learned variance is an uncalibrated signal; its scale on steps with no measurement of an axis,
 c [3] (Q = diag(c dt^2 sigma^2) + Q_floor there), is the smallest of C_GRID whose 2-sigma band
 covers the truth on 90% of the calibration record's dropout steps, per axis (variance calibration,
-as temperature scaling is for classifiers). On measured steps the scale is 1.
+as temperature scaling is for classifiers). On measured steps the scale is 1. The c candidates
+run in the same pass as the floor grid, so they use the default floor (estimators.DEFAULT_FLOOR_G),
+not the floor that pass picks; the two are close on the Dagon records, and the coverage reported
+by ``auv estimate`` is measured on the test record with the pair actually used.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import numpy as np
 
 from .estimators import make_estimator
 
-G_GRID = tuple(float(x) for x in np.logspace(-3.5, -1, 8))  # m/s^2 (rad/s^2 for r)
+G_GRID = tuple(float(x) for x in np.logspace(-3.5, -1, 15))  # m/s^2 (rad/s^2 for r), steps of 1.5x
 C_GRID = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)  # inflation of the learned variance
 COVERAGE = 0.9
 
@@ -48,15 +51,15 @@ def tune_fixed_q(record, names: list[str], context: Callable[[str, np.ndarray], 
         out[n] = np.asarray(grid)[np.argmin(rmse, 0)]
     if learned:
         out["dropout_inflation"] = np.full(3, C_GRID[-1])
-        inside = (record.t >= warmup) & record.dropout
-        if inside.any():
-            for j in range(3):
-                for i, c in enumerate(C_GRID):
-                    r = res[f"c@{i}"]
-                    e = np.abs(r["x"][inside, j] - record.truth[inside, j])
-                    if np.mean(e <= 2 * np.sqrt(r["P"][inside, j, j])) >= COVERAGE:
-                        out["dropout_inflation"][j] = c
-                        break
-        else:
-            out["dropout_inflation"] = np.ones(3)
+        for j in range(3):
+            inside = (record.t >= warmup) & ~np.isfinite(record.z[:, j])  # steps where axis j is not measured
+            if not inside.any():  # never missing on this record (the gyro): the scale is never used
+                out["dropout_inflation"][j] = 1.0
+                continue
+            for i, c in enumerate(C_GRID):
+                r = res[f"c@{i}"]
+                e = np.abs(r["x"][inside, j] - record.truth[inside, j])
+                if np.mean(e <= 2 * np.sqrt(r["P"][inside, j, j])) >= COVERAGE:
+                    out["dropout_inflation"][j] = c
+                    break
     return out

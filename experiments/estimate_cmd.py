@@ -7,6 +7,7 @@ DIR/table.csv give mean ± std over the seeds. Prints the table.
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -32,7 +33,8 @@ def add_parser(sub) -> None:
     p.add_argument("--uq", default="ensemble")
     p.add_argument("--model", default="online", choices=list(MODES),
                    help="online: learned along the record; pretrained: on the real log's first 60%% (dagon: tested on the rest)")
-    p.add_argument("--dvl-dropout", default=None, help="START:LENGTH[,...] in s (default: 20 s at 30%%, 55%%, 80%% of the run; 'none')")
+    p.add_argument("--dvl-dropout", default=None,
+                   help="START:LENGTH[,...] in s (default: the scenario's, else 20 s at 30%%, 55%%, 80%% of the run; 'none')")
     p.add_argument("--duration", type=float, default=None, help="seconds (default: sim 600, dagon the whole log)")
     p.add_argument("--calibration", type=float, default=600.0, help="seconds of the calibration record (the Q grid and the dropout scale)")
     p.add_argument("--q-mode", default="estimate", choices=["estimate", "sigma"],
@@ -65,8 +67,12 @@ def parse_dropouts(text: str | None) -> tuple[tuple[float, float], ...] | None:
 
 
 def configs_from_args(args) -> list[EstimateConfig]:
-    require(args.duration is None or args.duration > 0, f"--duration must be > 0 (got {args.duration})")
-    require(args.calibration > 0, f"--calibration must be > 0 (got {args.calibration})")
+    require(args.duration is None or (math.isfinite(args.duration) and args.duration > 0),
+            f"--duration must be a finite number > 0 (got {args.duration})")
+    require(math.isfinite(args.calibration) and args.calibration > 0,
+            f"--calibration must be a finite number > 0 (got {args.calibration})")
+    seeds = int_list("--seed", args.seed)
+    require(all(s >= 0 for s in seeds), f"--seed: seeds must be >= 0 (got {args.seed})")
     names = name_list("--estimator", args.estimator, ESTIMATORS.names())
     STRATEGIES.get(args.strategy)
     require(not STRATEGIES.get(args.strategy).offline, "--strategy offline has no online loop; pick an online strategy")
@@ -79,14 +85,17 @@ def configs_from_args(args) -> list[EstimateConfig]:
 
         data = str(resolve_path(args.data))
     drop = parse_dropouts(args.dvl_dropout)
-    if drop and args.duration:
+    if drop is None and scen.sensors.dvl_dropouts:
+        drop = tuple(scen.sensors.dvl_dropouts)  # the scenario's own windows
+    horizon = args.duration or (600.0 if args.source == "sim" else None)
+    if drop and horizon:
         for s, _ in drop:
-            require(s < args.duration, f"--dvl-dropout: a window starts at {s:g} s, beyond --duration {args.duration:g}")
+            require(s < horizon, f"--dvl-dropout: a window starts at {s:g} s, beyond the run's {horizon:g} s (--duration)")
     return [EstimateConfig(source=args.source, scenario=args.scenario, estimators=tuple(names), strategy=args.strategy.lower(),
                            uq=args.uq, model=args.model, dvl_dropouts=drop, duration=args.duration, seed=s, data=data,
                            params=args.params, calibration=args.calibration, q_mode=args.q_mode,
                            central_mean=not args.ut_mean)
-            for s in int_list("--seed", args.seed)]
+            for s in seeds]
 
 
 def run(args) -> int:

@@ -227,7 +227,11 @@ def test_estimate_command_on_the_real_log(tmp_path, dagon_csv, capsys):
     (["estimate", "--dvl-dropout", "abc"], "--dvl-dropout: expected START:LENGTH"),
     (["estimate", "--dvl-dropout", "10:-1"], "need START >= 0 and LENGTH > 0"),
     (["estimate", "--estimator", "kalman"], "--estimator: unknown name 'kalman'"),
-    (["estimate", "--duration", "100", "--dvl-dropout", "200:20"], "beyond --duration 100"),
+    (["estimate", "--duration", "100", "--dvl-dropout", "200:20"], "beyond the run's 100 s"),
+    (["estimate", "--dvl-dropout", "700:20"], "beyond the run's 600 s"),
+    (["estimate", "--seed", "-1"], "--seed: seeds must be >= 0"),
+    (["estimate", "--duration", "inf"], "--duration must be a finite number > 0"),
+    (["estimate", "--calibration", "nan"], "--calibration must be a finite number > 0"),
     (["estimate", "--source", "sim", "--strategy", "lifo"], "unknown strategy 'lifo'"),
 ])
 def test_estimate_bad_options(argv, message, capsys, tmp_path):
