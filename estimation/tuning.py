@@ -23,6 +23,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .estimators import make_estimator
+from .runner import run_filters
 
 G_GRID = tuple(float(x) for x in np.logspace(-3.5, -1, 15))  # m/s^2 (rad/s^2 for r), steps of 1.5x
 C_GRID = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)  # inflation of the learned variance
@@ -32,8 +33,6 @@ COVERAGE = 0.9
 def tune_fixed_q(record, names: list[str], context: Callable[[str, np.ndarray], object], stream=None,
                  warmup: float = 30.0, grid=G_GRID) -> dict[str, np.ndarray]:
     """{estimator name: g [3]} minimising the per-axis RMSE after ``warmup`` s on ``record``."""
-    from experiments.estimate import run_filters
-
     filters = {f"{n}@{i}": make_estimator(n, context(n, np.full(3, g), 1.0)) for n in names for i, g in enumerate(grid)}
     learned = "ukf-learned-q" in names
     if learned:

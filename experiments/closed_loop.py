@@ -143,7 +143,7 @@ def run_track(cfg: TrackConfig, progress: Callable[[int, int], None] | None = No
     excitation = excitation_signal(T, plant, cfg.seed) if (cfg.controller in LEARNED and (cfg.prior == "none" or excite_steps)) else None
     R = scen.sensors.R
     estimator = make_estimator(cfg.estimator, EstimatorContext(dt=dt, R=R, model=model, plant=plant))
-    estimator.reset(np.zeros(3), np.diag(np.diag(R)) * 4 + 1e-4 * np.eye(3))
+    estimator.reset(np.zeros(3), 4 * R + 1e-4 * np.eye(3))
 
     cols = {k: np.full(T, np.nan) for k in
             ("t", "ref_u", "ref_v", "ref_r", "u", "v", "r", "est_u", "est_v", "est_r", "n1", "n2", "n3",

@@ -24,6 +24,7 @@ from dynamics.sensors import Sensors
 from dynamics.targets import MeasuredLearning
 from estimation.estimators import NEEDS_MODEL, TUNED, EstimatorContext, make_estimator
 from estimation.metrics import consistency, nees
+from estimation.runner import Record, run_filters
 
 from .learning import build_learner
 
@@ -53,16 +54,6 @@ class EstimateConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-@dataclass
-class Record:
-    t: np.ndarray
-    truth: np.ndarray
-    n: np.ndarray
-    z: np.ndarray
-    dropout: np.ndarray  # [T] bool: inside a DVL dropout window
-    dt: float
 
 
 def default_dropouts(duration: float) -> tuple[tuple[float, float], ...]:
@@ -111,30 +102,6 @@ def make_record(cfg: EstimateConfig, plant: Plant, seed: int, duration: float | 
     return Record(t, truth, n, z, dropout, dt)
 
 
-def run_filters(rec: Record, filters: dict[str, object], stream: MeasuredLearning | None,
-                progress: Callable[[int, int], None] | None = None) -> dict[str, dict[str, np.ndarray]]:
-    """Step every filter along the record (and the learner, if any) -> per filter x [T, 3],
-    P [T, 3, 3], nis [T], nz [T]."""
-    T = len(rec.t)
-    out = {k: {"x": np.zeros((T, 3)), "P": np.zeros((T, 3, 3)), "nis": np.full(T, np.nan), "nz": np.zeros(T, int)}
-           for k in filters}
-    z0 = np.nan_to_num(rec.z[0])
-    for f in filters.values():
-        f.reset(z0, np.diag(np.where(np.isfinite(rec.z[0]), 4 * np.diag(f.ctx.R), 0.04)))
-    for k in range(T):
-        u = rec.n[k - 1] if k > 0 else np.zeros(3)
-        for name, f in filters.items():
-            x, P = (f.x.copy(), f.P.copy()) if k == 0 else f.step(u, rec.z[k])
-            o = out[name]
-            o["x"][k], o["P"][k], o["nis"][k], o["nz"][k] = x, P, getattr(f, "nis", np.nan), getattr(f, "nz", 0)
-        if stream is not None:
-            stream.push_measurement(rec.z[k])
-            stream.push_command(rec.n[k])
-        if progress is not None:
-            progress(k + 1, T)
-    return out
-
-
 def make_stream(cfg: EstimateConfig, seed: int) -> MeasuredLearning:
     train_rows = None
     prior = "none"
@@ -147,12 +114,15 @@ def make_stream(cfg: EstimateConfig, seed: int) -> MeasuredLearning:
     return MeasuredLearning(learner, PlantParams.load(cfg.params).dt, warm=not learner.fitted)
 
 
-def tuned_kwargs(name: str, g: dict) -> dict:
-    if name not in g:
-        return {}
-    if name == "ukf-learned-q":
-        return {"floor_g": g[name], "dropout_inflation": g.get("dropout_inflation", np.ones(3))}
-    return {"g": g[name]}
+def filter_context(cfg: EstimateConfig, plant: Plant, model, name: str, g=None, c=None) -> EstimatorContext:
+    """The context of estimator ``name``: g [3] its fixed Q (the floor for ``ukf-learned-q``), c [3]
+    the learned filter's dropout scale; None keeps the defaults."""
+    kw: dict = {"q_mode": cfg.q_mode, "central_mean": cfg.central_mean}
+    if g is not None:
+        kw["floor_g" if name == "ukf-learned-q" else "g"] = g
+    if c is not None and name == "ukf-learned-q":
+        kw["dropout_inflation"] = c
+    return EstimatorContext(dt=plant.dt, R=scenarios.load(cfg.scenario).sensors.R, model=model, plant=plant, **kw)
 
 
 def run_estimate(cfg: EstimateConfig, progress: Callable[[int, int], None] | None = None) -> tuple[dict, dict]:
@@ -160,8 +130,6 @@ def run_estimate(cfg: EstimateConfig, progress: Callable[[int, int], None] | Non
     from estimation.tuning import G_GRID, tune_fixed_q
 
     plant = Plant(PlantParams.load(cfg.params))
-    scen = scenarios.load(cfg.scenario)
-    R = scen.sensors.R
     names = tuple(cfg.estimators)
     needs_model = any(n in NEEDS_MODEL for n in names)
     # the fixed Q (and the learned Q's floor and scale): a grid on a calibration record (seed + 1000,
@@ -174,20 +142,13 @@ def run_estimate(cfg: EstimateConfig, progress: Callable[[int, int], None] | Non
         cstream = make_stream(cfg, cfg.seed + 1000) if any(n in NEEDS_MODEL for n in tuned) else None
 
         def context(name, gg, c):
-            cm = cstream.learner.model if cstream else None
-            if name == "ukf-learned-q":
-                return EstimatorContext(dt=plant.dt, R=R, model=cm, plant=plant, q_mode=cfg.q_mode, dropout_inflation=c,
-                                        central_mean=cfg.central_mean,
-                                        **({} if gg is None else {"floor_g": gg}))
-            return EstimatorContext(dt=plant.dt, R=R, model=cm, plant=plant, g=gg, central_mean=cfg.central_mean)
+            return filter_context(cfg, plant, cstream.learner.model if cstream else None, name, gg, c)
 
         g = tune_fixed_q(cal, tuned, context, cstream, warmup=cfg.warmup)
     rec = make_record(cfg, plant, cfg.seed)
     stream = make_stream(cfg, cfg.seed) if needs_model else None
     model = stream.learner.model if stream else None
-    filters = {n: make_estimator(n, EstimatorContext(dt=plant.dt, R=R, model=model, plant=plant, q_mode=cfg.q_mode,
-                                                     central_mean=cfg.central_mean,
-                                                     **tuned_kwargs(n, g)))
+    filters = {n: make_estimator(n, filter_context(cfg, plant, model, n, g.get(n), g.get("dropout_inflation")))
                for n in names}
     res = run_filters(rec, filters, stream, progress)
     cols = {"t": rec.t, "dropout": rec.dropout.astype(int)}

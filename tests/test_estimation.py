@@ -191,7 +191,7 @@ def test_every_estimator_is_registered_and_stays_finite(model, rng):
 
 def test_the_q_grid_picks_the_process_noise_of_a_known_random_walk():
     from estimation.tuning import G_GRID, tune_fixed_q
-    from experiments.estimate import Record
+    from estimation.runner import Record
 
     rng = np.random.default_rng(3)
     dt, g_true = 0.25, G_GRID[5]

@@ -1,0 +1,50 @@
+"""Filters side by side along a sensor record, with the model learned along it.
+
+A :class:`Record` holds the truth nu [T, 3], the thruster inputs n [T, 3] (n_k held over step k) and
+the measurements z [T, 3] (NaN where missing) at period dt. At each step every filter predicts under
+n_{k-1} and updates with z_k; then the learner gets the transition of step k - 3 from the
+measurements (never from an estimate).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from dynamics.targets import MeasuredLearning
+
+
+@dataclass
+class Record:
+    t: np.ndarray
+    truth: np.ndarray
+    n: np.ndarray
+    z: np.ndarray
+    dropout: np.ndarray  # [T] bool: inside a DVL dropout window
+    dt: float
+
+
+def run_filters(rec: Record, filters: dict[str, object], stream: MeasuredLearning | None,
+                progress: Callable[[int, int], None] | None = None) -> dict[str, dict[str, np.ndarray]]:
+    """Step every filter along the record (and the learner, if any) -> per filter x [T, 3],
+    P [T, 3, 3], nis [T], nz [T]."""
+    T = len(rec.t)
+    out = {k: {"x": np.zeros((T, 3)), "P": np.zeros((T, 3, 3)), "nis": np.full(T, np.nan), "nz": np.zeros(T, int)}
+           for k in filters}
+    z0 = np.nan_to_num(rec.z[0])
+    for f in filters.values():
+        f.reset(z0, np.diag(np.where(np.isfinite(rec.z[0]), 4 * np.diag(f.ctx.R), 0.04)))
+    for k in range(T):
+        u = rec.n[k - 1] if k > 0 else np.zeros(3)
+        for name, f in filters.items():
+            x, P = (f.x.copy(), f.P.copy()) if k == 0 else f.step(u, rec.z[k])
+            o = out[name]
+            o["x"][k], o["P"][k], o["nis"][k], o["nz"][k] = x, P, getattr(f, "nis", np.nan), getattr(f, "nz", 0)
+        if stream is not None:
+            stream.push_measurement(rec.z[k])
+            stream.push_command(rec.n[k])
+        if progress is not None:
+            progress(k + 1, T)
+    return out
