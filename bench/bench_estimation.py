@@ -1,6 +1,6 @@
 """Step time of the filters (predict + update) on one thread, against filterpy's stock UKF, in one run.
 
-    python bench/bench_estimation.py [--steps 2000] [--members 10]
+    python bench/bench_estimation.py [--steps 2000] [--members 10] [--out runs/bench/estimation.json]
 
 An ensemble (E members, 2x32) is trained on a simulated log of the calibrated plant; each filter
 then runs along the log's measurements (every 5th step without the DVL). Timed per step:
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--members", type=int, default=10)
-    ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument("--out", default="runs/bench/estimation.json")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     plant = Plant(dagon())
@@ -88,8 +88,10 @@ def main(argv=None) -> int:
         med = float(np.median(t))
         out[name] = {"median_ms": med, "p95_ms": float(np.percentile(t, 95)), "speedup_vs_stock": base / med}
         print(f"{name:<42} {med:>10.3f} {np.percentile(t, 95):>8.3f} {base / med:>17.2f}x")
-    if a.json:
-        Path(a.json).write_text(json.dumps(out, indent=2) + "\n")
+    p = Path(a.out)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {p}")
     return 0
 
 
