@@ -46,10 +46,11 @@ class Offer:
 class MeasuredLearning:
     """Feeds an :class:`OnlineLearner` from measurements. With ``warm`` (a model with no prior), the
     first ``capacity`` points fill the buffer and one long fit (up to 500 epochs, not capped by the
-    real-time budget) starts the model; after that each point goes to the strategy."""
+    real-time budget) starts the model; after that each point goes to the strategy. ``anchor`` > 0
+    then pulls the later fits toward the weights of that first fit (``Trainer.set_anchor``)."""
 
-    def __init__(self, learner: OnlineLearner, dt: float, warm: bool) -> None:
-        self.learner, self.dt, self.warm = learner, float(dt), bool(warm)
+    def __init__(self, learner: OnlineLearner, dt: float, warm: bool, anchor: float = 0.0) -> None:
+        self.learner, self.dt, self.warm, self.anchor = learner, float(dt), bool(warm), float(anchor)
         self.z_hist: list = []
         self.cmd_hist: list = []
         self._wx: list = []
@@ -74,6 +75,8 @@ class MeasuredLearning:
             if len(self._wx) == L.buffer.capacity:
                 L.warm_start(np.array(self._wx), np.array(self._wy))
                 L.model.fit(L.buffer.X, L.buffer.Y, max_epochs=500, patience=20)
+                if self.anchor > 0:
+                    L.model.trainer.set_anchor(self.anchor)
             return Offer(k, None, True)
         if not L.fitted:
             return None

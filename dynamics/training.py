@@ -50,6 +50,23 @@ class Trainer:
         self._member = stack.member_index(members)
         self.rollbacks = 0  # over the trainer's life
         self._flat_lr: tuple | None = None
+        self.anchor: torch.Tensor | None = None  # [E * P] weights the fits are pulled back toward
+        self.anchor_rate: torch.Tensor | None = None  # [E * P] its decay per element
+
+    def set_anchor(self, decay: float, bias_decay: float = 0.0) -> None:
+        """Pull every later fit toward the present weights (L2-SP, decoupled like AdamW's weight
+        decay): after each Adam step theta -= min(1, lr_t * decay) * (theta - anchor) for the
+        weight matrices, ``bias_decay`` (default 0: free) for the bias vectors. Both 0 removes the anchor."""
+        for name, d in (("decay", decay), ("bias decay", bias_decay)):
+            if not (d >= 0 and math.isfinite(d)):
+                raise ValueError(f"anchor {name} must be >= 0, got {d!r}")
+        if decay == 0 and bias_decay == 0:
+            self.anchor, self.anchor_rate = None, None
+            return
+        self.anchor = self.theta.clone()
+        rates = [torch.full((self.members * n,), float(bias_decay if s[0] == 1 else decay))
+                 for s, n in zip(self.stack.shapes, self.stack.numel)]
+        self.anchor_rate = torch.cat(rates)  # [E * P]
 
     def _per_element(self, per_member: torch.Tensor) -> torch.Tensor:
         """Broadcast [..., E] per-member values to the flat parameter layout [..., E * P]."""
@@ -132,6 +149,7 @@ class Trainer:
         step = stack.residual_step(params, grads, self.gen)
         flipout = stack.spec.flipout
         eps = self.eps
+        anchor, anchor_rate = self.anchor, self.anchor_rate
         saved = (theta.clone(), m.clone(), v.clone(), self.steps.clone())  # the last good state
         changed = True
         for epoch in range(max_epochs):
@@ -155,6 +173,9 @@ class Trainer:
                 m.lerp_(grad, a1)
                 v.lerp_(grad.square_(), a2)
                 theta.sub_(m * lr_j / v.sqrt().add_(eps))
+                if anchor is not None:
+                    # at most all the way back (a larger step would overshoot and diverge)
+                    theta.sub_((theta - anchor).mul_((lr_j * anchor_rate).clamp_(max=1.0)))
             self.steps += n_batches * active
             loss = (d_full.square().sum(dim=(0, 2, 3)) + d_rest.square().sum(dim=(1, 2))) / (n * d_out)
             if kl_sum is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from collections.abc import Sequence
@@ -31,6 +32,19 @@ def int_list(option: str, text: str) -> list[int]:
         raise CLIError(f"{option}: expected comma-separated integers, got {text!r}") from None
     if not values:
         raise CLIError(f"{option}: expected at least one value, got {text!r}")
+    return values
+
+
+def error_scale(option: str, text: str | None) -> tuple[float, float, float] | None:
+    """'U,V,R': three positive finite error scales (None passes through)."""
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise CLIError(f"{option}: expected three comma-separated numbers U,V,R, got {text!r}") from None
+    if len(values) != 3 or not all(math.isfinite(v) and v > 0 for v in values):
+        raise CLIError(f"{option}: expected three positive numbers U,V,R, got {text!r}")
     return values
 
 

@@ -39,6 +39,11 @@ CONTROLLER_NAMES = ("mppi", "cem", "linear", "oracle", "oracle-linear", "pid", "
 # (smooth commands: 0.0098 against 0.0226 RMSE at 0.5 on survey); sampling degrades with it, as its
 # uncorrelated sampling noise then pays the rate cost on every sample
 RATE_WEIGHT = {"linear": 50.0, "mppi": 0.5, "cem": 0.5}
+# the error scales of u [m/s], v [m/s], r [rad/s] in the tracking cost (weight 1 / scale^2): the QP
+# weighs the three as the score does (RMSE pools them): 0.0038 against 0.0048 for oracle-linear, and
+# the learned one gains more (0.0045 against 0.0064 with the prior). Sampling loses with a heavy yaw
+# weight (0.0437 against 0.0243 for the default track), so it keeps a looser yaw-rate scale.
+ERROR_SCALE = {"linear": (0.02, 0.02, 0.02), "mppi": (0.02, 0.02, 0.05), "cem": (0.02, 0.02, 0.05)}
 
 
 @dataclass(frozen=True)
@@ -55,6 +60,7 @@ class TrackConfig:
     samples: int = 1024
     beta: float = 1.0
     rate_weight: float | None = None  # None: the controller's default (RATE_WEIGHT)
+    error_scale: tuple[float, float, float] | None = None  # None: the controller's default (ERROR_SCALE)
     propagation: str = "all"
     prior: str = "none"
     data: str | None = None
@@ -63,6 +69,7 @@ class TrackConfig:
     warmup: float = 60.0
     estimator: str = "ukf-learned-q"
     excitation: float = 0.0  # s of open-loop random thruster levels at the start (and always until the first fit)
+    anchor: float = 0.0  # pull of the online fits' weight matrices toward the first model's (L2-SP; 0: none)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -74,7 +81,9 @@ def make_controller(cfg: TrackConfig, plant: Plant, model, limits: Limits):
 
     name = cfg.controller
     kind = {"oracle": "mppi", "oracle-linear": "linear"}.get(name, name)
-    w = Weights(beta=cfg.beta, rd=RATE_WEIGHT.get(kind, 0.5) if cfg.rate_weight is None else cfg.rate_weight)
+    scale = ERROR_SCALE.get(kind, Weights.q_scale) if cfg.error_scale is None else cfg.error_scale
+    w = Weights(q=tuple(1.0 / float(s) ** 2 for s in scale), beta=cfg.beta,
+                rd=RATE_WEIGHT.get(kind, 0.5) if cfg.rate_weight is None else cfg.rate_weight)
     if name in ("pid", "lqr"):
         return CONTROLLERS.create(name, plant, limits)
     pred = PlantPredictor(plant) if name.startswith("oracle") else LearnedPredictor(model, plant.dt)
@@ -132,9 +141,10 @@ def run_track(cfg: TrackConfig, progress: Callable[[int, int], None] | None = No
     model = learner = stream = None
     needs_model = cfg.controller in LEARNED or cfg.estimator in NEEDS_MODEL
     if needs_model:
-        learner = build_learner(cfg.uq, cfg.strategy, cfg.buffer, cfg.seed, cfg.max_epochs, cfg.prior, cfg.data)
+        learner = build_learner(cfg.uq, cfg.strategy, cfg.buffer, cfg.seed, cfg.max_epochs, cfg.prior, cfg.data,
+                                anchor=cfg.anchor)
         model = learner.model
-        stream = MeasuredLearning(learner, dt, warm=not learner.fitted)
+        stream = MeasuredLearning(learner, dt, warm=not learner.fitted, anchor=cfg.anchor)
     controller = make_controller(cfg, plant, model, limits)
     if controller_hook is not None:
         controller = controller_hook(controller)

@@ -10,6 +10,7 @@ the oracle and PID rows give the scale. Writes DIR/table.md, DIR/table.csv and D
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -41,6 +42,10 @@ def add_parser(sub) -> None:
     p.add_argument("--estimator", default="ukf-learned-q", help="the state every controller acts on (as auv track)")
     p.add_argument("--prior", default="none", choices=["none", "dagon"], help="the learned model's start (as auv track)")
     p.add_argument("--data", default=None, help="the real log for --prior dagon (default: $AUV_DAGON_CSV)")
+    p.add_argument("--anchor", type=float, default=0.0, help="pull of the online fits toward the first model (as auv track)")
+    p.add_argument("--max-epochs", type=int, default=20, help="cap on epochs per retrain (as auv track)")
+    p.add_argument("--rate-weight", type=float, default=None,
+                   help="weight of the command's rate of change for every MPC row (default: each controller's own)")
     p.add_argument("--out", default="runs/compare")
     p.add_argument("--workers", type=int, default=2, help="local processes (0: inline)")
     p.add_argument("--scheduler", default=None, help="a Dask scheduler address")
@@ -82,8 +87,13 @@ def specs_from_args(args) -> list[TrackConfig]:
         from dynamics.data import resolve_path
 
         data = str(resolve_path(args.data))
+    require(args.anchor >= 0 and math.isfinite(args.anchor), f"--anchor must be a finite number >= 0 (got {args.anchor})")
+    require(args.max_epochs >= 1, f"--max-epochs must be >= 1 (got {args.max_epochs})")
+    require(args.rate_weight is None or (args.rate_weight >= 0 and math.isfinite(args.rate_weight)),
+            f"--rate-weight must be a finite number >= 0 (got {args.rate_weight})")
     common = dict(uq=args.uq, reference=args.reference, duration=args.duration, estimator=args.estimator.lower(),
-                  prior=args.prior, data=data)
+                  prior=args.prior, data=data, anchor=args.anchor, max_epochs=args.max_epochs,
+                  rate_weight=args.rate_weight)
     out = []
     for scen in scen_names:
         for seed in seeds:
@@ -100,7 +110,11 @@ def load_done(out: Path, cfg: TrackConfig) -> dict | None:
     if not p.is_file():
         return None
     s = json.loads(p.read_text())
-    if s.get("config") != json.loads(json.dumps(cfg.to_dict())):
+    want = json.loads(json.dumps(cfg.to_dict()))
+    defaults = json.loads(json.dumps(TrackConfig().to_dict()))
+    have = s.get("config") or {}
+    # a run written before an option existed was made with that option's default
+    if set(have) - set(want) or any(have.get(k, defaults[k]) != v for k, v in want.items()):
         raise CLIError(f"{p}: this run was made with another configuration; use --force to redo it or another --out")
     return s
 

@@ -15,7 +15,8 @@ PRIORS = ("none", "dagon")
 
 
 def build_learner(uq: str, strategy: str, buffer: int, seed: int, max_epochs: int | None = 20,
-                  prior: str = "none", data: str | None = None, train_rows: np.ndarray | None = None) -> OnlineLearner:
+                  prior: str = "none", data: str | None = None, train_rows: np.ndarray | None = None,
+                  anchor: float = 0.0) -> OnlineLearner:
     """An :class:`OnlineLearner` on a fresh ``uq`` model; ``prior="dagon"`` fits it first (30 epochs)
     on the real log's rows ``train_rows`` (default: the paper's train split)."""
     if prior not in PRIORS:
@@ -30,4 +31,5 @@ def build_learner(uq: str, strategy: str, buffer: int, seed: int, max_epochs: in
         tr = subsampled_sequential(len(d)).train if train_rows is None else train_rows
         model.fit(d.X[tr], d.Y[tr], max_epochs=30)
         learner.fitted = True
+        model.trainer.set_anchor(anchor)
     return learner

@@ -5,6 +5,7 @@ Writes DIR/timeseries.csv, DIR/summary.json and DIR/track.png; prints a summary 
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from dynamics.buffers import STRATEGIES
 from dynamics.models import MODELS
 from estimation.estimators import ESTIMATORS
 
-from .cli import require
+from .cli import error_scale, require
 from .closed_loop import CONTROLLER_NAMES, TrackConfig, run_track
 from .io import atomic_write_csv, atomic_write_json
 
@@ -39,12 +40,17 @@ def add_parser(sub) -> None:
     p.add_argument("--beta", type=float, default=1.0, help="weight of the predicted uncertainty in the cost")
     p.add_argument("--rate-weight", type=float, default=None,
                    help="weight of the command's rate of change (default: linear 50, mppi/cem 0.5)")
+    p.add_argument("--error-scale", default=None, metavar="U,V,R",
+                   help="error scales of u, v, r in the tracking cost, weight 1/scale^2 (default: linear "
+                        "0.02,0.02,0.02, mppi/cem 0.02,0.02,0.05)")
     p.add_argument("--propagation", default="all", choices=["all", "ts1"], help="every member per sample, or one (TS1)")
     p.add_argument("--prior", default="none", choices=["none", "dagon"],
                    help="none: random weights and an excitation phase; dagon: pretrained on the real log")
     p.add_argument("--data", default=None, help="the real log for --prior dagon (default: $AUV_DAGON_CSV)")
     p.add_argument("--buffer", type=int, default=100)
     p.add_argument("--max-epochs", type=int, default=20, help="cap on epochs per retrain (real-time budget)")
+    p.add_argument("--anchor", type=float, default=0.0,
+                   help="pull of each online fit's weight matrices back toward the first model's (L2-SP, biases free; 0: none)")
     p.add_argument("--warmup", type=float, default=60.0, help="seconds left out of the RMSE")
     p.add_argument("--excitation", type=float, default=0.0,
                    help="seconds of open-loop random thruster levels first (always until the first fit with --prior none)")
@@ -62,6 +68,7 @@ def config_from_args(args) -> TrackConfig:
     require(args.beta >= 0, f"--beta must be >= 0 (got {args.beta})")
     require(args.rate_weight is None or args.rate_weight >= 0, f"--rate-weight must be >= 0 (got {args.rate_weight})")
     require(args.max_epochs >= 1, f"--max-epochs must be >= 1 (got {args.max_epochs})")
+    require(args.anchor >= 0 and math.isfinite(args.anchor), f"--anchor must be a finite number >= 0 (got {args.anchor})")
     require(0 <= args.warmup < args.duration, f"--warmup must be in [0, --duration) (got {args.warmup})")
     require(0 <= args.excitation < args.duration, f"--excitation must be in [0, --duration) (got {args.excitation})")
     STRATEGIES.get(args.strategy)
@@ -78,7 +85,8 @@ def config_from_args(args) -> TrackConfig:
                        horizon=args.horizon, samples=args.samples, beta=args.beta, rate_weight=args.rate_weight, propagation=args.propagation,
                        prior=args.prior, data=args.data, buffer=args.buffer, max_epochs=args.max_epochs,
                        warmup=args.warmup, estimator=args.estimator.lower(),
-                       excitation=args.excitation)
+                       excitation=args.excitation, anchor=args.anchor,
+                       error_scale=error_scale("--error-scale", args.error_scale))
 
 
 def run(args) -> int:

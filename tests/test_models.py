@@ -90,6 +90,53 @@ def test_fit_is_warm_started():
     assert r.epochs.tolist() == [1] * SMALL.members
 
 
+def test_anchor_pulls_later_fits_back_toward_the_anchored_weights():
+    """L2-SP: after set_anchor, fits on other data stay closer to the anchored weights (and so to
+    the anchored function), the more so the larger the decay; decay 0 is a plain fit."""
+    x, y = toy()
+    x2, y2 = toy(lo=0.0, hi=np.pi, seed=1)
+    y2 = y2 + 0.5  # the new data disagree with the old
+    dist, shift = {}, {}
+    for decay in (0.0, 30.0, 3000.0):
+        m = make_model("ensemble", 1, 1, SMALL, seed=0)
+        m.fit(x, y)
+        before = m.predict(x)[0]
+        m.trainer.set_anchor(decay, bias_decay=decay)
+        theta0 = m.trainer.theta.clone()
+        m.fit(x2, y2, max_epochs=20, patience=100)
+        dist[decay] = float((m.trainer.theta - theta0).norm())
+        shift[decay] = float(np.mean(m.predict(x)[0] - before))
+    assert dist[3000.0] < dist[30.0] < dist[0.0]
+    assert shift[0.0] > 0.3 and shift[3000.0] < 0.5 * shift[0.0]
+    with pytest.raises(ValueError, match="anchor decay must be >= 0"):
+        m.trainer.set_anchor(-1.0)
+    with pytest.raises(ValueError, match="anchor bias decay must be >= 0"):
+        m.trainer.set_anchor(1.0, float("nan"))
+    m.trainer.set_anchor(0.0)
+    assert m.trainer.anchor is None
+
+
+def test_anchor_leaves_the_biases_free_by_default():
+    """With a weight-only anchor a shifted target is still followed (through the biases), while the
+    weight matrices stay near the anchor; anchoring the biases too holds the function back."""
+    x, y = toy()
+    out = {}
+    for bias_decay in (0.0, 1000.0):
+        m = make_model("ensemble", 1, 1, SMALL, seed=0)
+        m.fit(x, y)
+        before = m.predict(x)[0]
+        m.trainer.set_anchor(1000.0, bias_decay)  # lr_t x 1000 > 1: each step all the way back
+        rate = m.trainer.anchor_rate
+        biases = torch.cat([torch.full((SMALL.members * n,), s[0] == 1) for s, n in zip(m.stack.shapes, m.stack.numel)])
+        assert torch.all(rate[biases] == bias_decay) and torch.all(rate[~biases] == 1000.0)
+        theta0 = m.trainer.theta.clone()
+        m.fit(x, y + 0.5, max_epochs=30, patience=100)
+        d = (m.trainer.theta - theta0).abs()
+        out[bias_decay] = (float(np.mean(m.predict(x)[0] - before)), float(d[~biases].max()), float(d[biases].max()))
+    assert out[0.0][0] > 0.3 and abs(out[1000.0][0]) < 1e-6  # free biases follow the shift
+    assert out[0.0][1] < 1e-6 and out[0.0][2] > 0.1  # weights held, biases moved
+
+
 def test_early_stopping_runs_at_least_patience_plus_one_epochs_per_member():
     x, y = toy()
     m = make_model("ensemble", 1, 1, SMALL, seed=0)

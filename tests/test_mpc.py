@@ -184,12 +184,31 @@ def test_track_command_writes_its_files_and_is_reproducible(tmp_path, capsys):
      (["track", "--reference", "zigzag"], "unknown reference 'zigzag'"),
      (["track", "--horizon", "0"], "--horizon must be >= 1"),
      (["track", "--estimator", "kalman"], "unknown estimator 'kalman'"),
+     (["track", "--anchor", "-1"], "--anchor must be a finite number >= 0"),
+     (["track", "--error-scale", "0.02,0.02"], "--error-scale: expected three positive numbers"),
+     (["track", "--error-scale", "a,b,c"], "--error-scale: expected three comma-separated numbers"),
+     (["compare", "--anchor", "nan"], "--anchor must be a finite number >= 0"),
+     (["compare", "--max-epochs", "0"], "--max-epochs must be >= 1"),
      (["track", "--scenario", "thruster-degradation", "--duration", "100"], "beyond the duration 100 s")])
 def test_track_bad_options(argv, message, capsys, tmp_path):
     assert main(argv + ["--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "o").exists()
+
+
+def test_error_scales_per_controller_and_override(plant, model):
+    """The QP weighs u, v, r errors alike (the score pools them); sampling keeps a looser yaw-rate
+    scale; ``error_scale`` overrides both, also for the oracles that share the planner."""
+    from experiments.closed_loop import make_controller
+
+    limits = Limits.from_plant(plant)
+    q = lambda **kw: np.array(make_controller(TrackConfig(horizon=4, samples=8, **kw), plant, model, limits).weights.q)  # noqa: E731
+    np.testing.assert_allclose(q(controller="linear"), [2500.0, 2500.0, 2500.0])
+    np.testing.assert_allclose(q(controller="oracle-linear"), [2500.0, 2500.0, 2500.0])
+    np.testing.assert_allclose(q(controller="mppi"), [2500.0, 2500.0, 400.0])
+    np.testing.assert_allclose(q(controller="oracle"), [2500.0, 2500.0, 400.0])
+    np.testing.assert_allclose(q(controller="linear", error_scale=(0.1, 0.05, 0.01)), [100.0, 400.0, 1e4])
 
 
 def test_linearisation_jacobians_match_finite_differences(model, plant):
@@ -278,3 +297,10 @@ def test_compare_runs_resumes_and_tabulates(tmp_path, capsys):
     changed = [("70" if a == "65" else a) for a in args]
     assert main(changed) == 2
     assert "another configuration" in capsys.readouterr().err
+    # a summary from before an option existed counts as made with its default
+    s1 = json.loads(summary.read_text())
+    del s1["config"]["anchor"]
+    summary.write_text(json.dumps(s1))
+    assert main(args) == 0
+    assert json.loads(summary.read_text())["config"].get("anchor") is None  # not redone
+    assert main(args + ["--anchor", "1"]) == 2
