@@ -31,6 +31,8 @@ def _glorot(gen: torch.Generator, e: int, n_in: int, n_out: int) -> torch.Tensor
 class Dense:
     """y = x W + b, optionally ReLU. Params per member: W [in, out], b [1, out]."""
 
+    biases = (1,)  # which of ``shapes`` are bias vectors
+
     def __init__(self, n_in: int, n_out: int, relu: bool) -> None:
         self.n_in, self.n_out, self.relu = n_in, n_out, relu
         self.shapes = ((n_in, n_out), (1, n_out))
@@ -86,6 +88,8 @@ class Flipout:
     perturbation eps [in, out]; per-example random signs s_in [N, in], s_out [N, out] decorrelate
     the examples of a mini-batch:  y = x W_mu + b + ((x * s_in) (sigma * eps)) * s_out.
     """
+
+    biases = (2,)
 
     def __init__(self, n_in: int, n_out: int) -> None:
         self.n_in, self.n_out = n_in, n_out
@@ -165,6 +169,7 @@ class MLPStack:
         layers.append(Flipout(sizes[-1], spec.n_out) if spec.flipout else Dense(sizes[-1], spec.n_out, relu=False))
         self.layers = layers
         self.shapes = [s for layer in layers for s in layer.shapes]
+        self.is_bias = [j in getattr(layer, "biases", ()) for layer in layers for j in range(len(layer.shapes))]
         self.numel = [math.prod(s) for s in self.shapes]
         self.size = sum(self.numel)  # parameters per member
 

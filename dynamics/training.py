@@ -64,8 +64,8 @@ class Trainer:
             self.anchor, self.anchor_rate = None, None
             return
         self.anchor = self.theta.clone()
-        rates = [torch.full((self.members * n,), float(bias_decay if s[0] == 1 else decay))
-                 for s, n in zip(self.stack.shapes, self.stack.numel)]
+        rates = [torch.full((self.members * n,), float(bias_decay if is_bias else decay))
+                 for is_bias, n in zip(self.stack.is_bias, self.stack.numel)]
         self.anchor_rate = torch.cat(rates)  # [E * P]
 
     def _per_element(self, per_member: torch.Tensor) -> torch.Tensor:

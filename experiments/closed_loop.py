@@ -40,8 +40,8 @@ CONTROLLER_NAMES = ("mppi", "cem", "linear", "oracle", "oracle-linear", "pid", "
 # uncorrelated sampling noise then pays the rate cost on every sample
 RATE_WEIGHT = {"linear": 50.0, "mppi": 0.5, "cem": 0.5}
 # the error scales of u [m/s], v [m/s], r [rad/s] in the tracking cost (weight 1 / scale^2): the QP
-# weighs the three as the score does (RMSE pools them): 0.0038 against 0.0048 for oracle-linear, and
-# the learned one gains more (0.0045 against 0.0064 with the prior). Sampling loses with a heavy yaw
+# weighs the three as the score does (RMSE pools them; 3 seeds on survey: oracle-linear 0.0038 against
+# 0.0048, the learned one with the prior 0.0050 against 0.0066). Sampling loses with a heavy yaw
 # weight (0.0437 against 0.0243 for the default track), so it keeps a looser yaw-rate scale.
 ERROR_SCALE = {"linear": (0.02, 0.02, 0.02), "mppi": (0.02, 0.02, 0.05), "cem": (0.02, 0.02, 0.05)}
 

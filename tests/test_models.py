@@ -127,7 +127,8 @@ def test_anchor_leaves_the_biases_free_by_default():
         before = m.predict(x)[0]
         m.trainer.set_anchor(1000.0, bias_decay)  # lr_t x 1000 > 1: each step all the way back
         rate = m.trainer.anchor_rate
-        biases = torch.cat([torch.full((SMALL.members * n,), s[0] == 1) for s, n in zip(m.stack.shapes, m.stack.numel)])
+        assert m.stack.is_bias == [False, True, False, True, False, True]  # W, b per layer (W1 is [1, 16] here)
+        biases = torch.cat([torch.full((SMALL.members * n,), b) for b, n in zip(m.stack.is_bias, m.stack.numel)])
         assert torch.all(rate[biases] == bias_decay) and torch.all(rate[~biases] == 1000.0)
         theta0 = m.trainer.theta.clone()
         m.fit(x, y + 0.5, max_epochs=30, patience=100)
