@@ -56,7 +56,7 @@ class Trainer:
     def set_anchor(self, decay: float, bias_decay: float = 0.0) -> None:
         """Pull every later fit toward the present weights (L2-SP, decoupled like AdamW's weight
         decay): after each Adam step theta -= min(1, lr_t * decay) * (theta - anchor) for the
-        weight matrices, ``bias_decay`` (default 0: free) for the bias vectors. Both 0 removes the anchor."""
+        weight matrices (lr_t the step's bias-corrected Adam rate, lr once the step count is large), ``bias_decay`` (default 0: free) for the bias vectors. Both 0 removes the anchor."""
         for name, d in (("decay", decay), ("bias decay", bias_decay)):
             if not (d >= 0 and math.isfinite(d)):
                 raise ValueError(f"anchor {name} must be >= 0, got {d!r}")

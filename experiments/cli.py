@@ -43,8 +43,8 @@ def error_scale(option: str, text: str | None) -> tuple[float, float, float] | N
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
         raise CLIError(f"{option}: expected three comma-separated numbers U,V,R, got {text!r}") from None
-    if len(values) != 3 or not all(math.isfinite(v) and v > 0 for v in values):
-        raise CLIError(f"{option}: expected three positive numbers U,V,R, got {text!r}")
+    if len(values) != 3 or not all(1e-6 <= v <= 1e6 for v in values):
+        raise CLIError(f"{option}: expected three positive numbers U,V,R in [1e-6, 1e6], got {text!r}")
     return values
 
 

@@ -44,6 +44,13 @@ RATE_WEIGHT = {"linear": 50.0, "mppi": 0.5, "cem": 0.5}
 # 0.0048, the learned one with the prior 0.0050 against 0.0066). Sampling loses with a heavy yaw
 # weight (0.0437 against 0.0243 for the default track), so it keeps a looser yaw-rate scale.
 ERROR_SCALE = {"linear": (0.02, 0.02, 0.02), "mppi": (0.02, 0.02, 0.05), "cem": (0.02, 0.02, 0.05)}
+LEGACY_ERROR_SCALE = (0.02, 0.02, 0.05)  # every controller's, in runs written before error_scale existed
+
+
+def resolved_error_scale(controller: str, error_scale) -> tuple[float, ...]:
+    """The u, v, r error scales a controller runs with: ``error_scale``, else its default."""
+    kind = {"oracle": "mppi", "oracle-linear": "linear"}.get(controller, controller)
+    return tuple(float(s) for s in (ERROR_SCALE.get(kind, Weights.q_scale) if error_scale is None else error_scale))
 
 
 @dataclass(frozen=True)
@@ -81,7 +88,7 @@ def make_controller(cfg: TrackConfig, plant: Plant, model, limits: Limits):
 
     name = cfg.controller
     kind = {"oracle": "mppi", "oracle-linear": "linear"}.get(name, name)
-    scale = ERROR_SCALE.get(kind, Weights.q_scale) if cfg.error_scale is None else cfg.error_scale
+    scale = resolved_error_scale(name, cfg.error_scale)
     w = Weights(q=tuple(1.0 / float(s) ** 2 for s in scale), beta=cfg.beta,
                 rd=RATE_WEIGHT.get(kind, 0.5) if cfg.rate_weight is None else cfg.rate_weight)
     if name in ("pid", "lqr"):
@@ -89,7 +96,7 @@ def make_controller(cfg: TrackConfig, plant: Plant, model, limits: Limits):
     pred = PlantPredictor(plant) if name.startswith("oracle") else LearnedPredictor(model, plant.dt)
     kw = dict(horizon=cfg.horizon, weights=w, seed=cfg.seed)
     if kind in ("mppi", "cem"):
-        kw.update(samples=cfg.samples, propagation=cfg.propagation)
+        kw.update(samples=cfg.samples, propagation=cfg.propagation, error_scale=np.asarray(scale, dtype=np.float32))
     return CONTROLLERS.create(kind, pred, limits, **kw)
 
 

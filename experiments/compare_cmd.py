@@ -20,7 +20,7 @@ from dynamics import scenarios
 from dynamics.buffers import STRATEGIES
 
 from .cli import CLIError, int_list, name_list, require
-from .closed_loop import CONTROLLER_NAMES, LEARNED, TrackConfig, run_track
+from .closed_loop import CONTROLLER_NAMES, LEARNED, LEGACY_ERROR_SCALE, TrackConfig, resolved_error_scale, run_track
 from .executors import Reporter, make_pool, run_jobs
 from .io import atomic_write_csv, atomic_write_json, atomic_write_text
 from .paper import STRATEGY_ORDER
@@ -110,13 +110,24 @@ def load_done(out: Path, cfg: TrackConfig) -> dict | None:
     if not p.is_file():
         return None
     s = json.loads(p.read_text())
-    want = json.loads(json.dumps(cfg.to_dict()))
-    defaults = json.loads(json.dumps(TrackConfig().to_dict()))
-    have = s.get("config") or {}
-    # a run written before an option existed was made with that option's default
-    if set(have) - set(want) or any(have.get(k, defaults[k]) != v for k, v in want.items()):
+    have = s.get("config")
+    if not isinstance(have, dict) or not same_config(have, cfg):
         raise CLIError(f"{p}: this run was made with another configuration; use --force to redo it or another --out")
     return s
+
+
+def same_config(have: dict, cfg: TrackConfig) -> bool:
+    """Whether a finished run's config (from its summary.json) is ``cfg``. A run written before an
+    option existed was made with that option's default; before ``error_scale`` existed every
+    controller ran with the scales (0.02, 0.02, 0.05), so scales are compared as resolved."""
+    want = json.loads(json.dumps(cfg.to_dict()))
+    defaults = json.loads(json.dumps(TrackConfig().to_dict()))
+    if set(have) - set(want):
+        return False
+    old_scale = LEGACY_ERROR_SCALE if "error_scale" not in have else resolved_error_scale(cfg.controller, have["error_scale"])
+    if old_scale != resolved_error_scale(cfg.controller, cfg.error_scale):
+        return False
+    return all(have.get(k, defaults[k]) == v for k, v in want.items() if k != "error_scale")
 
 
 def run(args) -> int:

@@ -66,7 +66,8 @@ def config_from_args(args) -> TrackConfig:
     require(args.samples >= 2, f"--samples must be >= 2 (got {args.samples})")
     require(args.buffer >= 2, f"--buffer must be >= 2 (got {args.buffer})")
     require(args.beta >= 0, f"--beta must be >= 0 (got {args.beta})")
-    require(args.rate_weight is None or args.rate_weight >= 0, f"--rate-weight must be >= 0 (got {args.rate_weight})")
+    require(args.rate_weight is None or (args.rate_weight >= 0 and math.isfinite(args.rate_weight)),
+            f"--rate-weight must be a finite number >= 0 (got {args.rate_weight})")
     require(args.max_epochs >= 1, f"--max-epochs must be >= 1 (got {args.max_epochs})")
     require(args.anchor >= 0 and math.isfinite(args.anchor), f"--anchor must be a finite number >= 0 (got {args.anchor})")
     require(0 <= args.warmup < args.duration, f"--warmup must be in [0, --duration) (got {args.warmup})")

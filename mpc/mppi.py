@@ -22,13 +22,15 @@ import torch
 from .base import CONTROLLERS, ControlInfo, Limits, Weights
 from .predictors import rollout
 
-ERROR_SCALE = np.array([0.02, 0.02, 0.05], dtype=np.float32)
+ERROR_SCALE = np.array([0.02, 0.02, 0.05], dtype=np.float32)  # default scales of the beta term
 
 
 class SamplingMPC:
     def __init__(self, predictor, limits: Limits, horizon: int = 20, samples: int = 1024,
                  weights: Weights = Weights(), sigma: float = 0.3, propagation: str = "all", seed: int = 0,
-                 offset_free: float = 0.05) -> None:
+                 offset_free: float = 0.05, error_scale=ERROR_SCALE) -> None:
+        """``error_scale`` [3]: the u, v, r scales the predicted spread is divided by in the beta
+        term (the scales the tracking weights q = 1 / scale^2 were made from)."""
         if propagation not in ("all", "ts1"):
             raise ValueError(f"propagation must be 'all' or 'ts1', got {propagation!r}")
         if horizon < 1 or samples < 2:
@@ -41,7 +43,7 @@ class SamplingMPC:
         self.scale = torch.maximum(self.hi.abs(), self.lo.abs())
         self.sigma = float(sigma) * self.scale
         self.q = f(weights.q)
-        self.err_scale = f(ERROR_SCALE)
+        self.err_scale = f(error_scale)
         self.gen = torch.Generator().manual_seed(int(seed))
         self.seed = int(seed)
         self.offset_free = float(offset_free)

@@ -187,6 +187,8 @@ def test_track_command_writes_its_files_and_is_reproducible(tmp_path, capsys):
      (["track", "--anchor", "-1"], "--anchor must be a finite number >= 0"),
      (["track", "--error-scale", "0.02,0.02"], "--error-scale: expected three positive numbers"),
      (["track", "--error-scale", "a,b,c"], "--error-scale: expected three comma-separated numbers"),
+     (["track", "--error-scale", "1e-200,1,1"], "--error-scale: expected three positive numbers"),
+     (["track", "--rate-weight", "inf"], "--rate-weight must be a finite number >= 0"),
      (["compare", "--anchor", "nan"], "--anchor must be a finite number >= 0"),
      (["compare", "--max-epochs", "0"], "--max-epochs must be >= 1"),
      (["track", "--scenario", "thruster-degradation", "--duration", "100"], "beyond the duration 100 s")])
@@ -209,6 +211,10 @@ def test_error_scales_per_controller_and_override(plant, model):
     np.testing.assert_allclose(q(controller="mppi"), [2500.0, 2500.0, 400.0])
     np.testing.assert_allclose(q(controller="oracle"), [2500.0, 2500.0, 400.0])
     np.testing.assert_allclose(q(controller="linear", error_scale=(0.1, 0.05, 0.01)), [100.0, 400.0, 1e4])
+    # the sampling planner's uncertainty term is scaled by the same error scales
+    mppi = lambda **kw: make_controller(TrackConfig(controller="mppi", horizon=4, samples=8, **kw), plant, model, limits)  # noqa: E731
+    np.testing.assert_allclose(mppi().err_scale.numpy(), [0.02, 0.02, 0.05], rtol=1e-6)
+    np.testing.assert_allclose(mppi(error_scale=(0.1, 0.05, 0.01)).err_scale.numpy(), [0.1, 0.05, 0.01], rtol=1e-6)
 
 
 def test_linearisation_jacobians_match_finite_differences(model, plant):
@@ -304,3 +310,17 @@ def test_compare_runs_resumes_and_tabulates(tmp_path, capsys):
     assert main(args) == 0
     assert json.loads(summary.read_text())["config"].get("anchor") is None  # not redone
     assert main(args + ["--anchor", "1"]) == 2
+    capsys.readouterr()
+    # before error_scale existed every controller ran with (0.02, 0.02, 0.05): an old PID run still
+    # counts, an old linear run (whose default is now 0.02 on r) does not
+    pid = tmp_path / "nominal" / "pid" / "-" / "seed1" / "summary.json"
+    sp = json.loads(pid.read_text())
+    del sp["config"]["error_scale"]
+    pid.write_text(json.dumps(sp))
+    assert main(args) == 0
+    del s1["config"]["error_scale"]
+    summary.write_text(json.dumps(s1))
+    assert main(args) == 2
+    assert "another configuration" in capsys.readouterr().err
+    summary.write_text(json.dumps({"config": ["not", "a", "dict"]}))
+    assert main(args) == 2
