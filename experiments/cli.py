@@ -35,6 +35,11 @@ def int_list(option: str, text: str) -> list[int]:
     return values
 
 
+def require_nonnegative(option: str, value: float | None) -> None:
+    """A finite number >= 0 (None passes: the option's default)."""
+    require(value is None or (math.isfinite(value) and value >= 0), f"{option} must be a finite number >= 0 (got {value})")
+
+
 def error_scale(option: str, text: str | None) -> tuple[float, float, float] | None:
     """'U,V,R': three positive finite error scales (None passes through)."""
     if text is None:

@@ -43,14 +43,20 @@ RATE_WEIGHT = {"linear": 50.0, "mppi": 0.5, "cem": 0.5}
 # weighs the three as the score does (RMSE pools them; 3 seeds on survey: oracle-linear 0.0038 against
 # 0.0048, the learned one with the prior 0.0050 against 0.0066). Sampling loses with a heavy yaw
 # weight (0.0437 against 0.0243 for the default track), so it keeps a looser yaw-rate scale.
-ERROR_SCALE = {"linear": (0.02, 0.02, 0.02), "mppi": (0.02, 0.02, 0.05), "cem": (0.02, 0.02, 0.05)}
-LEGACY_ERROR_SCALE = (0.02, 0.02, 0.05)  # every controller's, in runs written before error_scale existed
+# DEFAULT_ERROR_SCALE: the sampling planners' (and, in runs written before error_scale existed, every controller's)
+DEFAULT_ERROR_SCALE = (0.02, 0.02, 0.05)
+ERROR_SCALE = {"linear": (0.02, 0.02, 0.02), "mppi": DEFAULT_ERROR_SCALE, "cem": DEFAULT_ERROR_SCALE}
+
+
+def planner(controller: str) -> str:
+    """The planner a controller runs: the oracles plan like mppi and linear, on the true plant."""
+    return {"oracle": "mppi", "oracle-linear": "linear"}.get(controller, controller)
 
 
 def resolved_error_scale(controller: str, error_scale) -> tuple[float, ...]:
-    """The u, v, r error scales a controller runs with: ``error_scale``, else its default."""
-    kind = {"oracle": "mppi", "oracle-linear": "linear"}.get(controller, controller)
-    return tuple(float(s) for s in (ERROR_SCALE.get(kind, Weights.q_scale) if error_scale is None else error_scale))
+    """The u, v, r error scales a controller runs with: ``error_scale``, else its planner's default."""
+    return tuple(float(s) for s in (ERROR_SCALE.get(planner(controller), DEFAULT_ERROR_SCALE)
+                                    if error_scale is None else error_scale))
 
 
 @dataclass(frozen=True)
@@ -87,7 +93,7 @@ def make_controller(cfg: TrackConfig, plant: Plant, model, limits: Limits):
     from mpc.predictors import LearnedPredictor, PlantPredictor
 
     name = cfg.controller
-    kind = {"oracle": "mppi", "oracle-linear": "linear"}.get(name, name)
+    kind = planner(name)
     scale = resolved_error_scale(name, cfg.error_scale)
     w = Weights(q=tuple(1.0 / float(s) ** 2 for s in scale), beta=cfg.beta,
                 rd=RATE_WEIGHT.get(kind, 0.5) if cfg.rate_weight is None else cfg.rate_weight)

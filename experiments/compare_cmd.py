@@ -10,7 +10,6 @@ the oracle and PID rows give the scale. Writes DIR/table.md, DIR/table.csv and D
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -19,8 +18,8 @@ import numpy as np
 from dynamics import scenarios
 from dynamics.buffers import STRATEGIES
 
-from .cli import CLIError, int_list, name_list, require
-from .closed_loop import CONTROLLER_NAMES, LEARNED, LEGACY_ERROR_SCALE, TrackConfig, resolved_error_scale, run_track
+from .cli import CLIError, int_list, name_list, require, require_nonnegative
+from .closed_loop import CONTROLLER_NAMES, DEFAULT_ERROR_SCALE, LEARNED, TrackConfig, resolved_error_scale, run_track
 from .executors import Reporter, make_pool, run_jobs
 from .io import atomic_write_csv, atomic_write_json, atomic_write_text
 from .paper import STRATEGY_ORDER
@@ -87,10 +86,9 @@ def specs_from_args(args) -> list[TrackConfig]:
         from dynamics.data import resolve_path
 
         data = str(resolve_path(args.data))
-    require(args.anchor >= 0 and math.isfinite(args.anchor), f"--anchor must be a finite number >= 0 (got {args.anchor})")
+    require_nonnegative("--anchor", args.anchor)
+    require_nonnegative("--rate-weight", args.rate_weight)
     require(args.max_epochs >= 1, f"--max-epochs must be >= 1 (got {args.max_epochs})")
-    require(args.rate_weight is None or (args.rate_weight >= 0 and math.isfinite(args.rate_weight)),
-            f"--rate-weight must be a finite number >= 0 (got {args.rate_weight})")
     common = dict(uq=args.uq, reference=args.reference, duration=args.duration, estimator=args.estimator.lower(),
                   prior=args.prior, data=data, anchor=args.anchor, max_epochs=args.max_epochs,
                   rate_weight=args.rate_weight)
@@ -124,7 +122,7 @@ def same_config(have: dict, cfg: TrackConfig) -> bool:
     defaults = json.loads(json.dumps(TrackConfig().to_dict()))
     if set(have) - set(want):
         return False
-    old_scale = LEGACY_ERROR_SCALE if "error_scale" not in have else resolved_error_scale(cfg.controller, have["error_scale"])
+    old_scale = DEFAULT_ERROR_SCALE if "error_scale" not in have else resolved_error_scale(cfg.controller, have["error_scale"])
     if old_scale != resolved_error_scale(cfg.controller, cfg.error_scale):
         return False
     return all(have.get(k, defaults[k]) == v for k, v in want.items() if k != "error_scale")

@@ -5,7 +5,6 @@ Writes DIR/timeseries.csv, DIR/summary.json and DIR/track.png; prints a summary 
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 
@@ -15,7 +14,7 @@ from dynamics.buffers import STRATEGIES
 from dynamics.models import MODELS
 from estimation.estimators import ESTIMATORS
 
-from .cli import error_scale, require
+from .cli import error_scale, require, require_nonnegative
 from .closed_loop import CONTROLLER_NAMES, TrackConfig, run_track
 from .io import atomic_write_csv, atomic_write_json
 
@@ -66,10 +65,9 @@ def config_from_args(args) -> TrackConfig:
     require(args.samples >= 2, f"--samples must be >= 2 (got {args.samples})")
     require(args.buffer >= 2, f"--buffer must be >= 2 (got {args.buffer})")
     require(args.beta >= 0, f"--beta must be >= 0 (got {args.beta})")
-    require(args.rate_weight is None or (args.rate_weight >= 0 and math.isfinite(args.rate_weight)),
-            f"--rate-weight must be a finite number >= 0 (got {args.rate_weight})")
+    require_nonnegative("--rate-weight", args.rate_weight)
     require(args.max_epochs >= 1, f"--max-epochs must be >= 1 (got {args.max_epochs})")
-    require(args.anchor >= 0 and math.isfinite(args.anchor), f"--anchor must be a finite number >= 0 (got {args.anchor})")
+    require_nonnegative("--anchor", args.anchor)
     require(0 <= args.warmup < args.duration, f"--warmup must be in [0, --duration) (got {args.warmup})")
     require(0 <= args.excitation < args.duration, f"--excitation must be in [0, --duration) (got {args.excitation})")
     STRATEGIES.get(args.strategy)

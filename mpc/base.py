@@ -66,7 +66,6 @@ class Weights:
     squared), rate rd (per unit of change / n_max, squared), beta (per unit of predicted std /
     error scale), all summed over the horizon."""
 
-    q_scale = (0.02, 0.02, 0.05)  # the default q's error scales (a class constant, not a field)
     q: tuple[float, float, float] = (1 / 0.02 ** 2, 1 / 0.02 ** 2, 1 / 0.05 ** 2)
     r: float = 0.02
     rd: float = 0.5
