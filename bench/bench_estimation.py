@@ -26,8 +26,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.bench_mpc import trained_ensemble  # noqa: E402
-from dynamics.plant import Plant  # noqa: E402
-from dynamics.plant_params import dagon  # noqa: E402
+from dynamics.plant.equations import Plant  # noqa: E402
+from dynamics.plant.params import dagon  # noqa: E402
 from estimation.estimators import EstimatorContext, make_estimator  # noqa: E402
 
 
@@ -72,14 +72,16 @@ def main(argv=None) -> int:
     plant = Plant(dagon())
     model, log = trained_ensemble(plant, a.members)
     steps = min(a.steps, len(log.t))
-    R = np.diag([0.005 ** 2, 0.005 ** 2, 0.003 ** 2])
+    R = np.diag([0.005**2, 0.005**2, 0.003**2])
     ctx = EstimatorContext(dt=plant.dt, R=R, model=model, plant=plant)
     rows = {}
     for name in ("ukf-learned-q", "ukf-fixed-q", "ukf-physics", "random-walk"):
         f = make_estimator(name, ctx)
         f.reset(log.nu[0], 1e-4 * np.eye(3))
         rows[name] = time_filter(f, log, steps)
-    rows["filterpy stock UKF (per-sigma-point fx)"] = time_filter(stock_filterpy(model, plant.dt, R, ctx.Q()), log, steps)
+    rows["filterpy stock UKF (per-sigma-point fx)"] = time_filter(
+        stock_filterpy(model, plant.dt, R, ctx.Q()), log, steps
+    )
     base = np.median(rows["filterpy stock UKF (per-sigma-point fx)"])
     print(f"filter step (predict + update), E = {a.members}, {steps - 1} steps, one thread")
     print(f"{'filter':<42} {'median ms':>10} {'p95 ms':>8} {'speed-up vs stock':>18}")

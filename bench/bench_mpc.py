@@ -26,11 +26,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dynamics import scenarios  # noqa: E402
-from dynamics.models import ModelConfig, make_model  # noqa: E402
-from dynamics.plant import Plant  # noqa: E402
-from dynamics.plant_params import dagon  # noqa: E402
-from dynamics.simulate import make_inputs, simulate  # noqa: E402
+from dynamics.learned.models import ModelConfig, make_model  # noqa: E402
+from dynamics.plant import scenarios  # noqa: E402
+from dynamics.plant.equations import Plant  # noqa: E402
+from dynamics.plant.params import dagon  # noqa: E402
+from dynamics.plant.simulate import make_inputs, simulate  # noqa: E402
 from mpc.base import Limits, Weights  # noqa: E402
 from mpc.linear import LinearMPC  # noqa: E402
 from mpc.mppi import ERROR_SCALE, MPPI  # noqa: E402
@@ -76,13 +76,21 @@ def pytorch_mppi_controller(model, plant, limits, K, H, weights, ref_const, sigm
         x = state.reshape(-1, E, 3)
         m = x.mean(1)
         var = ((x * x).mean(1) - m * m).clamp_min(0)
-        c = ((((m - ref) ** 2) + var) * q).sum(-1) + weights.beta * (var / es ** 2).sum(-1)
+        c = ((((m - ref) ** 2) + var) * q).sum(-1) + weights.beta * (var / es**2).sum(-1)
         return c + weights.r * ((u / scale) ** 2).sum(-1)
 
     sigma = torch.diag((sigma_frac * scale) ** 2)
-    ctrl = TorchMPPI(dynamics, running_cost, 3 * E, sigma, num_samples=K, horizon=H, lambda_=lam,
-                     u_min=torch.tensor(limits.n_min, dtype=torch.float32),
-                     u_max=torch.tensor(limits.n_max, dtype=torch.float32))
+    ctrl = TorchMPPI(
+        dynamics,
+        running_cost,
+        3 * E,
+        sigma,
+        num_samples=K,
+        horizon=H,
+        lambda_=lam,
+        u_min=torch.tensor(limits.n_min, dtype=torch.float32),
+        u_max=torch.tensor(limits.n_max, dtype=torch.float32),
+    )
 
     def act(x, r):
         return ctrl.command(torch.tensor(np.tile(x, E), dtype=torch.float32))
@@ -121,8 +129,14 @@ def main() -> None:
     lin = LinearMPC(LearnedPredictor(model, plant.dt), limits, horizon=H, weights=Weights(rd=50.0))
     res["linear"] = time_steps(lin.act, states, refs)
     out = {name: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))} for name, v in res.items()}
-    out["config"] = {"samples": K, "horizon": H, "members": args.members, "steps": args.steps, "threads": 1,
-                     "torch": torch.__version__}
+    out["config"] = {
+        "samples": K,
+        "horizon": H,
+        "members": args.members,
+        "steps": args.steps,
+        "threads": 1,
+        "torch": torch.__version__,
+    }
     print(f"K = {K}, H = {H}, E = {args.members}, one thread, {args.steps} steps")
     for name, v in res.items():
         print(f"  {name:<22s} median {np.median(v):7.2f} ms   p95 {np.percentile(v, 95):7.2f} ms")

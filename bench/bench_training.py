@@ -24,10 +24,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dynamics.buffers import make_strategy  # noqa: E402
 from dynamics.data import load_dagon  # noqa: E402
-from dynamics.models import ModelConfig, make_model  # noqa: E402
-from dynamics.online import OnlineLearner, evaluate, make_stream  # noqa: E402
+from dynamics.learned.buffers import make_strategy  # noqa: E402
+from dynamics.learned.models import ModelConfig, make_model  # noqa: E402
+from dynamics.learned.online import OnlineLearner, evaluate, make_stream  # noqa: E402
 
 
 def per_member_loop(members: int, hidden: tuple[int, ...], lr: float, seed: int):

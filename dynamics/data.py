@@ -2,7 +2,8 @@
 
 Columns: inputs ``u, v, r, th1, th2, th3`` (surge, sway [m/s], yaw rate [rad/s], thruster speeds) and
 targets ``udot, vdot, rdot``. Any column order; extra columns are ignored; nothing is dropped
-silently: a malformed file is refused with ``file:line:column`` in the message.
+silently: a malformed file is refused with ``file:line:column`` in the message. A byte-order mark,
+CRLF line ends and blank lines are accepted.
 """
 
 from __future__ import annotations
@@ -56,42 +57,45 @@ def resolve_path(path: str | os.PathLike | None) -> Path:
 
 
 def load_csv(path: str | os.PathLike | None = None, columns: tuple[str, ...] = COLUMNS) -> dict[str, np.ndarray]:
-    """Read the named columns of a CSV file as float64 arrays [N], validating every cell."""
+    """Read the named columns of a CSV file as float64 arrays [N], validating every cell.
+
+    Files as common tools export them are read as they are: a UTF-8 byte-order mark, CRLF line ends,
+    blank lines (inside or at the end: they are not rows). Error messages give the file's own line
+    numbers."""
     p = resolve_path(path)
     try:
-        with open(p, newline="", encoding="utf-8") as f:
-            lines = list(csv.reader(f))
+        with open(p, newline="", encoding="utf-8-sig") as f:
+            reader = csv.reader(f)
+            lines = [(reader.line_num, row) for row in reader]
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise DataError(f"{p}: cannot read: {exc}") from None
-    while lines and not any(c.strip() for c in lines[-1]):
-        lines.pop()  # trailing blank lines are not rows
+    lines = [(n, row) for n, row in lines if any(c.strip() for c in row)]  # blank lines are not rows
     if not lines:
         raise DataError(f"{p}: empty file (expected a header with columns {', '.join(columns)})")
-    header = [h.strip() for h in lines[0]]
+    head_line, head = lines[0]
+    header = [h.strip() for h in head]
     dup = sorted({h for h in header if header.count(h) > 1 and h in columns})
     if dup:
-        raise DataError(f"{p}:1: duplicate column {dup[0]!r} in the header")
+        raise DataError(f"{p}:{head_line}: duplicate column {dup[0]!r} in the header")
     missing = [c for c in columns if c not in header]
     if missing:
-        raise DataError(f"{p}:1: missing column{'s' if len(missing) > 1 else ''} {', '.join(missing)} in the header")
+        raise DataError(
+            f"{p}:{head_line}: missing column{'s' if len(missing) > 1 else ''} {', '.join(missing)} in the header"
+        )
     if len(lines) == 1:
         raise DataError(f"{p}: no data rows after the header")
     where = [header.index(c) for c in columns]
     out = np.empty((len(lines) - 1, len(columns)))
     width = len(header)
-    for k, row in enumerate(lines[1:]):
-        line = k + 2
+    for k, (line, row) in enumerate(lines[1:]):
         if len(row) != width:
-            what = "empty row" if not any(c.strip() for c in row) else f"{len(row)} fields"
-            raise DataError(f"{p}:{line}: ragged row: {what}, the header has {width}")
+            raise DataError(f"{p}:{line}: ragged row: {len(row)} fields, the header has {width}")
         for j, col in enumerate(where):
             cell = row[col].strip()
             try:
                 value = float(cell)
             except ValueError:
-                raise DataError(
-                    f"{p}:{line}:{col + 1}: column {columns[j]!r}: not a number: {cell!r}"
-                ) from None
+                raise DataError(f"{p}:{line}:{col + 1}: column {columns[j]!r}: not a number: {cell!r}") from None
             if not math.isfinite(value):
                 raise DataError(f"{p}:{line}:{col + 1}: column {columns[j]!r}: non-finite value {cell!r}")
             out[k, j] = value

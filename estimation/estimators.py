@@ -12,12 +12,15 @@
 
 The learned filters predict with the random walk (and its Q) until the model has been fitted.
 u [3] is the thruster input held over the step that ends at z [3] (NaN: missing).
+
+What an estimator is, is declared on its class: ``needs_model`` (it runs on the online-learned model),
+``tuned`` (a calibration run picks its fixed Q, or for ``ukf-learned-q`` its floor and dropout scale).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -63,28 +66,49 @@ class EstimatorContext:
 
 @runtime_checkable
 class Estimator(Protocol):
-    name: str
+    needs_model: ClassVar[bool]
+    tuned: ClassVar[bool]
     repairs: int
 
     def reset(self, x0: np.ndarray, P0: np.ndarray) -> None: ...
 
     def step(self, u: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
+    def set_disturbance(self, bias: np.ndarray) -> None:
+        """An acceleration [3] the process model should add (the offset-free MPC's estimate)."""
+        ...
 
-ESTIMATORS: Registry = Registry("estimator")
+
+class EstimatorFacts:
+    """What an estimator is, declared on its class."""
+
+    needs_model: ClassVar[bool] = False  # runs on the online-learned model
+    tuned: ClassVar[bool] = False  # a calibration run picks its fixed Q (or its floor and dropout scale)
 
 
-class _UKFEstimator:
+ESTIMATORS: Registry[type[EstimatorFacts]] = Registry("estimator", group="auv.estimators")
+
+
+class _UKFEstimator(EstimatorFacts):
     """A UKF whose process model falls back to the random walk while ``process.ready`` is False."""
 
-    name = ""
+    tuned = True
 
     def __init__(self, ctx: EstimatorContext, process, Q: np.ndarray | None) -> None:
         self.ctx, self.process = ctx, process
         self.fallback = RandomWalk()
         self.Q_fixed = ctx.Q() if Q is None else Q
-        self.ukf = UKF(self._fx, ctx.dt, ctx.R, Q=self.Q_fixed, alpha=ctx.alpha, beta=ctx.beta, kappa=ctx.kappa,
-                       cross_update=ctx.cross_update, central_mean=ctx.central_mean)
+        self.ukf = UKF(
+            self._fx,
+            ctx.dt,
+            ctx.R,
+            Q=self.Q_fixed,
+            alpha=ctx.alpha,
+            beta=ctx.beta,
+            kappa=ctx.kappa,
+            cross_update=ctx.cross_update,
+            central_mean=ctx.central_mean,
+        )
         if isinstance(process, LearnedProcess):
             process.weights = self.ukf.kf.Wc
 
@@ -117,6 +141,10 @@ class _UKFEstimator:
         self.ukf.kf.x = np.asarray(x0, dtype=float).copy()
         self.ukf.kf.P = np.asarray(P0, dtype=float).copy()
 
+    def set_disturbance(self, bias: np.ndarray) -> None:
+        if isinstance(self.process, LearnedProcess):
+            self.process.bias = np.asarray(bias, dtype=float).reshape(3)
+
     def step(self, u, z):
         if hasattr(self.process, "missing"):
             self.process.missing = ~np.isfinite(np.asarray(z, dtype=float))
@@ -125,19 +153,24 @@ class _UKFEstimator:
 
 @ESTIMATORS.register("ukf-learned-q")
 class LearnedQ(_UKFEstimator):
-    name = "ukf-learned-q"
+    needs_model = True
 
     def __init__(self, ctx: EstimatorContext) -> None:
         if ctx.model is None:
             raise ValueError("estimator 'ukf-learned-q' needs a learned model")
-        proc = LearnedProcess(ctx.model, q=ctx.q_mode, q_floor=ctx.Q(ctx.floor_g), inflation=ctx.inflation,
-                              dropout_inflation=ctx.dropout_inflation)
+        proc = LearnedProcess(
+            ctx.model,
+            q=ctx.q_mode,
+            q_floor=ctx.Q(ctx.floor_g),
+            inflation=ctx.inflation,
+            dropout_inflation=ctx.dropout_inflation,
+        )
         super().__init__(ctx, proc, None)
 
 
 @ESTIMATORS.register("ukf-fixed-q")
 class FixedQ(_UKFEstimator):
-    name = "ukf-fixed-q"
+    needs_model = True
 
     def __init__(self, ctx: EstimatorContext) -> None:
         if ctx.model is None:
@@ -147,27 +180,22 @@ class FixedQ(_UKFEstimator):
 
 @ESTIMATORS.register("ukf-physics")
 class Physics(_UKFEstimator):
-    name = "ukf-physics"
-
     def __init__(self, ctx: EstimatorContext) -> None:
         if ctx.plant is None:
             raise ValueError("estimator 'ukf-physics' needs the calibrated plant")
-        super().__init__(ctx, PlantProcess(ctx.plant), None)
+        super().__init__(ctx, PlantProcess(ctx.plant), None)  # type: ignore[arg-type]
 
 
 @ESTIMATORS.register("random-walk")
 class Walk(_UKFEstimator):
-    name = "random-walk"
-
     def __init__(self, ctx: EstimatorContext) -> None:
         super().__init__(ctx, RandomWalk(), None)
 
 
 @ESTIMATORS.register("raw")
-class Raw:
+class Raw(EstimatorFacts):
     """The measurement as the estimate (what ``auv track`` did before the filter)."""
 
-    name = "raw"
     repairs = 0
     nis = float("nan")
     nz = 0
@@ -180,6 +208,9 @@ class Raw:
         self.x = np.asarray(x0, dtype=float).copy()
         self.P = np.asarray(P0, dtype=float).copy()
 
+    def set_disturbance(self, bias: np.ndarray) -> None:
+        pass  # no process model
+
     def step(self, u, z):
         z = np.asarray(z, dtype=float)
         have = np.isfinite(z)
@@ -189,11 +220,6 @@ class Raw:
         self.x = np.where(have, z, self.x)
         self.P = np.diag(d)
         return self.x.copy(), self.P.copy()
-
-
-NEEDS_MODEL = ("ukf-learned-q", "ukf-fixed-q")
-FIXED_Q = ("ukf-fixed-q", "ukf-physics", "random-walk")
-TUNED = ("ukf-learned-q",) + FIXED_Q  # a calibration run picks their fixed Q (learned-q: its floor)
 
 
 def make_estimator(name: str, ctx: EstimatorContext) -> Estimator:

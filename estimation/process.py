@@ -4,7 +4,8 @@
   through every member in one batched call. Its Q is its own: ``q="estimate"`` gives
   diag(c dt^2 sigma^2(x_hat, u)) + Q_floor with sigma the members' std at the estimate (the mean
   sigma point); ``q="sigma"`` the members' variance averaged over the sigma points with the
-  positive UT covariance weights (the outer points; the spread pushed through the sigma points); ``q="fixed"`` returns None (the filter's Q).
+  positive UT covariance weights (the outer points; the spread pushed through the sigma points);
+  ``q="fixed"`` returns None (the filter's Q).
   c [3] is ``inflation`` on an axis that is measured this step and ``dropout_inflation`` on one
   that is not: the model's error is correlated in time, so over a run of steps with no correction
   it adds up faster than a white per-step variance says; the scale is calibrated
@@ -17,14 +18,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from dynamics.plant import Plant
+from dynamics.plant.equations import Plant
 
 Q_MODES = ("estimate", "sigma", "fixed")
 
 
 class LearnedProcess:
-    def __init__(self, model, q: str = "estimate", q_floor: np.ndarray | None = None, inflation=1.0,
-                 dropout_inflation=1.0, weights: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        model,
+        q: str = "estimate",
+        q_floor: np.ndarray | None = None,
+        inflation=1.0,
+        dropout_inflation=1.0,
+        weights: np.ndarray | None = None,
+    ) -> None:
         if q not in Q_MODES:
             raise ValueError(f"learned process noise: q must be one of {', '.join(Q_MODES)}, got {q!r}")
         self.model, self.q = model, q
@@ -38,7 +46,7 @@ class LearnedProcess:
 
     @property
     def ready(self) -> bool:
-        return getattr(self.model, "x_scaler", None) is not None
+        return bool(self.model.fitted)
 
     def __call__(self, sigmas: np.ndarray, dt: float, u: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         S = len(sigmas)
@@ -55,7 +63,7 @@ class LearnedProcess:
         else:
             v = var[0]
         c = np.where(self.missing, self.dropout_inflation, self.inflation)
-        return nxt, np.diag(c * dt ** 2 * v) + self.q_floor
+        return nxt, np.diag(c * dt**2 * v) + self.q_floor
 
 
 class PlantProcess:

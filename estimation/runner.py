@@ -8,12 +8,13 @@ measurements (never from an estimate).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from dynamics.targets import MeasuredLearning
+from dynamics.learned.targets import MeasuredLearning
 
 
 @dataclass
@@ -26,13 +27,19 @@ class Record:
     dt: float
 
 
-def run_filters(rec: Record, filters: dict[str, object], stream: MeasuredLearning | None,
-                progress: Callable[[int, int], None] | None = None) -> dict[str, dict[str, np.ndarray]]:
+def run_filters(
+    rec: Record,
+    filters: Mapping[str, Any],
+    stream: MeasuredLearning | None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, dict[str, np.ndarray]]:
     """Step every filter along the record (and the learner, if any) -> per filter x [T, 3],
     P [T, 3, 3], nis [T], nz [T]."""
     T = len(rec.t)
-    out = {k: {"x": np.zeros((T, 3)), "P": np.zeros((T, 3, 3)), "nis": np.full(T, np.nan), "nz": np.zeros(T, int)}
-           for k in filters}
+    out = {
+        k: {"x": np.zeros((T, 3)), "P": np.zeros((T, 3, 3)), "nis": np.full(T, np.nan), "nz": np.zeros(T, int)}
+        for k in filters
+    }
     z0 = np.nan_to_num(rec.z[0])
     for f in filters.values():
         f.reset(z0, np.diag(np.where(np.isfinite(rec.z[0]), 4 * np.diag(f.ctx.R), 0.04)))

@@ -22,7 +22,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .estimators import make_estimator
+from .estimators import EstimatorContext, make_estimator
 from .runner import run_filters
 
 G_GRID = tuple(float(x) for x in np.logspace(-3.5, -1, 15))  # m/s^2 (rad/s^2 for r), steps of 1.5x
@@ -30,14 +30,24 @@ C_GRID = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)  # inflation of the learned vari
 COVERAGE = 0.9
 
 
-def tune_fixed_q(record, names: list[str], context: Callable[[str, np.ndarray], object], stream=None,
-                 warmup: float = 30.0, grid=G_GRID) -> dict[str, np.ndarray]:
+def tune_fixed_q(
+    record,
+    names: list[str],
+    context: Callable[[str, np.ndarray | None, object], EstimatorContext],
+    stream=None,
+    warmup: float = 30.0,
+    grid=G_GRID,
+) -> dict[str, np.ndarray]:
     """{estimator name: g [3]} minimising the per-axis RMSE after ``warmup`` s on ``record``."""
     filters = {f"{n}@{i}": make_estimator(n, context(n, np.full(3, g), 1.0)) for n in names for i, g in enumerate(grid)}
     learned = "ukf-learned-q" in names
     if learned:
-        filters.update({f"c@{i}": make_estimator("ukf-learned-q", context("ukf-learned-q", None, c))  # c: dropout_inflation
-                        for i, c in enumerate(C_GRID)})
+        filters.update(
+            {
+                f"c@{i}": make_estimator("ukf-learned-q", context("ukf-learned-q", None, c))  # c: dropout_inflation
+                for i, c in enumerate(C_GRID)
+            }
+        )
     res = run_filters(record, filters, stream)
     warmup = min(warmup, 0.25 * float(record.t[-1]))  # a short record keeps three quarters
     keep = (record.t >= warmup) & ~record.dropout
@@ -45,8 +55,9 @@ def tune_fixed_q(record, names: list[str], context: Callable[[str, np.ndarray], 
         keep = ~record.dropout if (~record.dropout).any() else np.ones(len(record.t), bool)
     out = {}
     for n in names:
-        rmse = np.array([np.sqrt(np.mean((res[f"{n}@{i}"]["x"][keep] - record.truth[keep]) ** 2, 0))
-                         for i in range(len(grid))])  # [G, 3]
+        rmse = np.array(
+            [np.sqrt(np.mean((res[f"{n}@{i}"]["x"][keep] - record.truth[keep]) ** 2, 0)) for i in range(len(grid))]
+        )  # [G, 3]
         out[n] = np.asarray(grid)[np.argmin(rmse, 0)]
     if learned:
         out["dropout_inflation"] = np.full(3, C_GRID[-1])

@@ -45,7 +45,7 @@ class RobustSqrt:
             scale = max(float(np.trace(np.abs(M))) / len(M), EIG_FLOOR)
             for p in range(-12, -2):
                 try:
-                    return scipy.linalg.cholesky(M + (10.0 ** p) * scale * np.eye(len(M)), lower=False)
+                    return scipy.linalg.cholesky(M + (10.0**p) * scale * np.eye(len(M)), lower=False)
                 except np.linalg.LinAlgError:
                     continue
         return scipy.linalg.cholesky(clip_eigenvalues(M), lower=False)
@@ -75,16 +75,27 @@ class UKF:
     R [3, 3]: the measurement covariance of (u, v, r). alpha, beta, kappa: Merwe's scaled sigma points.
     """
 
-    def __init__(self, fx: Callable, dt: float, R: np.ndarray, Q: np.ndarray | None = None,
-                 x0=(0.0, 0.0, 0.0), P0: np.ndarray | None = None,
-                 alpha: float = 0.5, beta: float = 2.0, kappa: float = 0.0, cross_update: bool = True,
-                 central_mean: bool = False) -> None:
+    def __init__(
+        self,
+        fx: Callable,
+        dt: float,
+        R: np.ndarray,
+        Q: np.ndarray | None = None,
+        x0=(0.0, 0.0, 0.0),
+        P0: np.ndarray | None = None,
+        alpha: float = 0.5,
+        beta: float = 2.0,
+        kappa: float = 0.0,
+        cross_update: bool = True,
+        central_mean: bool = False,
+    ) -> None:
         self.sqrt = RobustSqrt()
         points = MerweScaledSigmaPoints(3, alpha=alpha, beta=beta, kappa=kappa, sqrt_method=self.sqrt)
         self._fx = fx
         self._step_Q: np.ndarray | None = None
-        self.kf = BatchedUKF(dim_x=3, dim_z=3, dt=dt, hx=lambda s: s, fx=self._process, points=points,
-                             sqrt_fn=self.sqrt)
+        self.kf = BatchedUKF(
+            dim_x=3, dim_z=3, dt=dt, hx=lambda s: s, fx=self._process, points=points, sqrt_fn=self.sqrt
+        )
         self.dt = float(dt)
         self.R = np.asarray(R, dtype=float)
         self.Q = np.zeros((3, 3)) if Q is None else np.asarray(Q, dtype=float)

@@ -8,31 +8,45 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from dynamics import calibration as cal
 from dynamics.data import SPLITS, estimate_sampling_period, load_dagon, make_split
+from dynamics.io import atomic_write_json
 from dynamics.metrics import r2_per_output
+from dynamics.plant import calibration as cal
 
-from .cli import require
-from .io import atomic_write_json
+from .cli import CLIError, check_out_dir, check_out_file, command_settings
+from .config import add_options, check_fields, ge, gt, opt
 
 AXES = ("u", "v", "r")
 
 
+@dataclass(frozen=True)
+class CalibrateConfig:
+    """The settings of ``auv calibrate``."""
+
+    data: str | None = opt(None, "Dagon-format CSV (default: $AUV_DAGON_CSV)", metavar="CSV")
+    out: str = opt("params.toml", "parameter file to write", run=False)
+    report: str | None = opt(
+        None, "folder for calibration.json and calibration.png (default: beside --out)", metavar="DIR", run=False
+    )
+    split: str = opt("subsampled_sequential", "fit on its train rows, report on its test rows", choices=SPLITS.names)
+    segment: int = opt(2000, "rows per free-run segment", check=ge(10))
+    surge_mass: float = opt(cal.SURGE_MASS, "m11 [kg], fixes the force scale", check=gt(0))
+    bias: bool = opt(False, "also fit a constant force (default: none)")
+    no_lift: bool = opt(False, "leave out the lift / cross-flow term")
+    max_nfev: int = opt(200, "least-squares function evaluations", check=ge(1))
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser("calibrate", help="fit the physics plant to a log (constrained least squares)")
-    p.add_argument("--data", default=None, help="Dagon-format CSV (default: $AUV_DAGON_CSV)")
-    p.add_argument("--out", default="params.toml", help="parameter file to write")
-    p.add_argument("--split", default="subsampled_sequential", choices=list(SPLITS.names()),
-                   help="fit on its train rows, report on its test rows")
-    p.add_argument("--segment", type=int, default=2000, help="rows per free-run segment")
-    p.add_argument("--surge-mass", type=float, default=cal.SURGE_MASS, help="m11 [kg], fixes the force scale")
-    p.add_argument("--bias", action="store_true", help="also fit a constant force (default: none)")
-    p.add_argument("--no-lift", action="store_true", help="leave out the lift / cross-flow term")
-    p.add_argument("--max-nfev", type=int, default=200, help="least-squares function evaluations")
+    add_options(p, CalibrateConfig)
     p.set_defaults(run=run)
 
 
@@ -47,9 +61,9 @@ def segments(rows: np.ndarray, length: int) -> list[tuple[int, int]]:
 
 
 def run(args) -> int:
-    require(args.segment >= 10, f"--segment must be >= 10 (got {args.segment})")
-    require(args.surge_mass > 0, f"--surge-mass must be > 0 (got {args.surge_mass})")
-    require(args.max_nfev >= 1, f"--max-nfev must be >= 1 (got {args.max_nfev})")
+    args = command_settings(CalibrateConfig, args)
+    out = check_out_file(Path(args.out))
+    report_dir = check_out_dir(Path(args.report) if args.report else out.parent, "--report")
     data = load_dagon(args.data)
     X, Y = data.X, data.Y
     split = make_split(args.split, len(X))
@@ -59,8 +73,16 @@ def run(args) -> int:
     lim[:, 1] = np.maximum(lim[:, 1], 1e-3)
     t0 = time.perf_counter()
     print(f"fitting {len(split.train)} train rows of {data.source} (dt = {dt:.3f} s) ...", file=sys.stderr)
-    f = cal.fit(X[split.train], Y[split.train], m11=args.surge_mass, dt=round(dt, 4), n_limits=lim,
-                max_nfev=args.max_nfev, lift=not args.no_lift, bias=args.bias)
+    f = cal.fit(
+        X[split.train],
+        Y[split.train],
+        m11=args.surge_mass,
+        dt=round(dt, 4),
+        n_limits=lim,
+        max_nfev=args.max_nfev,
+        lift=not args.no_lift,
+        bias=args.bias,
+    )
     fit_s = time.perf_counter() - t0
     params = f.params
     onestep = cal.onestep_r2(params, X[split.test], Y[split.test])
@@ -69,7 +91,8 @@ def run(args) -> int:
     # the subsampled split interleaves its held-out rows, so its free runs cover the whole log
     held = np.concatenate([split.val, split.test]) if args.split == "sequential" else np.arange(len(X))
     segs = segments(np.sort(held), args.segment)
-    require(len(segs) > 0, f"--segment {args.segment}: no held-out stretch that long")
+    if not segs:
+        raise CLIError(f"--segment {args.segment}: no held-out stretch that long")
     seg_out = []
     sims = []
     batch = cal.free_run(params, X[[s for s, _ in segs], :3], np.stack([X[s:e, 3:] for s, e in segs], 1))
@@ -79,45 +102,71 @@ def run(args) -> int:
         ok = bool(np.all(np.isfinite(sim)))
         r2 = r2_per_output(np.nan_to_num(sim, nan=1e3), X[s:e, :3]) if ok else np.full(3, -np.inf)
         rmse = np.sqrt(np.nanmean((sim - X[s:e, :3]) ** 2, axis=0))
-        seg_out.append({"start": s, "end": e, "bounded": ok, "r2": dict(zip(AXES, r2.tolist())),
-                        "rmse": dict(zip(AXES, rmse.tolist()))})
+        seg_out.append(
+            {
+                "start": s,
+                "end": e,
+                "bounded": ok,
+                "r2": dict(zip(AXES, r2.tolist())),
+                "rmse": dict(zip(AXES, rmse.tolist())),
+            }
+        )
     whole = cal.free_run(params, X[0, :3], X[:, 3:])
     bounded = bool(np.all(np.isfinite(whole)) and np.all(np.abs(whole).max(0) < 5 * np.abs(X[:, :3]).max(0)))
-    worst = {a: min(s["r2"][a] for s in seg_out) for a in AXES}
-    mean_rmse = {a: float(np.mean([s["rmse"][a] for s in seg_out])) for a in AXES}
+    worst = {a: min(s["r2"][a] for s in seg_out) for a in AXES}  # type: ignore[index]
+    mean_rmse = {a: float(np.mean([s["rmse"][a] for s in seg_out])) for a in AXES}  # type: ignore[index]
     report = {
-        "data": data.source, "split": args.split, "fit_rows": int(len(split.train)),
+        "data": data.source,
+        "split": args.split,
+        "fit_rows": int(len(split.train)),
         "onestep_r2": dict(zip(AXES, onestep.tolist())),
         "onestep_r2_train": dict(zip(AXES, onestep_train.tolist())),
-        "freerun_r2": worst, "freerun_rmse": mean_rmse,
+        "freerun_r2": worst,
+        "freerun_rmse": mean_rmse,
         "freerun_note": "worst segment per axis; segments cover the held-out rows"
-                        + (" (the subsampled split interleaves them, so the whole log)" if args.split != "sequential" else ""),
+        + (" (the subsampled split interleaves them, so the whole log)" if args.split != "sequential" else ""),
         "freerun_segments": seg_out,
-        "freerun_whole_log": {"bounded": bounded, "r2": dict(zip(AXES, r2_per_output(np.nan_to_num(whole, nan=1e3), X[:, :3]).tolist()))},
-        "fit_seconds": fit_s, "nfev": f.nfev, "dt": params.dt,
+        "freerun_whole_log": {
+            "bounded": bounded,
+            "r2": dict(zip(AXES, r2_per_output(np.nan_to_num(whole, nan=1e3), X[:, :3]).tolist())),
+        },
+        "fit_seconds": fit_s,
+        "nfev": f.nfev,
+        "dt": params.dt,
         "options": {"surge_mass": args.surge_mass, "bias": args.bias, "lift": not args.no_lift},
     }
-    out = Path(args.out)
     cmd = "auv calibrate " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["calibrate"] else "auv calibrate"
-    header = (f"Dagon plant calibrated by `{cmd}` on {Path(data.source).name} ({args.split} train split).\n"
-              "Thruster lag tau is not identifiable from the log (it records actual speeds): assumed.")
+    header = (
+        f"Dagon plant calibrated by `{cmd}` on {Path(data.source).name} ({args.split} train split).\n"
+        "Thruster lag tau is not identifiable from the log (it records actual speeds): assumed."
+    )
     params.save(out, header)
-    atomic_write_json(out.with_name("calibration.json"), report)
-    plot(X, sims, out.with_name("calibration.png"), dt)
-    print_report(report, out)
+    atomic_write_json(report_dir / "calibration.json", report)
+    plot(X, sims, report_dir / "calibration.png", dt)
+    print_report(report, out, report_dir)
     return 0
 
 
-def print_report(rep: dict, out: Path) -> None:
-    print(f"\ncalibration of {Path(rep['data']).name} on the {rep['split']} split "
-          f"({rep['fit_rows']} rows, {rep['fit_seconds']:.0f} s)")
+def print_report(rep: dict, out: Path, report_dir: Path) -> None:
+    print(
+        f"\ncalibration of {Path(rep['data']).name} on the {rep['split']} split "
+        f"({rep['fit_rows']} rows, {rep['fit_seconds']:.0f} s)"
+    )
     print(f"{'':28s}{'u':>8s}{'v':>8s}{'r':>8s}")
-    for label, key in (("one-step R2 (held out)", "onestep_r2"), ("one-step R2 (train)", "onestep_r2_train"),
-                       ("free-run R2 (worst segment)", "freerun_r2"), ("free-run RMSE (mean)", "freerun_rmse")):
+    for label, key in (
+        ("one-step R2 (held out)", "onestep_r2"),
+        ("one-step R2 (train)", "onestep_r2_train"),
+        ("free-run R2 (worst segment)", "freerun_r2"),
+        ("free-run RMSE (mean)", "freerun_rmse"),
+    ):
         print(f"{label:28s}" + "".join(f"{rep[key][a]:8.3f}" for a in AXES))
     w = rep["freerun_whole_log"]
-    print(f"{'free-run, whole log':28s}" + "".join(f"{w['r2'][a]:8.3f}" for a in AXES) + ("  bounded" if w["bounded"] else "  UNBOUNDED"))
-    print(f"wrote {out}, {out.with_name('calibration.json')}, {out.with_name('calibration.png')}")
+    print(
+        f"{'free-run, whole log':28s}"
+        + "".join(f"{w['r2'][a]:8.3f}" for a in AXES)
+        + ("  bounded" if w["bounded"] else "  UNBOUNDED")
+    )
+    print(f"wrote {out}, {report_dir / 'calibration.json'}, {report_dir / 'calibration.png'}")
 
 
 def plot(X: np.ndarray, sims: list, path: Path, dt: float) -> None:
@@ -126,7 +175,7 @@ def plot(X: np.ndarray, sims: list, path: Path, dt: float) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .io import atomic_write_bytes
+    from dynamics.io import atomic_write_bytes
 
     s, e, sim = sims[0]
     t = dt * np.arange(e - s)

@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
+import typing
 from collections.abc import Sequence
+from pathlib import Path
 
 from dynamics.data import DataError
-from dynamics.plant_params import ParamError
-from dynamics.scenarios import ScenarioError
-from dynamics.sensors import SensorError
-from dynamics.registry import UnknownNameError
+from dynamics.plant.params import ParamError
+from dynamics.plant.scenarios import ScenarioError
+from dynamics.plant.sensors import SensorError
+from dynamics.registry import PluginError, UnknownNameError
+
+from .config import ConfigError, resolve
 
 
 class CLIError(Exception):
@@ -20,58 +23,35 @@ class CLIError(Exception):
 
 
 class Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # argparse would print the usage block first
+    def error(self, message: str) -> typing.NoReturn:  # argparse would print the usage block first
         raise CLIError(f"{self.prog}: error: {message}")
 
 
-# -- option parsing helpers ------------------------------------------------------------------------
-def int_list(option: str, text: str) -> list[int]:
+# -- settings and outputs ---------------------------------------------------------------------------
+def command_settings(cls, args):
+    """The command's settings dataclass from its options and ``--config`` file (one-line errors)."""
     try:
-        values = [int(v) for v in text.split(",") if v.strip() != ""]
-    except ValueError:
-        raise CLIError(f"{option}: expected comma-separated integers, got {text!r}") from None
-    if not values:
-        raise CLIError(f"{option}: expected at least one value, got {text!r}")
-    return values
+        return resolve(cls, args)
+    except ConfigError as exc:
+        raise CLIError(exc.message) from None
 
 
-def require_nonnegative(option: str, value: float | None) -> None:
-    """A finite number >= 0 (None passes: the option's default)."""
-    require(value is None or (math.isfinite(value) and value >= 0), f"{option} must be a finite number >= 0 (got {value})")
+def check_out_dir(path: Path, option: str = "--out") -> Path:
+    """An output folder: refused (before anything is written) when it names an existing file."""
+    p = Path(path)
+    for q in (p, *p.parents):
+        if q.exists() and not q.is_dir():
+            raise CLIError(f"{option}: {str(q)!r} is a file, not a folder")
+    return p
 
 
-def error_scale(option: str, text: str | None) -> tuple[float, float, float] | None:
-    """'U,V,R': three positive finite error scales (None passes through)."""
-    if text is None:
-        return None
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise CLIError(f"{option}: expected three comma-separated numbers U,V,R, got {text!r}") from None
-    if len(values) != 3 or not all(1e-6 <= v <= 1e6 for v in values):
-        raise CLIError(f"{option}: expected three positive numbers U,V,R in [1e-6, 1e6], got {text!r}")
-    return values
-
-
-def name_list(option: str, text: str, known: Sequence[str], groups: dict[str, Sequence[str]] | None = None) -> list[str]:
-    out: list[str] = []
-    for name in (v.strip().lower() for v in text.split(",") if v.strip()):
-        if groups and name in groups:
-            out += [n for n in groups[name] if n not in out]
-        elif name in known:
-            if name not in out:
-                out.append(name)
-        else:
-            extra = f", {', '.join(groups)}" if groups else ""
-            raise CLIError(f"{option}: unknown name {name!r} (known: {', '.join(known)}{extra})")
-    if not out:
-        raise CLIError(f"{option}: expected at least one name")
-    return out
-
-
-def require(ok: bool, message: str) -> None:
-    if not ok:
-        raise CLIError(message)
+def check_out_file(path: Path, option: str = "--out") -> Path:
+    """An output file: refused when it names an existing folder, or a folder above it is a file."""
+    p = Path(path)
+    if p.is_dir():
+        raise CLIError(f"{option}: {str(p)!r} is a folder, not a file")
+    check_out_dir(p.parent, option)
+    return p
 
 
 def build_parser() -> Parser:
@@ -99,7 +79,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if extra:
             raise CLIError(f"{prog}: error: unrecognized arguments: {' '.join(extra)}")
         return int(args.run(args) or 0)
-    except (CLIError, DataError, UnknownNameError, ParamError, ScenarioError, SensorError) as exc:
+    except (
+        CLIError,
+        ConfigError,
+        DataError,
+        UnknownNameError,
+        ParamError,
+        ScenarioError,
+        SensorError,
+        PluginError,
+    ) as exc:
         msg = str(exc)
         if not msg.startswith("auv"):
             msg = f"{prog}: error: {msg}"

@@ -1,14 +1,23 @@
-"""The closed loop: measure, estimate, act, step the plant, learn; one run of ``auv track``.
+"""The closed loop of ``auv track``: one run, one control period at a time.
 
-Each control period k: the sensors measure the plant; the estimator (``ukf-learned-q`` by default:
-the UKF on the learned model with its own uncertainty as process noise; ``raw``: the measurement)
-turns the measurement into the state the controller acts on; the controller plans on the learned
-model; the plant steps under the scenario; the transition of step j (three steps back),
-x = (nu_j, n_j) with n_j the command held over the period (what the planner's Euler step assumes)
-and y its mean acceleration, both from a least-squares line through the measurements around it
-(``dynamics.targets``), is offered to the selection strategy, and the model retrains when it is
-stored. The model learns from the measurements, never from the estimate (no feedback of the filter
-into its own model). A controller with no learned model still gets one for a learned estimator.
+Each period k (:meth:`ClosedLoop.step`):
+
+1. ``measure``: the sensors measure the plant (DVL and gyro noise, dropouts);
+2. ``estimate``: the estimator (``ukf-learned-q`` by default: the UKF on the learned model with its
+   own uncertainty as process noise; ``raw``: the measurement) turns the measurement into the state
+   the controller acts on, predicting with the controller's disturbance estimate;
+3. ``learn``: the transition of step j = k - 3, x = (nu_j, n_j) with n_j the command held over the
+   period (what the planner's Euler step assumes) and y its mean acceleration, both from a
+   least-squares line through the measurements around it (``dynamics.learned.targets``), is offered
+   to the selection strategy, and the model retrains when it is stored. The model learns from the
+   measurements, never from the estimate (no feedback of the filter into its own model);
+4. ``act``: the controller plans (or, before a model with no prior has had its first fit, an
+   open-loop excitation drives the plant); a failure falls back to a safe command;
+5. ``record``: the time series;
+6. ``advance``: the plant steps under the scenario's conditions.
+
+A controller with no learned model still gets one for a learned estimator, so every row of a
+comparison acts on the same kind of estimate.
 """
 
 from __future__ import annotations
@@ -17,93 +26,121 @@ import math
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
 
-from dynamics import scenarios
-from dynamics.plant import Plant, PlantState
-from dynamics.plant_params import PlantParams
-from dynamics.sensors import Sensors
-from dynamics.targets import MeasuredLearning
-from estimation.estimators import NEEDS_MODEL, EstimatorContext, make_estimator
-from mpc.base import ControlInfo, Limits, Weights
+from dynamics.learned.buffers import STRATEGIES
+from dynamics.learned.models import MODELS
+from dynamics.learned.online import PRIORS, OnlineLearner, build_learner
+from dynamics.learned.targets import MeasuredLearning
+from dynamics.plant import scenarios
+from dynamics.plant.equations import Plant, PlantState
+from dynamics.plant.params import PlantParams
+from dynamics.plant.sensors import Sensors
+from estimation.estimators import ESTIMATORS, EstimatorContext, make_estimator
+from mpc.base import CONTROLLERS, ControlInfo, Limits
+from mpc.build import make_controller
 from mpc.references import make_reference, window
 
-from .learning import build_learner
+from .config import ConfigError, check_fields, each, ge, gt, identity, opt, within
 
-LEARNED = ("mppi", "cem", "linear")
-CONTROLLER_NAMES = ("mppi", "cem", "linear", "oracle", "oracle-linear", "pid", "lqr")
-# weight of the command's rate of change (per unit of n / n_max, squared): the QP wants a large one
-# (smooth commands: 0.0098 against 0.0226 RMSE at 0.5 on survey); sampling degrades with it, as its
-# uncorrelated sampling noise then pays the rate cost on every sample
-RATE_WEIGHT = {"linear": 50.0, "mppi": 0.5, "cem": 0.5}
-# the error scales of u [m/s], v [m/s], r [rad/s] in the tracking cost (weight 1 / scale^2): the QP
-# weighs the three as the score does (RMSE pools them; 3 seeds on survey: oracle-linear 0.0038 against
-# 0.0048, the learned one with the prior 0.0050 against 0.0066). Sampling loses with a heavy yaw
-# weight (0.0437 against 0.0243 for the default track), so it keeps a looser yaw-rate scale.
-# DEFAULT_ERROR_SCALE: the sampling planners' (and, in runs written before error_scale existed, every controller's)
-DEFAULT_ERROR_SCALE = (0.02, 0.02, 0.05)
-ERROR_SCALE = {"linear": (0.02, 0.02, 0.02), "mppi": DEFAULT_ERROR_SCALE, "cem": DEFAULT_ERROR_SCALE}
+SCHEMA = 2  # of a run's summary.json; a summary of another schema is not reused
 
 
-def planner(controller: str) -> str:
-    """The planner a controller runs: the oracles plan like mppi and linear, on the true plant."""
-    return {"oracle": "mppi", "oracle-linear": "linear"}.get(controller, controller)
-
-
-def resolved_error_scale(controller: str, error_scale) -> tuple[float, ...]:
-    """The u, v, r error scales a controller runs with: ``error_scale``, else its planner's default."""
-    return tuple(float(s) for s in (ERROR_SCALE.get(planner(controller), DEFAULT_ERROR_SCALE)
-                                    if error_scale is None else error_scale))
+def _strategy_names() -> tuple[str, ...]:
+    return tuple(n for n in STRATEGIES.names() if not getattr(STRATEGIES.get(n), "offline", False))
 
 
 @dataclass(frozen=True)
 class TrackConfig:
-    controller: str = "mppi"
-    strategy: str = "reservoir"
-    uq: str = "ensemble"
-    scenario: str = "nominal"
-    params: str | None = None
-    reference: str = "survey"
-    duration: float = 300.0
-    seed: int = 0
-    horizon: int = 20
-    samples: int = 1024
-    beta: float = 1.0
-    rate_weight: float | None = None  # None: the controller's default (RATE_WEIGHT)
-    error_scale: tuple[float, float, float] | None = None  # None: the controller's default (ERROR_SCALE)
-    propagation: str = "all"
-    prior: str = "none"
-    data: str | None = None
-    buffer: int = 100
-    max_epochs: int | None = 20
-    warmup: float = 60.0
-    estimator: str = "ukf-learned-q"
-    excitation: float = 0.0  # s of open-loop random thruster levels at the start (and always until the first fit)
-    anchor: float = 0.0  # pull of the online fits' weight matrices toward the first model's (L2-SP; 0: none)
+    """The settings of one ``auv track`` run (its identity: every field with ``run`` True)."""
+
+    controller: str = opt("mppi", "the controller", choices=CONTROLLERS.names)
+    strategy: str = opt(
+        "reservoir",
+        "buffer selection strategy of the online-learned model (reservoir: the lowest cumulative MSE of the replay)",
+        choices=_strategy_names,
+    )
+    uq: str = opt("ensemble", "uncertainty model", choices=MODELS.names)
+    scenario: str = opt("nominal", f"scenario preset ({', '.join(scenarios.preset_names())}), a TOML file, or a+b")
+    params: str | None = opt(
+        None, "plant parameter file of the simulated vehicle (default: the calibrated Dagon set)", metavar="FILE"
+    )
+    reference: str = opt("survey", "reference: steps|sine|survey|random-smooth or a CSV with u,v,r")
+    duration: float = opt(300.0, "simulated seconds", check=gt(0))
+    seed: int = opt(0, "seed of every random draw of the run")
+    horizon: int = opt(20, "MPC horizon H (steps)", check=ge(1))
+    samples: int = opt(1024, "MPPI/CEM samples K", check=ge(2))
+    beta: float = opt(1.0, "weight of the predicted uncertainty in the sampling MPC's cost", check=ge(0))
+    rate_weight: float | None = opt(
+        None,
+        "weight of the command's rate of change (default: the controller's own: linear 50, mppi/cem 0.5)",
+        check=ge(0),
+    )
+    error_scale: tuple[float, float, float] | None = opt(
+        None,
+        "error scales of u, v, r in the tracking cost, weight 1/scale^2 (default: the controller's own: "
+        "linear 0.02,0.02,0.02, mppi/cem 0.02,0.02,0.05)",
+        metavar="U,V,R",
+        check=each(within(1e-6, 1e6)),
+    )
+    propagation: str = opt("all", "sampling MPC: every member per sample, or one (TS1)", choices=("all", "ts1"))
+    prior: str = opt(
+        "none",
+        "the learned model's start: none (random weights and an excitation phase) or dagon "
+        "(pretrained on the real log)",
+        choices=PRIORS,
+    )
+    data: str | None = opt(None, "the real log for --prior dagon (default: $AUV_DAGON_CSV)", metavar="CSV")
+    buffer: int = opt(100, "rehearsal buffer size", check=ge(2))
+    max_epochs: int = opt(20, "cap on epochs per retrain (the real-time budget)", check=ge(1))
+    warmup: float = opt(60.0, "seconds left out of the RMSE", check=ge(0))
+    estimator: str = opt("ukf-learned-q", "the state the controller acts on", choices=ESTIMATORS.names)
+    excitation: float = opt(
+        0.0,
+        "seconds of open-loop random thruster levels first (always until the first fit with --prior none)",
+        check=ge(0),
+    )
+    anchor: float = opt(
+        0.0,
+        "pull of each online fit's weight matrices back toward the first model's (L2-SP, biases free; 0: none)",
+        check=ge(0),
+    )
+    out: str = opt("runs/track", "output folder", run=False, sweep=False)
+    no_progress: bool = opt(False, "no progress bar", run=False, sweep=False)
+
+    def __post_init__(self) -> None:
+        for name in ("controller", "strategy", "uq", "estimator", "propagation", "prior"):
+            object.__setattr__(self, name, getattr(self, name).lower())
+        if self.error_scale is not None:
+            object.__setattr__(self, "error_scale", tuple(float(s) for s in self.error_scale))
+        check_fields(self)
+        if self.warmup >= self.duration:
+            raise ConfigError("warmup", f"must be below the duration {self.duration:g} s (got {self.warmup:g})")
+        if self.excitation >= self.duration:
+            raise ConfigError("excitation", f"must be below the duration {self.duration:g} s (got {self.excitation:g})")
+        try:
+            scenarios.load(self.scenario).validate(self.duration)
+        except ValueError as exc:
+            raise ConfigError("scenario", str(exc)) from None
+        if self.prior == "dagon":
+            from dynamics.data import DataError, resolve_path
+
+            try:
+                object.__setattr__(self, "data", str(resolve_path(self.data)))
+            except DataError as exc:
+                raise ConfigError("data", str(exc)) from None
+
+    @property
+    def learned(self) -> bool:
+        """Whether the controller plans on the online-learned model."""
+        return CONTROLLERS.get(self.controller).model == "learned"
 
     def to_dict(self) -> dict:
-        return asdict(self)
-
-
-def make_controller(cfg: TrackConfig, plant: Plant, model, limits: Limits):
-    from mpc.base import CONTROLLERS
-    from mpc.predictors import LearnedPredictor, PlantPredictor
-
-    name = cfg.controller
-    kind = planner(name)
-    scale = resolved_error_scale(name, cfg.error_scale)
-    w = Weights(q=tuple(1.0 / float(s) ** 2 for s in scale), beta=cfg.beta,
-                rd=RATE_WEIGHT.get(kind, 0.5) if cfg.rate_weight is None else cfg.rate_weight)
-    if name in ("pid", "lqr"):
-        return CONTROLLERS.create(name, plant, limits)
-    pred = PlantPredictor(plant) if name.startswith("oracle") else LearnedPredictor(model, plant.dt)
-    kw = dict(horizon=cfg.horizon, weights=w, seed=cfg.seed)
-    if kind in ("mppi", "cem"):
-        kw.update(samples=cfg.samples, propagation=cfg.propagation, error_scale=np.asarray(scale, dtype=np.float32))
-    return CONTROLLERS.create(kind, pred, limits, **kw)
+        """The run's identity (what determines its numbers), as stored in its summary."""
+        return identity(self)
 
 
 def safe_command(controller, prev: np.ndarray, limits: Limits) -> tuple[np.ndarray, str]:
@@ -127,119 +164,254 @@ def excitation_signal(steps: int, plant: Plant, seed: int) -> np.ndarray:
         while k < steps:
             hold = int(rng.integers(4, 13))
             level = rng.uniform(-0.8, 0.8)
-            out[k:k + hold, j] = level * (plant.n_max[j] if level >= 0 else -plant.n_min[j])
+            out[k : k + hold, j] = level * (plant.n_max[j] if level >= 0 else -plant.n_min[j])
             k += hold
     return out
 
 
-def run_track(cfg: TrackConfig, progress: Callable[[int, int], None] | None = None,
-              controller_hook: Callable | None = None) -> tuple[dict[str, np.ndarray], dict]:
-    """Run one closed loop; returns (timeseries columns, summary)."""
-    torch.manual_seed(cfg.seed)
-    plant = Plant(PlantParams.load(cfg.params))
-    scen = scenarios.load(cfg.scenario)
-    scen.validate(cfg.duration)
-    dt = plant.dt
-    T = int(round(cfg.duration / dt))
-    ref = make_reference(cfg.reference, cfg.duration + (cfg.horizon + 2) * dt, seed=cfg.seed, dt=dt)
-    ref_t = ref(dt * np.arange(T))
-    reach = plant.reachable(ref_t)
-    if not reach.all():
-        print(f"warning: reference {cfg.reference!r} asks for more than the thrusters can hold in steady state "
-              f"on {100 * (1 - reach.mean()):.1f}% of its steps", file=sys.stderr)
-    limits = Limits.from_plant(plant)
-    sensors = Sensors(scen.sensors, dt, seed=cfg.seed)
-    rng = np.random.default_rng([cfg.seed, 5])
+COLUMNS = (
+    "t",
+    "ref_u",
+    "ref_v",
+    "ref_r",
+    "u",
+    "v",
+    "r",
+    "est_u",
+    "est_v",
+    "est_r",
+    "n1",
+    "n2",
+    "n3",
+    "std_u",
+    "std_v",
+    "std_r",
+    "pred_u",
+    "pred_v",
+    "pred_r",
+    "unc",
+    "uncertainty_in",
+    "stored",
+    "retrained",
+    "solve_ms",
+    "estimate_ms",
+)
 
-    model = learner = stream = None
-    needs_model = cfg.controller in LEARNED or cfg.estimator in NEEDS_MODEL
-    if needs_model:
-        learner = build_learner(cfg.uq, cfg.strategy, cfg.buffer, cfg.seed, cfg.max_epochs, cfg.prior, cfg.data,
-                                anchor=cfg.anchor)
-        model = learner.model
-        stream = MeasuredLearning(learner, dt, warm=not learner.fitted, anchor=cfg.anchor)
-    controller = make_controller(cfg, plant, model, limits)
-    if controller_hook is not None:
-        controller = controller_hook(controller)
-    # a learned controller with no prior drives the plant open loop until its first fit
-    excite_steps = int(round(cfg.excitation / dt))
-    excitation = excitation_signal(T, plant, cfg.seed) if (cfg.controller in LEARNED and (cfg.prior == "none" or excite_steps)) else None
-    R = scen.sensors.R
-    estimator = make_estimator(cfg.estimator, EstimatorContext(dt=dt, R=R, model=model, plant=plant))
-    estimator.reset(np.zeros(3), 4 * R + 1e-4 * np.eye(3))
 
-    cols = {k: np.full(T, np.nan) for k in
-            ("t", "ref_u", "ref_v", "ref_r", "u", "v", "r", "est_u", "est_v", "est_r", "n1", "n2", "n3",
-             "std_u", "std_v", "std_r", "pred_u", "pred_v", "pred_r", "unc", "uncertainty_in", "stored", "retrained",
-             "solve_ms", "estimate_ms")}
-    status = np.empty(T, dtype=object)
-    state = PlantState.zeros(1)
-    est = np.zeros(3)
-    prev_cmd = np.zeros(3)
-    events = {"fallbacks": 0, "nan_estimates": 0}
-    wall0 = time.perf_counter()
-    for k in range(T):
-        t = k * dt
-        z = sensors.measure(state.nu[0], k)
-        events["nan_estimates"] += int(np.isnan(z).all())
-        t_est = time.perf_counter()
-        # offset-free: the filter predicts with the disturbance the controller has estimated, or
-        # it would pull the estimate toward the uncorrected model and hide the miss from the controller
-        proc = getattr(estimator, "process", None)
-        if cfg.controller in LEARNED and hasattr(proc, "bias") and getattr(controller, "bias", None) is not None:
-            proc.bias = np.asarray(controller.bias, dtype=float).reshape(3)
-        est, P = estimator.step(prev_cmd, z)
-        cols["estimate_ms"][k] = 1e3 * (time.perf_counter() - t_est)
-        cols["std_u"][k], cols["std_v"][k], cols["std_r"][k] = np.sqrt(np.diag(P))
-        # learn from the transition of step j = k - 3, its acceleration from the measurements around it
-        if stream is not None:
-            offer = stream.push_measurement(z)
-            if offer is not None and offer.decision is not None:
-                d = offer.decision
-                cols["stored"][offer.step], cols["retrained"][offer.step] = d.stored, d.retrained
-                cols["uncertainty_in"][offer.step] = d.uncertainty
-        # act
-        refw = window(ref, t, cfg.horizon, dt)
+class ClosedLoop:
+    """Plant, sensors, estimator, controller and (optionally) the online learner, stepped together.
+
+    Build it from a :class:`TrackConfig` with :meth:`from_config`, or from parts (a script composing its
+    own model, strategy, controller and estimator): ``learning`` feeds the learner, ``excitation``
+    [T, 3] is the open-loop phase (``excite_steps`` steps, and until the learner's first fit).
+    """
+
+    def __init__(
+        self,
+        plant: Plant,
+        scenario: scenarios.Scenario,
+        sensors: Sensors,
+        estimator,
+        controller,
+        reference,
+        duration: float,
+        horizon: int,
+        learning: MeasuredLearning | None = None,
+        excitation: np.ndarray | None = None,
+        excite_steps: int = 0,
+        seed: int = 0,
+        share_disturbance: bool = True,
+    ) -> None:
+        self.plant, self.scenario, self.sensors = plant, scenario, sensors
+        self.estimator, self.controller, self.reference = estimator, controller, reference
+        self.learning, self.excitation, self.excite_steps = learning, excitation, int(excite_steps)
+        self.share_disturbance = share_disturbance
+        self.dt = plant.dt
+        self.T = int(round(duration / self.dt))
+        self.horizon = int(horizon)
+        self.limits = Limits.from_plant(plant)
+        self.rng = np.random.default_rng([seed, 5])  # process noise
+        self.cols = {k: np.full(self.T, np.nan) for k in COLUMNS}
+        self.status = np.empty(self.T, dtype=object)
+        self.state = PlantState.zeros(1)
+        self.prev_cmd = np.zeros(3)
+        self.k = 0
+        self.events = {"fallbacks": 0, "nan_estimates": 0}
+        R = scenario.sensors.R
+        estimator.reset(np.zeros(3), 4 * R + 1e-4 * np.eye(3))
+
+    @classmethod
+    def from_config(cls, cfg: TrackConfig, controller_hook: Callable | None = None) -> ClosedLoop:
+        plant = Plant(PlantParams.load(cfg.params))
+        scen = scenarios.load(cfg.scenario)
+        scen.validate(cfg.duration)
+        dt = plant.dt
+        T = int(round(cfg.duration / dt))
+        ref = make_reference(cfg.reference, cfg.duration + (cfg.horizon + 2) * dt, seed=cfg.seed, dt=dt)
+        reach = plant.reachable(ref(dt * np.arange(T)))
+        if not reach.all():
+            print(
+                f"warning: reference {cfg.reference!r} asks for more than the thrusters can hold in steady state "
+                f"on {100 * (1 - reach.mean()):.1f}% of its steps",
+                file=sys.stderr,
+            )
+        limits = Limits.from_plant(plant)
+        sensors = Sensors(scen.sensors, dt, seed=cfg.seed)
+        learner: OnlineLearner | None = None
+        learning = None
+        if cfg.learned or ESTIMATORS.get(cfg.estimator).needs_model:
+            learner = build_learner(
+                cfg.uq, cfg.strategy, cfg.buffer, cfg.seed, cfg.max_epochs, cfg.prior, cfg.data, anchor=cfg.anchor
+            )
+            learning = MeasuredLearning(learner, dt, warm=not learner.fitted, anchor=cfg.anchor)
+        model = learner.model if learner is not None else None
+        controller = make_controller(
+            cfg.controller,
+            plant,
+            model,
+            limits,
+            horizon=cfg.horizon,
+            samples=cfg.samples,
+            beta=cfg.beta,
+            rate_weight=cfg.rate_weight,
+            error_scale=cfg.error_scale,
+            propagation=cfg.propagation,
+            seed=cfg.seed,
+        )
+        if controller_hook is not None:
+            controller = controller_hook(controller)
+        # a learned controller with no prior drives the plant open loop until its first fit
+        excite_steps = int(round(cfg.excitation / dt))
+        excitation = (
+            excitation_signal(T, plant, cfg.seed) if cfg.learned and (cfg.prior == "none" or excite_steps) else None
+        )
+        estimator = make_estimator(cfg.estimator, EstimatorContext(dt=dt, R=scen.sensors.R, model=model, plant=plant))
+        return cls(
+            plant,
+            scen,
+            sensors,
+            estimator,
+            controller,
+            ref,
+            cfg.duration,
+            cfg.horizon,
+            learning,
+            excitation,
+            excite_steps,
+            cfg.seed,
+            share_disturbance=cfg.learned,
+        )
+
+    # -- the phases of one control period -----------------------------------------------------------------
+    def measure(self) -> np.ndarray:
+        z = self.sensors.measure(self.state.nu[0], self.k)
+        self.events["nan_estimates"] += int(np.isnan(z).all())
+        return z
+
+    def estimate(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t0 = time.perf_counter()
+        # offset-free: the filter predicts with the disturbance the controller has estimated, or it
+        # would pull the estimate toward the uncorrected model and hide the miss from the controller
+        bias = getattr(self.controller, "bias", None)
+        if self.share_disturbance and bias is not None:
+            self.estimator.set_disturbance(np.asarray(bias, dtype=float).reshape(3))
+        est, P = self.estimator.step(self.prev_cmd, z)
+        self.cols["estimate_ms"][self.k] = 1e3 * (time.perf_counter() - t0)
+        return est, P
+
+    def learn(self, z: np.ndarray) -> None:
+        """Offer the transition of step k - 3 (its acceleration from the measurements around it)."""
+        if self.learning is None:
+            return
+        offer = self.learning.push_measurement(z)
+        if offer is not None and offer.decision is not None:
+            d = offer.decision
+            self.cols["stored"][offer.step], self.cols["retrained"][offer.step] = d.stored, d.retrained
+            self.cols["uncertainty_in"][offer.step] = d.uncertainty
+
+    @property
+    def open_loop(self) -> bool:
+        if self.excitation is None:
+            return False
+        return self.k < self.excite_steps or (self.learning is not None and not self.learning.fitted)
+
+    def act(self, est: np.ndarray) -> tuple[np.ndarray, ControlInfo]:
+        t = self.k * self.dt
+        refw = window(self.reference, t, self.horizon, self.dt)
         info = ControlInfo()
-        t_act = time.perf_counter()
-        if excitation is not None and (k < excite_steps or not learner.fitted):
-            cmd, info.status = limits.clip(excitation[k], prev_cmd), "open-loop"
+        t0 = time.perf_counter()
+        if self.excitation is not None and self.open_loop:
+            cmd, info.status = self.limits.clip(self.excitation[self.k], self.prev_cmd), "open-loop"
         else:
             try:
-                cmd, info = controller.act(est, refw, t)
+                cmd, info = self.controller.act(est, refw, t)
                 if not np.all(np.isfinite(cmd)):
                     raise FloatingPointError("non-finite command")
             except Exception as exc:  # noqa: BLE001 - a failure must never stop the loop
-                cmd, st = safe_command(controller, prev_cmd, limits)
+                cmd, st = safe_command(self.controller, self.prev_cmd, self.limits)
                 info = ControlInfo(status=st, extra={"error": repr(exc)})
-                events["fallbacks"] += 1
-        info.solve_ms = info.solve_ms or 1e3 * (time.perf_counter() - t_act)
-        cmd = limits.clip(cmd, prev_cmd)
-        # record
-        cols["t"][k] = t
-        cols["ref_u"][k], cols["ref_v"][k], cols["ref_r"][k] = ref(t)[0]
-        cols["u"][k], cols["v"][k], cols["r"][k] = state.nu[0]
-        cols["est_u"][k], cols["est_v"][k], cols["est_r"][k] = est
-        cols["n1"][k], cols["n2"][k], cols["n3"][k] = cmd
+                self.events["fallbacks"] += 1
+        info.solve_ms = info.solve_ms or 1e3 * (time.perf_counter() - t0)
+        return self.limits.clip(cmd, self.prev_cmd), info
+
+    def record(self, est: np.ndarray, P: np.ndarray, cmd: np.ndarray, info: ControlInfo) -> None:
+        c, k, t = self.cols, self.k, self.k * self.dt
+        c["t"][k] = t
+        c["std_u"][k], c["std_v"][k], c["std_r"][k] = np.sqrt(np.diag(P))
+        c["ref_u"][k], c["ref_v"][k], c["ref_r"][k] = self.reference(t)[0]
+        c["u"][k], c["v"][k], c["r"][k] = self.state.nu[0]
+        c["est_u"][k], c["est_v"][k], c["est_r"][k] = est
+        c["n1"][k], c["n2"][k], c["n3"][k] = cmd
         if info.predicted is not None and len(info.predicted) > 1:
-            cols["pred_u"][k], cols["pred_v"][k], cols["pred_r"][k] = info.predicted[1]
+            c["pred_u"][k], c["pred_v"][k], c["pred_r"][k] = info.predicted[1]
         if info.uncertainty is not None and len(info.uncertainty):
-            cols["unc"][k] = float(info.uncertainty[0])
-        cols["solve_ms"][k] = info.solve_ms
-        status[k] = info.status
-        # step
-        cond = scen.conditions(t)
-        state = plant.step(state, cmd[None], cond)
+            c["unc"][k] = float(info.uncertainty[0])
+        c["solve_ms"][k] = info.solve_ms
+        self.status[k] = info.status
+
+    def advance(self, cmd: np.ndarray) -> None:
+        """Step the plant over one period under the scenario's conditions now."""
+        scen = self.scenario
+        self.state = self.plant.step(self.state, cmd[None], scen.conditions(self.k * self.dt))
         if np.any(scen.process_std > 0):
-            state.nu = state.nu + dt * scen.process_std * rng.standard_normal(3)
-        if stream is not None:
-            stream.push_command(cmd)
-        prev_cmd = cmd
-        if progress is not None:
-            progress(k + 1, T)
-    wall = time.perf_counter() - wall0
-    cols["status"] = status
-    return cols, summarise(cfg, cols, plant, limits, learner, events, wall)
+            self.state.nu = self.state.nu + self.dt * scen.process_std * self.rng.standard_normal(3)
+        if self.learning is not None:
+            self.learning.push_command(cmd)
+        self.prev_cmd = cmd
+        self.k += 1
+
+    def step(self) -> None:
+        z = self.measure()
+        est, P = self.estimate(z)
+        self.learn(z)
+        cmd, info = self.act(est)
+        self.record(est, P, cmd, info)
+        self.advance(cmd)
+
+    def run(self, progress: Callable[[int, int], None] | None = None) -> tuple[dict[str, np.ndarray], float]:
+        """Every period; returns (time series columns, wall seconds)."""
+        wall0 = time.perf_counter()
+        while self.k < self.T:
+            self.step()
+            if progress is not None:
+                progress(self.k, self.T)
+        cols = dict(self.cols)
+        cols["status"] = self.status
+        return cols, time.perf_counter() - wall0
+
+    @property
+    def learner(self) -> OnlineLearner | None:
+        return self.learning.learner if self.learning is not None else None
+
+
+def run_track(
+    cfg: TrackConfig, progress: Callable[[int, int], None] | None = None, controller_hook: Callable | None = None
+) -> tuple[dict[str, np.ndarray], dict]:
+    """Run one closed loop; returns (timeseries columns, summary)."""
+    torch.manual_seed(cfg.seed)
+    loop = ClosedLoop.from_config(cfg, controller_hook)
+    cols, wall = loop.run(progress)
+    return cols, summarise(cfg, cols, loop.limits, loop.learner, loop.events, wall)
 
 
 def rmse(cols: dict, mask: np.ndarray) -> dict[str, float]:
@@ -247,13 +419,13 @@ def rmse(cols: dict, mask: np.ndarray) -> dict[str, float]:
     sq = []
     for a in "uvr":
         e = cols[a][mask] - cols[f"ref_{a}"][mask]
-        out[f"rmse_{a}"] = float(np.sqrt(np.mean(e ** 2))) if mask.any() else float("nan")
-        sq.append(e ** 2)
+        out[f"rmse_{a}"] = float(np.sqrt(np.mean(e**2))) if mask.any() else float("nan")
+        sq.append(e**2)
     out["rmse_total"] = float(np.sqrt(np.mean(np.concatenate(sq)))) if mask.any() else float("nan")
     return out
 
 
-def summarise(cfg, cols, plant, limits, learner, events, wall) -> dict:
+def summarise(cfg: TrackConfig, cols, limits: Limits, learner, events, wall) -> dict:
     t = cols["t"]
     n = np.stack([cols["n1"], cols["n2"], cols["n3"]], 1)
     scale = np.maximum(np.abs(limits.n_min), np.abs(limits.n_max))
@@ -261,16 +433,23 @@ def summarise(cfg, cols, plant, limits, learner, events, wall) -> dict:
     solve = cols["solve_ms"][cols["status"] != "open-loop"]
     offered = np.isfinite(cols["stored"])  # NaN where no point was offered
     summary = {
+        "schema": SCHEMA,
         **rmse(cols, t >= cfg.warmup),
-        **{f"estimate_{k}": v for k, v in rmse({**{a: cols[f"est_{a}"] for a in "uvr"},
-                                                 **{f"ref_{a}": cols[a] for a in "uvr"}}, t >= cfg.warmup).items()},
+        **{
+            f"estimate_{k}": v
+            for k, v in rmse(
+                {**{a: cols[f"est_{a}"] for a in "uvr"}, **{f"ref_{a}": cols[a] for a in "uvr"}}, t >= cfg.warmup
+            ).items()
+        },
         "estimate_ms_median": float(np.median(cols["estimate_ms"])),
         "effort": float(np.mean((n / scale) ** 2)),
         "violations": violations,
         "solve_ms_median": float(np.median(solve)) if len(solve) else float("nan"),
         "solve_ms_p95": float(np.percentile(solve, 95)) if len(solve) else float("nan"),
         "realtime_factor": float(cfg.duration / wall) if wall > 0 else float("inf"),
-        "dataset_use": float(np.nansum(cols["stored"]) / max(1, int(offered.sum()))) if learner is not None else float("nan"),
+        "dataset_use": float(np.nansum(cols["stored"]) / max(1, int(offered.sum())))
+        if learner is not None
+        else float("nan"),
         "retrains": int(learner.retrains) if learner is not None else 0,
         "fallbacks": events["fallbacks"],
         "nan_estimates": events["nan_estimates"],
@@ -283,3 +462,8 @@ def summarise(cfg, cols, plant, limits, learner, events, wall) -> dict:
         summary["fault_time"] = f
         summary.update({f"after_fault_{k}": v for k, v in rmse(cols, (t >= f) & (t < f + 60.0)).items()})
     return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in summary.items()}
+
+
+def track_fields() -> list[str]:
+    """The TrackConfig fields a sweep can vary."""
+    return [f.name for f in fields(TrackConfig) if f.metadata.get("sweep", True)]

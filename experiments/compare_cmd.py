@@ -1,236 +1,346 @@
 """``auv compare``: tracking RMSE by strategy x scenario x controller, mean ± std over seeds.
 
-Every run is one ``auv track`` closed loop; runs go through the same executor as ``auv replay``
-(a local process pool with one torch thread per worker, inline with ``--workers 0``, or Dask with
-``--scheduler``). Each finished run is written atomically to
-DIR/<scenario>/<controller>/<strategy>/seed<k>/ (summary.json last), so a killed comparison resumes;
-the oracle and PID rows give the scale. Writes DIR/table.md, DIR/table.csv and DIR/compare.png.
+Every run is one ``auv track`` closed loop, and every setting of a track run can be given here: a
+single value applies to every run, a comma list (a TOML list) sweeps it (``--horizon 10,20``; a
+setting that is itself a list, such as ``--error-scale``, takes one value). Runs go through the same
+executor as ``auv replay`` (a local process pool with one torch thread per worker, inline with
+``--workers 0``, or Dask with ``--scheduler``). Each finished run is written atomically to
+DIR/<scenario>/<controller>/<strategy>[/<swept setting>-<value>...]/seed<k>/ (summary.json last), so
+a killed comparison resumes; the oracle and PID rows give the scale. Writes DIR/table.md,
+DIR/table.csv, DIR/compare.png and DIR/config.toml.
 """
 
 from __future__ import annotations
 
-import json
+import itertools
 import sys
+import typing
+from dataclasses import field, fields, make_dataclass
 from pathlib import Path
 
 import numpy as np
 
-from dynamics import scenarios
-from dynamics.buffers import STRATEGIES
+from dynamics.io import atomic_write_csv, atomic_write_json, atomic_write_text, read_json
+from dynamics.plant import scenarios
+from mpc.base import CONTROLLERS, learned_controllers
 
-from .cli import CLIError, int_list, name_list, require, require_nonnegative
-from .closed_loop import CONTROLLER_NAMES, DEFAULT_ERROR_SCALE, LEARNED, TrackConfig, resolved_error_scale, run_track
+from .cli import CLIError, check_out_dir, command_settings
+from .closed_loop import SCHEMA, TrackConfig, _strategy_names, run_track
+from .config import ConfigError, add_options, check_fields, ge, hints, nonempty, opt, to_toml
 from .executors import Reporter, make_pool, run_jobs
-from .io import atomic_write_csv, atomic_write_json, atomic_write_text
-from .paper import STRATEGY_ORDER
 from .progress import Bars
+from .tables import fmt_mean_std, mean_std, render_table
 
-ONLINE = tuple(s for s in STRATEGY_ORDER if s != "offline")
+OWN = ("controller", "strategy", "scenario", "seed")  # TrackConfig fields that compare lists itself
+
+
+def _online() -> tuple[str, ...]:
+    return _strategy_names() + ("all",)
+
+
+def _baseline_names() -> tuple[str, ...]:
+    return CONTROLLERS.names()
+
+
+def _compare_fields() -> list:
+    own = [
+        (
+            "strategies",
+            tuple[str, ...],
+            opt(
+                ("all",),
+                "buffer strategies of the learned rows ('all': every online one)",
+                choices=_online,
+                check=nonempty,
+            ),
+        ),
+        (
+            "controllers",
+            tuple[str, ...],
+            opt(("mppi", "linear"), "learned controllers", choices=learned_controllers, check=nonempty),
+        ),
+        (
+            "baselines",
+            tuple[str, ...],
+            opt(("oracle-linear", "pid"), "rows for scale ('' for none)", choices=_baseline_names),
+        ),
+        (
+            "scenarios",
+            tuple[str, ...],
+            opt(("nominal", "thruster-degradation"), "scenario presets or TOML files", check=nonempty),
+        ),
+        ("seeds", tuple[int, ...], opt((0, 1, 2), "seeds", check=nonempty)),
+    ]
+    kinds = hints(TrackConfig)
+    sweep = []
+    th = typing.get_type_hints(TrackConfig)
+    for f in fields(TrackConfig):
+        if f.name in OWN or not f.metadata.get("sweep", True):
+            continue
+        meta = dict(f.metadata)
+        if kinds[f.name].tuple_:  # a setting that is a list takes one value
+            sweep.append((f.name, th[f.name], field(default=f.default, metadata=meta)))
+            continue
+        base = kinds[f.name].base
+        tp = tuple[base, ...] | None if kinds[f.name].optional else tuple[base, ...]  # type: ignore[valid-type]
+        meta["help"] = meta["help"] + " (a comma list sweeps it)"
+        meta["check"] = None  # each value is checked by the TrackConfig it builds
+        sweep.append((f.name, tp, field(default=None if f.default is None else (f.default,), metadata=meta)))
+    tail = [
+        ("out", str, opt("runs/compare", "output folder", run=False)),
+        ("workers", int, opt(2, "local processes (0: inline)", check=ge(0), run=False)),
+        ("scheduler", str | None, opt(None, "a Dask scheduler address (tcp://host:8786)", run=False)),
+        ("force", bool, opt(False, "redo finished runs", run=False)),
+        ("no_progress", bool, opt(False, "no progress bars", run=False)),
+    ]
+    return own + sweep + tail
+
+
+def _post_init(self) -> None:
+    strategies = []
+    for s in (x.lower() for x in self.strategies):
+        strategies += [n for n in (_strategy_names() if s == "all" else (s,)) if n not in strategies]
+    object.__setattr__(self, "strategies", tuple(strategies))
+    object.__setattr__(self, "controllers", tuple(c.lower() for c in self.controllers))
+    object.__setattr__(self, "baselines", tuple(c.lower() for c in self.baselines))
+    check_fields(self)
+    for s in self.scenarios:
+        try:
+            scenarios.load(s)
+        except ValueError as exc:
+            raise ConfigError("scenarios", str(exc)) from None
+
+
+CompareConfig = make_dataclass("CompareConfig", _compare_fields(), frozen=True, namespace={"__post_init__": _post_init})
+CompareConfig.__doc__ = "The settings of ``auv compare``: lists of rows, and every track setting (a list sweeps it)."
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("compare", help="tracking RMSE by strategy x scenario x controller (resumable)")
-    p.add_argument("--strategies", default="all", help="comma list or 'all' (the online strategies)")
-    p.add_argument("--controllers", default="mppi,linear", help=f"comma list of {', '.join(LEARNED)}")
-    p.add_argument("--scenarios", default="nominal,thruster-degradation", help="comma list of presets or TOML files")
-    p.add_argument("--baselines", default="oracle-linear,pid", help="rows for scale ('' for none)")
-    p.add_argument("--reference", default="survey")
-    p.add_argument("--duration", type=float, default=300.0)
-    p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--uq", default="ensemble")
-    p.add_argument("--estimator", default="ukf-learned-q", help="the state every controller acts on (as auv track)")
-    p.add_argument("--prior", default="none", choices=["none", "dagon"], help="the learned model's start (as auv track)")
-    p.add_argument("--data", default=None, help="the real log for --prior dagon (default: $AUV_DAGON_CSV)")
-    p.add_argument("--anchor", type=float, default=0.0, help="pull of the online fits toward the first model (as auv track)")
-    p.add_argument("--max-epochs", type=int, default=20, help="cap on epochs per retrain (as auv track)")
-    p.add_argument("--rate-weight", type=float, default=None,
-                   help="weight of the command's rate of change for every MPC row (default: each controller's own)")
-    p.add_argument("--out", default="runs/compare")
-    p.add_argument("--workers", type=int, default=2, help="local processes (0: inline)")
-    p.add_argument("--scheduler", default=None, help="a Dask scheduler address")
-    p.add_argument("--force", action="store_true", help="redo finished runs")
-    p.add_argument("--no-progress", action="store_true")
+    add_options(p, CompareConfig)
     p.set_defaults(run=run)
 
 
-def run_path(out: Path, cfg: TrackConfig) -> Path:
-    strategy = cfg.strategy if cfg.controller in LEARNED else "-"
-    scen = cfg.scenario.replace("/", "_")
-    return out / scen / cfg.controller / strategy / f"seed{cfg.seed}"
-
-
-def _task(cfg: TrackConfig, reporter: Reporter | None) -> tuple[dict, dict]:
-    import torch
-
-    torch.set_num_threads(1)
-    return run_track(cfg, reporter)
-
-
-def specs_from_args(args) -> list[TrackConfig]:
-    strategies = name_list("--strategies", args.strategies, ONLINE, {"all": ONLINE})
-    controllers = name_list("--controllers", args.controllers, LEARNED)
-    baselines = [] if not args.baselines.strip() else name_list("--baselines", args.baselines, CONTROLLER_NAMES)
-    seeds = int_list("--seeds", args.seeds)
-    require(args.duration > 60, f"--duration must exceed the 60 s warm-up (got {args.duration})")
-    scen_names = [s.strip() for s in args.scenarios.split(",") if s.strip()]
-    require(len(scen_names) > 0, "--scenarios: expected at least one")
-    for s in scen_names:
-        scenarios.load(s).validate(args.duration)
-    for s in strategies:
-        STRATEGIES.get(s)
-    from estimation.estimators import ESTIMATORS
-
-    ESTIMATORS.get(args.estimator.lower())
-    data = None
-    if args.prior == "dagon":
-        from dynamics.data import resolve_path
-
-        data = str(resolve_path(args.data))
-    require_nonnegative("--anchor", args.anchor)
-    require_nonnegative("--rate-weight", args.rate_weight)
-    require(args.max_epochs >= 1, f"--max-epochs must be >= 1 (got {args.max_epochs})")
-    common = dict(uq=args.uq, reference=args.reference, duration=args.duration, estimator=args.estimator.lower(),
-                  prior=args.prior, data=data, anchor=args.anchor, max_epochs=args.max_epochs,
-                  rate_weight=args.rate_weight)
-    out = []
-    for scen in scen_names:
-        for seed in seeds:
-            for c in controllers:
-                for s in strategies:
-                    out.append(TrackConfig(controller=c, strategy=s, scenario=scen, seed=seed, **common))
-            for b in baselines:
-                out.append(TrackConfig(controller=b, scenario=scen, seed=seed, **common))
+def swept(cfg) -> dict[str, tuple]:
+    """The track settings the comparison varies (more than one value)."""
+    out = {}
+    for f in fields(TrackConfig):
+        if f.name in OWN or not f.metadata.get("sweep", True) or not hasattr(cfg, f.name):
+            continue
+        v = getattr(cfg, f.name)
+        if isinstance(v, tuple) and len(v) > 1 and not hints(TrackConfig)[f.name].tuple_:
+            out[f.name] = v
     return out
 
 
-def load_done(out: Path, cfg: TrackConfig) -> dict | None:
-    p = run_path(out, cfg) / "summary.json"
+def run_path(out: Path, tc: TrackConfig, sweep_keys=()) -> Path:
+    strategy = tc.strategy if tc.learned else "-"
+    d = out / tc.scenario.replace("/", "_") / tc.controller / strategy
+    for k in sweep_keys:
+        d = d / f"{k.replace('_', '-')}-{getattr(tc, k)}"
+    return d / f"seed{tc.seed}"
+
+
+def track_configs(cfg) -> list[TrackConfig]:
+    """One TrackConfig per run: scenario x seed x (controllers x strategies + baselines) x sweeps."""
+    sweep = swept(cfg)
+    fixed = {}
+    for f in fields(TrackConfig):
+        if f.name in OWN or f.name in sweep or not hasattr(cfg, f.name) or not f.metadata.get("run", True):
+            continue
+        v = getattr(cfg, f.name)
+        if v is None:
+            continue
+        fixed[f.name] = v if hints(TrackConfig)[f.name].tuple_ else v[0]
+    combos = [dict(zip(sweep, vals)) for vals in itertools.product(*sweep.values())] or [{}]
+    out = []
+    for scen in cfg.scenarios:
+        for seed in cfg.seeds:
+            for combo in combos:
+                rows = [(c, s) for c in cfg.controllers for s in cfg.strategies] + [(b, None) for b in cfg.baselines]
+                for c, s in rows:
+                    kw = {**fixed, **combo, "controller": c, "scenario": scen, "seed": seed}
+                    if s is not None:
+                        kw["strategy"] = s
+                    try:
+                        out.append(TrackConfig(**kw))
+                    except ConfigError as exc:
+                        key = {
+                            "controller": "controllers",
+                            "strategy": "strategies",
+                            "scenario": "scenarios",
+                            "seed": "seeds",
+                        }.get(exc.key or "", exc.key)
+                        raise ConfigError(key, exc.message) from None
+    return out
+
+
+def load_done(path: Path, tc: TrackConfig) -> dict | None:
+    p = path / "summary.json"
     if not p.is_file():
         return None
-    s = json.loads(p.read_text())
-    have = s.get("config")
-    if not isinstance(have, dict) or not same_config(have, cfg):
+    try:
+        s = read_json(p)
+    except (OSError, ValueError):
+        return None  # unreadable: redo it
+    if s.get("schema") != SCHEMA:
+        raise CLIError(
+            f"{p}: this run was written by another version (summary schema {s.get('schema')}, now {SCHEMA}); "
+            "use --force to redo it or another --out"
+        )
+    if _jsonable(s.get("config")) != _jsonable(tc.to_dict()):
         raise CLIError(f"{p}: this run was made with another configuration; use --force to redo it or another --out")
     return s
 
 
-def same_config(have: dict, cfg: TrackConfig) -> bool:
-    """Whether a finished run's config (from its summary.json) is ``cfg``. A run written before an
-    option existed was made with that option's default; before ``error_scale`` existed every
-    controller ran with the scales (0.02, 0.02, 0.05), so scales are compared as resolved."""
-    want = json.loads(json.dumps(cfg.to_dict()))
-    defaults = json.loads(json.dumps(TrackConfig().to_dict()))
-    if set(have) - set(want):
-        return False
-    old_scale = DEFAULT_ERROR_SCALE if "error_scale" not in have else resolved_error_scale(cfg.controller, have["error_scale"])
-    if old_scale != resolved_error_scale(cfg.controller, cfg.error_scale):
-        return False
-    return all(have.get(k, defaults[k]) == v for k, v in want.items() if k != "error_scale")
+def _jsonable(x):
+    import json
+
+    from dynamics.io import _jsonable as j
+
+    return json.loads(json.dumps(j(x)))
+
+
+def _task(tc: TrackConfig, reporter: Reporter | None) -> tuple[dict, dict]:
+    import torch
+
+    torch.set_num_threads(1)
+    return run_track(tc, reporter)
 
 
 def run(args) -> int:
-    specs = specs_from_args(args)
-    out = Path(args.out)
+    try:
+        cfg = command_settings(CompareConfig, args)
+        runs = track_configs(cfg)
+    except ConfigError as exc:  # a value that only a built run refuses
+        from .config import flag
+
+        raise CLIError(f"{flag(exc.key) if exc.key else ''}: {exc.message}".lstrip(": ")) from None
+    out = check_out_dir(Path(cfg.out), "--out")
+    keys = tuple(swept(cfg))
     done: dict[Path, dict] = {}
     todo = []
-    for cfg in specs:
-        s = None if args.force else load_done(out, cfg)
+    for tc in runs:
+        path = run_path(out, tc, keys)
+        s = None if cfg.force else load_done(path, tc)
         if s is None:
-            todo.append(cfg)
+            todo.append(tc)
         else:
-            done[run_path(out, cfg)] = s
-    require(args.workers >= 0, f"--workers must be >= 0 (got {args.workers})")
+            done[path] = s
+    atomic_write_text(out / "config.toml", to_toml(cfg, "auv compare settings (auv compare --config config.toml)"))
     failed = {}
     if todo:
-        bars = Bars(total_runs=len(todo), enabled=not args.no_progress)
+        bars = Bars(total_runs=len(todo), enabled=not cfg.no_progress)
         try:
-            with make_pool(args.workers, args.scheduler) as pool:
-                def finished(key, cfg, result):
+            with make_pool(cfg.workers, cfg.scheduler) as pool:
+
+                def finished(key, tc, result):
                     cols, summary = result
-                    d = run_path(out, cfg)
+                    d = run_path(out, tc, keys)
                     atomic_write_csv(d / "timeseries.csv", cols)
                     atomic_write_json(d / "summary.json", summary)
                     done[d] = summary
 
-                jobs = [(str(run_path(out, cfg).relative_to(out)), cfg) for cfg in todo]
+                jobs = [(str(run_path(out, tc, keys).relative_to(out)), tc) for tc in todo]
                 failed = run_jobs(pool, jobs, _task, bars, finished)
         finally:
             bars.close()
     for key, msg in failed.items():
         print(f"auv compare: run {key} failed: {msg}", file=sys.stderr)
-    rows = table_rows(specs, out, done)
-    md = render(rows, specs)
+    rows = table_rows(runs, out, done, keys)
+    md = render(rows, runs)
     print(md)
     atomic_write_text(out / "table.md", md + "\n")
     write_csv(out / "table.csv", rows)
     bar_plot(rows, out / "compare.png")
-    print(f"wrote {out}/table.md, table.csv, compare.png")
+    print(f"wrote {out}/table.md, table.csv, compare.png, config.toml")
     return 1 if failed else 0
 
 
-def table_rows(specs, out, done) -> dict[tuple[str, str], dict[str, dict[str, list[float]]]]:
-    """(controller, strategy) -> scenario -> {"rmse": [...], "after": [...]} over seeds."""
+def row_key(tc: TrackConfig, keys) -> tuple[str, ...]:
+    return (tc.controller, tc.strategy if tc.learned else "-", *(f"{k}={getattr(tc, k)}" for k in keys))
+
+
+def table_rows(runs, out, done, keys=()) -> dict[tuple[str, ...], dict[str, dict[str, list[float]]]]:
+    """row key -> scenario -> {"rmse": [...], "after": [...]} over seeds."""
     rows: dict = {}
-    for cfg in specs:
-        s = done.get(run_path(out, cfg))
+    for tc in runs:
+        s = done.get(run_path(out, tc, keys))
         if s is None:
             continue
-        key = (cfg.controller, cfg.strategy if cfg.controller in LEARNED else "-")
-        cell = rows.setdefault(key, {}).setdefault(cfg.scenario, {"rmse": [], "after": []})
+        cell = rows.setdefault(row_key(tc, keys), {}).setdefault(tc.scenario, {"rmse": [], "after": []})
         cell["rmse"].append(s["rmse_total"])
         if s.get("after_fault_rmse_total") is not None:
             cell["after"].append(s["after_fault_rmse_total"])
     return rows
 
 
-def _ms(v: list[float]) -> str:
-    v = [x for x in v if x is not None]
-    if not v:
-        return "—"
-    return f"{np.mean(v):.4f} ± {np.std(v):.4f}" if len(v) > 1 else f"{v[0]:.4f}"
-
-
-def render(rows, specs) -> str:
-    scen = list(dict.fromkeys(c.scenario for c in specs))
+def render(rows, runs) -> str:
+    scen = list(dict.fromkeys(c.scenario for c in runs))
     faulty = [s for s in scen if scenarios.load(s).fault_times]
-    head = ["controller", "strategy"] + [f"{s} RMSE" for s in scen] + [f"{s}: 60 s after the fault" for s in faulty]
-    lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
-    for (c, st), cells in rows.items():
-        vals = [_ms(cells.get(s, {}).get("rmse", [])) for s in scen] + [_ms(cells.get(s, {}).get("after", [])) for s in faulty]
-        lines.append("| " + " | ".join([c, st] + vals) + " |")
-    seeds = sorted({c.seed for c in specs})
-    lines.append("")
-    lines.append(f"RMSE total after the first 60 s (u, v, r pooled), mean ± std over seeds {seeds}.")
-    return "\n".join(lines)
+    width = max((len(k) for k in rows), default=2)
+    head = (
+        ["controller", "strategy"]
+        + ["setting"] * (width - 2)
+        + [f"{s} RMSE" for s in scen]
+        + [f"{s}: 60 s after the fault" for s in faulty]
+    )
+    body = []
+    for key, cells in rows.items():
+        vals = [fmt_mean_std(cells.get(s, {}).get("rmse", [])) for s in scen] + [
+            fmt_mean_std(cells.get(s, {}).get("after", [])) for s in faulty
+        ]
+        body.append(list(key) + vals)
+    seeds = sorted({c.seed for c in runs})
+    warm = sorted({c.warmup for c in runs})
+    return (
+        render_table(head, body, markdown=True)
+        + "\n\n"
+        + f"RMSE total after the first {', '.join(f'{w:g}' for w in warm)} s (u, v, r pooled), "
+        f"mean ± std (sample std) over seeds {seeds}."
+    )
 
 
 def write_csv(path: Path, rows) -> None:
     out = []
-    for (c, st), cells in rows.items():
+    for key, cells in rows.items():
         for scen, cell in cells.items():
             r = [x for x in cell["rmse"] if x is not None]
             a = [x for x in cell["after"] if x is not None]
-            out.append([c, st, scen, len(r), np.mean(r) if r else None, np.std(r) if r else None,
-                        np.mean(a) if a else None, np.std(a) if a else None])
-    atomic_write_csv(path, rows=out, header=["controller", "strategy", "scenario", "seeds", "rmse_mean", "rmse_std",
-                                             "after_fault_mean", "after_fault_std"])
+            out.append([*key[:2], " ".join(key[2:]), scen, len(r), *mean_std(r), *mean_std(a)])
+    atomic_write_csv(
+        path,
+        rows=out,
+        header=[
+            "controller",
+            "strategy",
+            "settings",
+            "scenario",
+            "seeds",
+            "rmse_mean",
+            "rmse_std",
+            "after_fault_mean",
+            "after_fault_std",
+        ],
+    )
 
 
 def bar_plot(rows, path: Path) -> None:
     from .plots import plt, save_png
 
     scen = sorted({s for cells in rows.values() for s in cells})
-    labels = [f"{c}\n{st}" if st != "-" else c for c, st in rows]
+    labels = ["\n".join(x for x in key if x != "-") for key in rows]
     fig, ax = plt.subplots(figsize=(max(6, 0.6 * len(labels) * len(scen)), 4))
     width = 0.8 / max(1, len(scen))
     x = np.arange(len(labels))
     for i, s in enumerate(scen):
-        means = [np.mean(cells[s]["rmse"]) if s in cells and cells[s]["rmse"] else np.nan for cells in rows.values()]
-        stds = [np.std(cells[s]["rmse"]) if s in cells and cells[s]["rmse"] else 0 for cells in rows.values()]
+        stats = [mean_std(cells[s]["rmse"]) if s in cells else (None, None) for cells in rows.values()]
+        means = [np.nan if m is None else m for m, _ in stats]
+        stds = [0.0 if sd is None else sd for _, sd in stats]
         ax.bar(x + i * width, means, width, yerr=stds, label=s, capsize=2)
     ax.set_xticks(x + width * (len(scen) - 1) / 2)
     ax.set_xticklabels(labels, fontsize=7, rotation=60)
-    ax.set_ylabel("tracking RMSE (after 60 s)")
+    ax.set_ylabel("tracking RMSE (after the warm-up)")
     ax.legend(fontsize=8)
     fig.tight_layout()
     save_png(fig, path)

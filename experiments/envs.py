@@ -16,10 +16,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from dynamics import scenarios
-from dynamics.plant import Plant, PlantState
-from dynamics.plant_params import PlantParams
-from dynamics.sensors import Sensors
+from dynamics.plant import scenarios
+from dynamics.plant.equations import Plant, PlantState
+from dynamics.plant.params import PlantParams
+from dynamics.plant.sensors import Sensors
 from mpc.references import make_reference
 
 ENV_ID = "auv/DagonTrack-v0"
@@ -30,8 +30,14 @@ OBS_LIMIT = 5.0  # |m/s|, |rad/s|: far beyond what the thrusters reach
 class DagonTrackEnv(gym.Env):
     metadata = {"render_modes": []}
 
-    def __init__(self, scenario: str = "nominal", reference: str = "random-smooth", duration: float = 300.0,
-                 params: str | None = None, render_mode=None) -> None:
+    def __init__(
+        self,
+        scenario: str = "nominal",
+        reference: str = "random-smooth",
+        duration: float = 300.0,
+        params: str | None = None,
+        render_mode=None,
+    ) -> None:
         self.plant = Plant(PlantParams.load(params))
         self.scenario = scenarios.load(scenario)
         self.scenario.validate(duration)
@@ -44,6 +50,7 @@ class DagonTrackEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
         self.render_mode = render_mode
         self._k = 0
+        self._last = np.zeros(3)
 
     def command(self, action: np.ndarray) -> np.ndarray:
         a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
@@ -57,7 +64,7 @@ class DagonTrackEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        s = int(self.np_random.integers(2 ** 31))
+        s = int(self.np_random.integers(2**31))
         self.ref = make_reference(self.reference_name, self.duration, seed=s % 1000)
         self.sensors = Sensors(self.scenario.sensors, self.dt, seed=s)
         self._noise = np.random.default_rng(s + 1)

@@ -17,40 +17,183 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from dynamics import scenarios
-from dynamics.plant import Plant
-from dynamics.plant_params import PlantParams
-from dynamics.sensors import Sensors
-from dynamics.targets import MeasuredLearning
-from estimation.estimators import NEEDS_MODEL, TUNED, EstimatorContext, make_estimator
+from dynamics.learned.buffers import STRATEGIES
+from dynamics.learned.models import MODELS
+from dynamics.learned.online import build_learner
+from dynamics.learned.targets import MeasuredLearning
+from dynamics.plant import scenarios
+from dynamics.plant.equations import Plant
+from dynamics.plant.params import PlantParams
+from dynamics.plant.sensors import Sensors
+from estimation.estimators import ESTIMATORS, EstimatorContext, make_estimator
 from estimation.metrics import consistency, nees
 from estimation.runner import Record, run_filters
 
-from .learning import build_learner
+from .config import ConfigError, check_fields, each, ge, gt, opt
 
 SOURCES = ("sim", "dagon")
 MODES = ("online", "pretrained")
 
 
+def _online_strategies() -> tuple[str, ...]:
+    return tuple(n for n in STRATEGIES.names() if not getattr(STRATEGIES.get(n), "offline", False))
+
+
+def parse_dropouts(text: str | None) -> tuple[tuple[float, float], ...] | None:
+    """'START:LENGTH,...' -> ((start, length), ...); 'none' -> (); None -> None (the default)."""
+    if text is None:
+        return None
+    if text.strip().lower() == "none":
+        return ()
+    out = []
+    for item in text.split(","):
+        try:
+            a, b = (float(x) for x in item.split(":"))
+        except ValueError:
+            raise ValueError(f"expected START:LENGTH[,...] in seconds, got {item!r}") from None
+        if not (a >= 0 and b > 0):
+            raise ValueError(f"need START >= 0 and LENGTH > 0, got {item!r}")
+        out.append((a, b))
+    return tuple(out)
+
+
 @dataclass(frozen=True)
 class EstimateConfig:
-    source: str = "sim"
-    scenario: str = "nominal"
-    estimators: tuple[str, ...] = ("ukf-learned-q", "ukf-fixed-q", "ukf-physics", "random-walk")
-    strategy: str = "reservoir"
-    uq: str = "ensemble"
-    model: str = "online"  # or "pretrained" (on the real log's first 60%, tested on the rest)
-    dvl_dropouts: tuple[tuple[float, float], ...] | None = None  # None: three 20 s windows
-    duration: float | None = None  # None: sim 600 s, dagon the whole log
-    seed: int = 0
-    data: str | None = None
-    params: str | None = None
-    buffer: int = 100
-    max_epochs: int | None = 20
-    calibration: float = 600.0  # seconds of the calibration record (the fixed-Q grid, the dropout scale)
-    q_mode: str = "estimate"
-    central_mean: bool = True  # the UKF's predicted mean from the central sigma point (estimation.ukf)
-    warmup: float = 30.0  # seconds left out of the metrics
+    """The settings of ``auv estimate``; one run per seed (:meth:`run_config`)."""
+
+    source: str = opt(
+        "sim", "sim: the calibrated plant; dagon: the real log's velocities as the truth", choices=SOURCES
+    )
+    scenario: str = opt("nominal", "preset or TOML (sim: plant faults; both: sensor settings)")
+    estimator: tuple[str, ...] = opt(
+        ("ukf-learned-q", "ukf-fixed-q", "ukf-physics", "random-walk"),
+        "estimators side by side",
+        choices=ESTIMATORS.names,
+    )
+    strategy: str = opt("reservoir", "buffer strategy of the online-learned model", choices=_online_strategies)
+    uq: str = opt("ensemble", "uncertainty model", choices=MODELS.names)
+    model: str = opt(
+        "online",
+        "online: learned along the record; pretrained: on the real log's first 60% (dagon: tested on the rest)",
+        choices=MODES,
+    )
+    dvl_dropout: str | None = opt(
+        None,
+        "START:LENGTH[,...] in s (default: the scenario's, else 20 s at 30%, 55%, 80% of the run; 'none')",
+        metavar="WINDOWS",
+    )
+    duration: float | None = opt(None, "seconds (default: sim 600, dagon the whole log)", check=gt(0))
+    calibration: float = opt(600.0, "seconds of the calibration record (the Q grid and the dropout scale)", check=gt(0))
+    q_mode: str = opt(
+        "estimate",
+        "learned Q from the std at the estimate, or the spread through the sigma points",
+        choices=("estimate", "sigma"),
+    )
+    ut_mean: bool = opt(
+        False, "the UKF's predicted mean as the weighted mean of the images (default: the central image)"
+    )
+    seed: tuple[int, ...] = opt((0,), "one seed or a comma list", check=each(ge(0)))
+    data: str | None = opt(None, "the real log (default: $AUV_DAGON_CSV)", metavar="CSV")
+    params: str | None = opt(None, "plant parameter file (default: the calibrated Dagon set)", metavar="FILE")
+    buffer: int = opt(100, "rehearsal buffer size", check=ge(2), cli=False)
+    max_epochs: int = opt(20, "cap on epochs per retrain", check=ge(1), cli=False)
+    warmup: float = opt(30.0, "seconds left out of the metrics", check=ge(0), cli=False)
+    out: str = opt("runs/estimate", "output folder", run=False)
+    force: bool = opt(False, "redo finished seeds", run=False)
+    no_progress: bool = opt(False, "no progress bars", run=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "estimator", tuple(e.lower() for e in self.estimator))
+        object.__setattr__(self, "strategy", self.strategy.lower())
+        check_fields(self)
+        if not self.estimator:
+            raise ConfigError("estimator", "expected at least one estimator")
+        if not self.seed:
+            raise ConfigError("seed", "expected at least one seed")
+        try:
+            scen = scenarios.load(self.scenario)
+            if self.duration:
+                scen.validate(self.duration)
+        except ValueError as exc:
+            raise ConfigError("scenario", str(exc)) from None
+        try:
+            drop = parse_dropouts(self.dvl_dropout)
+        except ValueError as exc:
+            raise ConfigError("dvl_dropout", str(exc)) from None
+        if drop is None and scen.sensors.dvl_dropouts:
+            drop = tuple(scen.sensors.dvl_dropouts)  # the scenario's own windows
+        horizon = self.duration or (600.0 if self.source == "sim" else None)
+        if drop and horizon:
+            for a, _ in drop:
+                if a >= horizon:
+                    raise ConfigError(
+                        "dvl_dropout", f"a window starts at {a:g} s, beyond the run's {horizon:g} s (--duration)"
+                    )
+        object.__setattr__(self, "_dropouts", drop)
+        if self.source == "dagon" or self.model == "pretrained":
+            from dynamics.data import DataError, resolve_path
+
+            try:
+                object.__setattr__(self, "data", str(resolve_path(self.data)))
+            except DataError as exc:
+                raise ConfigError("data", str(exc)) from None
+
+    @property
+    def estimators(self) -> tuple[str, ...]:
+        return self.estimator
+
+    @property
+    def dvl_dropouts(self) -> tuple[tuple[float, float], ...] | None:
+        """The DVL dropout windows ((start, length), ...); None: the default three."""
+        return self._dropouts  # type: ignore[attr-defined]
+
+    @property
+    def central_mean(self) -> bool:
+        return not self.ut_mean
+
+    def run_config(self, seed: int) -> RunConfig:
+        return RunConfig(
+            source=self.source,
+            scenario=self.scenario,
+            estimators=self.estimator,
+            strategy=self.strategy,
+            uq=self.uq,
+            model=self.model,
+            dvl_dropouts=self.dvl_dropouts,
+            duration=self.duration,
+            seed=seed,
+            data=self.data,
+            params=self.params,
+            buffer=self.buffer,
+            max_epochs=self.max_epochs,
+            calibration=self.calibration,
+            q_mode=self.q_mode,
+            central_mean=self.central_mean,
+            warmup=self.warmup,
+        )
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One seed of ``auv estimate`` (what its summary records as its config)."""
+
+    source: str
+    scenario: str
+    estimators: tuple[str, ...]
+    strategy: str
+    uq: str
+    model: str
+    dvl_dropouts: tuple[tuple[float, float], ...] | None
+    duration: float | None
+    seed: int
+    data: str | None
+    params: str | None
+    buffer: int
+    max_epochs: int
+    calibration: float
+    q_mode: str
+    central_mean: bool
+    warmup: float
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -69,14 +212,16 @@ def calibration_dropouts(duration: float) -> tuple[tuple[float, float], ...]:
     return tuple((float(s), 20.0) for s in np.arange(60.0, duration - 20.0 + 1e-9, 60.0)) or default_dropouts(duration)
 
 
-def make_record(cfg: EstimateConfig, plant: Plant, seed: int, duration: float | None = None) -> Record:
+def make_record(cfg: RunConfig, plant: Plant, seed: int, duration: float | None = None) -> Record:
     scen = scenarios.load(cfg.scenario)
     dt = plant.dt
     if cfg.source == "sim":
-        from dynamics.simulate import make_inputs, simulate
+        from dynamics.plant.simulate import make_inputs, simulate
 
         dur = duration or cfg.duration or 600.0
-        spec = replace(scen.sensors, dvl_dropouts=cfg.dvl_dropouts if cfg.dvl_dropouts is not None else default_dropouts(dur))
+        spec = replace(
+            scen.sensors, dvl_dropouts=cfg.dvl_dropouts if cfg.dvl_dropouts is not None else default_dropouts(dur)
+        )
         scen = replace(scen, sensors=spec)
         T = int(round(dur / dt)) + 1
         cmd = make_inputs("sinusoid", dt * np.arange(T), plant, seed).cmd
@@ -87,10 +232,13 @@ def make_record(cfg: EstimateConfig, plant: Plant, seed: int, duration: float | 
 
         d = load_dagon(cfg.data)
         rows = np.arange(len(d)) if cfg.model == "online" else sequential(len(d), (0.6, 0.0)).test
-        if duration or cfg.duration:
-            rows = rows[: int(round((duration or cfg.duration) / dt)) + 1]
+        span = duration or cfg.duration
+        if span:
+            rows = rows[: int(round(span / dt)) + 1]
         dur = dt * (len(rows) - 1)
-        spec = replace(scen.sensors, dvl_dropouts=cfg.dvl_dropouts if cfg.dvl_dropouts is not None else default_dropouts(dur))
+        spec = replace(
+            scen.sensors, dvl_dropouts=cfg.dvl_dropouts if cfg.dvl_dropouts is not None else default_dropouts(dur)
+        )
         truth, n = d.X[rows, :3], d.X[rows, 3:]
         sens = Sensors(spec, dt, seed=seed)
         z = np.stack([sens.measure(nu, k) for k, nu in enumerate(truth)])
@@ -102,7 +250,7 @@ def make_record(cfg: EstimateConfig, plant: Plant, seed: int, duration: float | 
     return Record(t, truth, n, z, dropout, dt)
 
 
-def make_stream(cfg: EstimateConfig, seed: int) -> MeasuredLearning:
+def make_stream(cfg: RunConfig, seed: int) -> MeasuredLearning:
     train_rows = None
     prior = "none"
     if cfg.model == "pretrained":
@@ -114,7 +262,7 @@ def make_stream(cfg: EstimateConfig, seed: int) -> MeasuredLearning:
     return MeasuredLearning(learner, PlantParams.load(cfg.params).dt, warm=not learner.fitted)
 
 
-def filter_context(cfg: EstimateConfig, plant: Plant, model, name: str, g=None, c=None) -> EstimatorContext:
+def filter_context(cfg: RunConfig, plant: Plant, model, name: str, g=None, c=None) -> EstimatorContext:
     """The context of estimator ``name``: g [3] its fixed Q (the floor for ``ukf-learned-q``), c [3]
     the learned filter's dropout scale; None keeps the defaults."""
     kw: dict = {"q_mode": cfg.q_mode, "central_mean": cfg.central_mean}
@@ -125,21 +273,25 @@ def filter_context(cfg: EstimateConfig, plant: Plant, model, name: str, g=None, 
     return EstimatorContext(dt=plant.dt, R=scenarios.load(cfg.scenario).sensors.R, model=model, plant=plant, **kw)
 
 
-def run_estimate(cfg: EstimateConfig, progress: Callable[[int, int], None] | None = None) -> tuple[dict, dict]:
+def run_estimate(cfg: RunConfig, progress: Callable[[int, int], None] | None = None) -> tuple[dict, dict]:
     """Returns (timeseries columns, summary)."""
     from estimation.tuning import G_GRID, tune_fixed_q
 
     plant = Plant(PlantParams.load(cfg.params))
     names = tuple(cfg.estimators)
-    needs_model = any(n in NEEDS_MODEL for n in names)
+    needs_model = any(ESTIMATORS.get(n).needs_model for n in names)
     # the fixed Q (and the learned Q's floor and scale): a grid on a calibration record (seed + 1000,
     # a dropout every 60 s), the model learned along it too
     g: dict[str, np.ndarray] = {}
-    tuned = [n for n in names if n in TUNED]
+    tuned = [n for n in names if ESTIMATORS.get(n).tuned]
     if tuned:
-        cal = make_record(replace(cfg, dvl_dropouts=calibration_dropouts(cfg.calibration)), plant, cfg.seed + 1000,
-                          duration=cfg.calibration)
-        cstream = make_stream(cfg, cfg.seed + 1000) if any(n in NEEDS_MODEL for n in tuned) else None
+        cal = make_record(
+            replace(cfg, dvl_dropouts=calibration_dropouts(cfg.calibration)),
+            plant,
+            cfg.seed + 1000,
+            duration=cfg.calibration,
+        )
+        cstream = make_stream(cfg, cfg.seed + 1000) if any(ESTIMATORS.get(n).needs_model for n in tuned) else None
 
         def context(name, gg, c):
             return filter_context(cfg, plant, cstream.learner.model if cstream else None, name, gg, c)
@@ -148,8 +300,9 @@ def run_estimate(cfg: EstimateConfig, progress: Callable[[int, int], None] | Non
     rec = make_record(cfg, plant, cfg.seed)
     stream = make_stream(cfg, cfg.seed) if needs_model else None
     model = stream.learner.model if stream else None
-    filters = {n: make_estimator(n, filter_context(cfg, plant, model, n, g.get(n), g.get("dropout_inflation")))
-               for n in names}
+    filters = {
+        n: make_estimator(n, filter_context(cfg, plant, model, n, g.get(n), g.get("dropout_inflation"))) for n in names
+    }
     res = run_filters(rec, filters, stream, progress)
     cols = {"t": rec.t, "dropout": rec.dropout.astype(int)}
     for j, a in enumerate("uvr"):

@@ -15,6 +15,7 @@ import uuid
 from collections.abc import Iterator
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 
 def _init_worker(threads: int) -> None:
@@ -71,7 +72,7 @@ class Pool:
     """An executor plus its progress channel (``drain()`` returns the queued progress messages)."""
 
     executor: Executor
-    channel: object
+    channel: Any
     kind: str
     queue_name: str | None = None
 
@@ -81,7 +82,7 @@ class Pool:
         return Reporter(self.channel, key)
 
     def drain(self) -> list[tuple[str, int, int]]:
-        out = []
+        out: list[tuple[str, int, int]] = []
         if self.channel is None:
             return out
         while True:
@@ -117,8 +118,9 @@ def make_pool(workers: int = 2, scheduler: str | None = None, threads_per_worker
     ctx = mp.get_context("spawn")  # fork after torch's thread pools start is not safe
     with ctx.Manager() as manager:
         channel = manager.Queue()
-        ex = ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, initializer=_init_worker,
-                                 initargs=(threads_per_worker,))
+        ex = ProcessPoolExecutor(
+            max_workers=max(1, workers), mp_context=ctx, initializer=_init_worker, initargs=(threads_per_worker,)
+        )
         try:
             yield Pool(ex, channel, "local")
         finally:

@@ -3,16 +3,17 @@
 from __future__ import annotations
 
 STRATEGY_ORDER = (
-    "offline", "fifo", "firo", "riro", "greedy", "threshold", "threshold-greedy", "reservoir", "adaptive-threshold",
+    "offline",
+    "fifo",
+    "firo",
+    "riro",
+    "greedy",
+    "threshold",
+    "threshold-greedy",
+    "reservoir",
+    "adaptive-threshold",
 )
 PAPER_STRATEGIES = ("offline", "fifo", "firo", "riro", "greedy", "threshold", "threshold-greedy")
-
-# Strategy parameters the paper ran with, per uncertainty method: p (RIRO) and t (thresholds).
-DEFAULT_PARAMS = {
-    "ensemble": {"riro": {"p": 0.2}, "threshold": {"t": 0.0156}, "threshold-greedy": {"t": 0.0228}},
-    "dropout": {"riro": {"p": 0.3}, "threshold": {"t": 0.018}, "threshold-greedy": {"t": 0.018}},
-    "flipout": {"riro": {"p": 0.7}, "threshold": {"t": 0.02}, "threshold-greedy": {"t": 0.02}},
-}
 
 METRICS = ("min_mse", "mean_r2", "cumulative_mse", "dataset_use")
 METRIC_LABELS = {
@@ -54,26 +55,3 @@ def paper_value(uq: str, strategy: str, metric: str) -> float | None:
     if table is None or strategy not in _S:
         return None
     return table[_S.index(strategy)]
-
-
-def default_params(uq: str, strategy: str) -> dict:
-    return dict(DEFAULT_PARAMS.get(uq, {}).get(strategy, {}))
-
-
-# Model hyperparameters per strategy, chosen like the paper (tuned per strategy inside its search space:
-# lr 1e-3, batch 16, patience 3, hidden in {32x32, 16x16, 8x8, 8}) but by the cumulative MSE on the
-# *validation* split, never the test split (README "Model presets" has the numbers). Strategies that
-# evict the least uncertain point want a small net: a wide one fits its stored points so closely that
-# their uncertainty collapses and they get evicted. Every uq uses these (the paper kept the same
-# basic hyperparameters for dropout and flipout). Offline trains once, until early stopping fires.
-BASE_PRESET = {"hidden": (32, 32), "lr": 1e-3, "batch_size": 16, "patience": 3, "max_epochs": 100}
-MODEL_PRESETS: dict[str, dict] = {
-    "greedy": {"hidden": (8,)},
-    "threshold-greedy": {"hidden": (16, 16)},
-    "offline": {"hidden": (64, 64, 64), "batch_size": 32},
-}
-
-
-def model_preset(uq: str, strategy: str) -> dict:
-    """ModelConfig keyword arguments of the preset for this uq and strategy."""
-    return {**BASE_PRESET, **MODEL_PRESETS.get(strategy, {})}

@@ -13,7 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .io import atomic_write_bytes  # noqa: E402
+from dynamics.io import atomic_write_bytes  # noqa: E402
 
 FIGURES = {
     "mse": ("test MSE", True),

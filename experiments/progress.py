@@ -13,8 +13,15 @@ class Bars:
     def __init__(self, total_runs: int, enabled: bool = True) -> None:
         self.enabled = enabled
         self.interactive = enabled and sys.stderr.isatty()
-        self.overall = tqdm(total=total_runs, desc="runs", unit="run", position=0, disable=not enabled,
-                            dynamic_ncols=True, mininterval=0.5 if self.interactive else 30.0)
+        self.overall = tqdm(
+            total=total_runs,
+            desc="runs",
+            unit="run",
+            position=0,
+            disable=not enabled,
+            dynamic_ncols=True,
+            mininterval=0.5 if self.interactive else 30.0,
+        )
         self.runs: dict[str, tqdm] = {}
 
     def update(self, messages) -> None:
@@ -23,8 +30,15 @@ class Bars:
         for key, done, total in messages:
             bar = self.runs.get(key)
             if bar is None:
-                bar = tqdm(total=total, desc=key, unit="pt", leave=False, position=len(self.runs) + 1,
-                           dynamic_ncols=True, mininterval=0.5)
+                bar = tqdm(
+                    total=total,
+                    desc=key,
+                    unit="pt",
+                    leave=False,
+                    position=len(self.runs) + 1,
+                    dynamic_ncols=True,
+                    mininterval=0.5,
+                )
                 self.runs[key] = bar
             bar.total = total
             bar.n = done

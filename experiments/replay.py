@@ -16,13 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from dynamics.buffers import make_strategy
 from dynamics.data import load_dagon
-from dynamics.models import ModelConfig, make_model
-from dynamics.online import METRIC_COLUMNS, OnlineLearner, RunResult, make_stream, run_offline, run_stream
+from dynamics.io import atomic_write_csv, atomic_write_json, read_json
+from dynamics.learned.buffers import make_strategy
+from dynamics.learned.models import ModelConfig, make_model
+from dynamics.learned.online import METRIC_COLUMNS, OnlineLearner, RunResult, make_stream, run_offline, run_stream
 
 from .executors import Pool, Reporter, make_pool, run_jobs
-from .io import atomic_write_csv, atomic_write_json, read_json
 from .progress import Bars
 
 
@@ -51,6 +51,7 @@ class RunSpec:
     split: str = "subsampled_sequential"
     eval_split: str = "test"
     limit: int | None = None
+    scaling: str = "none"
     offline: dict = field(default_factory=dict)
 
     @property
@@ -81,7 +82,9 @@ def run_dir(out: Path, spec: RunSpec) -> Path:
 def execute(spec: RunSpec, report: Callable[[int, int], None] | None = None) -> RunResult:
     """Run one replay in this process (the worker side). Deterministic given the spec."""
     data = load_dagon(spec.data)
-    stream = make_stream(data, buffer=spec.buffer, split=spec.split, limit=spec.limit, evaluate_on=spec.eval_split)
+    stream = make_stream(
+        data, buffer=spec.buffer, split=spec.split, limit=spec.limit, evaluate_on=spec.eval_split, scaling=spec.scaling
+    )
     cfg = ModelConfig(**{**spec.model, "hidden": tuple(spec.model["hidden"])})
     model = make_model(spec.uq, data.X.shape[1], data.Y.shape[1], cfg, seed=spec.seed)
     if spec.strategy == "offline":
@@ -92,6 +95,7 @@ def execute(spec: RunSpec, report: Callable[[int, int], None] | None = None) -> 
         strategy = make_strategy(spec.strategy, rng, **spec.params)
         learner = OnlineLearner(model, strategy, spec.buffer, data.X.shape[1], data.Y.shape[1])
         result = run_stream(learner, stream, report)
+    result.summary["schema"] = SCHEMA
     result.summary["config"] = spec.config()
     return result
 
@@ -108,8 +112,20 @@ def write_result(out: Path, spec: RunSpec, result: RunResult) -> Path:
 
 
 # rough share of stream points each strategy retrains on (scheduling order only)
-EXPECTED_COST = {"fifo": 1.0, "firo": 1.0, "greedy": 0.97, "offline": 0.9, "threshold": 0.3, "riro": 0.25,
-                 "adaptive-threshold": 0.25, "threshold-greedy": 0.1, "reservoir": 0.05}
+EXPECTED_COST = {
+    "fifo": 1.0,
+    "firo": 1.0,
+    "greedy": 0.97,
+    "offline": 0.9,
+    "threshold": 0.3,
+    "riro": 0.25,
+    "adaptive-threshold": 0.25,
+    "threshold-greedy": 0.1,
+    "reservoir": 0.05,
+}
+
+
+SCHEMA = 2  # of a run's summary.json; a summary of another schema is not reused
 
 
 class ConfigMismatch(ValueError):
@@ -125,6 +141,11 @@ def load_done(out: Path, spec: RunSpec) -> dict | None:
         summary = read_json(path)
     except (OSError, ValueError):
         return None  # unreadable: redo it
+    if summary.get("schema") != SCHEMA:
+        raise ConfigMismatch(
+            f"{path}: this run was written by another version (summary schema {summary.get('schema')}, now {SCHEMA}); "
+            "use --force to redo it or another --out"
+        )
     if _normalise(summary.get("config")) != _normalise(spec.config()):
         raise ConfigMismatch(
             f"{path}: this run was made with another configuration; use --force to redo it or another --out"

@@ -4,147 +4,173 @@ from __future__ import annotations
 
 import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
-from dynamics.buffers import STRATEGIES
-from dynamics.data import load_dagon, resolve_path
-from dynamics.models import MODELS, ModelConfig
-from dynamics.online import make_stream
+from dynamics.data import DataError, load_dagon, resolve_path
+from dynamics.io import atomic_write_csv, atomic_write_text
+from dynamics.learned.buffers import STRATEGIES
+from dynamics.learned.models import MODELS, ModelConfig
+from dynamics.learned.online import SCALINGS, make_stream
+from dynamics.learned.presets import default_params, model_preset
 
 from . import tables
-from .cli import CLIError, int_list, name_list, require
-from .io import atomic_write_csv, atomic_write_text
-from .paper import PAPER_STRATEGIES, STRATEGY_ORDER, default_params, model_preset
+from .cli import CLIError, check_out_dir, command_settings
+from .config import ConfigError, add_options, check_fields, each, ge, gt, opt, to_toml, within
+from .paper import PAPER_STRATEGIES, STRATEGY_ORDER
 from .plots import replay_figures
 from .replay import ConfigMismatch, OfflineConfig, RunSpec, file_sha256, run_dir, sweep
 
-def add_model_options(p) -> None:
-    g = p.add_argument_group("model (default: the preset of each uq and strategy, see README; "
-                             "an option given here applies to every run)")
-    g.add_argument("--hidden", default=None, help="hidden units per layer, e.g. 32,32")
-    g.add_argument("--lr", type=float, default=None, help="Adam learning rate")
-    g.add_argument("--batch-size", type=int, default=None)
-    g.add_argument("--patience", type=int, default=None, help="early-stopping patience (epochs)")
-    g.add_argument("--max-epochs", type=int, default=None, help="epochs per retrain at most")
-    g.add_argument("--members", type=int, default=None, help="ensemble size E")
-    g.add_argument("--samples", type=int, default=None, help="stochastic passes (dropout, flipout)")
+GROUPS = {"paper": PAPER_STRATEGIES, "all": STRATEGY_ORDER}
 
 
-def model_overrides(args) -> dict:
-    """The model options the user gave explicitly, validated."""
-    out: dict = {}
-    if args.hidden is not None:
-        hidden = int_list("--hidden", args.hidden)
-        require(all(h > 0 for h in hidden), f"--hidden: units must be positive, got {args.hidden!r}")
-        out["hidden"] = tuple(hidden)
-    checks = {
-        "lr": (args.lr, lambda v: v > 0, "--lr must be > 0"),
-        "batch_size": (args.batch_size, lambda v: v >= 1, "--batch-size must be >= 1"),
-        "patience": (args.patience, lambda v: v >= 1, "--patience must be >= 1"),
-        "max_epochs": (args.max_epochs, lambda v: v >= 1, "--max-epochs must be >= 1"),
-        "members": (args.members, lambda v: v >= 2, "--members must be >= 2"),
-        "samples": (args.samples, lambda v: v >= 2, "--samples must be >= 2"),
-    }
-    for key, (value, ok, msg) in checks.items():
-        if value is not None:
-            require(ok(value), f"{msg} (got {value})")
-            out[key] = value
-    return out
+def _strategy_choices() -> tuple[str, ...]:
+    return STRATEGIES.names() + tuple(GROUPS)
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """The settings of ``auv replay``."""
+
+    data: str | None = opt(None, "Dagon-format CSV (default: $AUV_DAGON_CSV)", metavar="CSV")
+    uq: tuple[str, ...] = opt(("ensemble",), "uncertainty model(s)", choices=MODELS.names)
+    strategy: tuple[str, ...] = opt(
+        ("paper",), "strategies: a comma list, 'paper' (the paper's seven) or 'all'", choices=_strategy_choices
+    )
+    buffer: int = opt(100, "rehearsal buffer size B", check=ge(1))
+    threshold: float | None = opt(None, "t of threshold and threshold-greedy (default: the paper's)", check=ge(0))
+    accept_prob: float | None = opt(None, "p of riro (default: the paper's)", check=within(0, 1, lo_open=True))
+    quantile: float = opt(0.8, "q of adaptive-threshold", check=within(0, 1, hi_open=True))
+    window: int = opt(100, "recent uncertainties adaptive-threshold looks at", check=ge(1))
+    adaptive_drop: str = opt(
+        "random", "which stored point adaptive-threshold drops", choices=("random", "least-uncertain")
+    )
+    seeds: tuple[int, ...] = opt((0,), "comma-separated seeds, e.g. 0,1,2")
+    limit: int | None = opt(None, "stream only the first N points (default: all)", check=ge(1))
+    split: str = opt("subsampled_sequential", "train/val/test split", choices=("subsampled_sequential", "sequential"))
+    eval_split: str = opt(
+        "test",
+        "rows the metrics are computed on (val: for tuning presets without touching test)",
+        choices=("test", "val"),
+    )
+    scaling: str = opt(
+        "none",
+        "units of the columns: none (raw: m/s, m/s^2, rad/s^2) or minmax (every column, targets "
+        "too, min-max scaled to [0, 1] over the whole file: the paper's flipout runs)",
+        choices=SCALINGS,
+    )
+    offline_epochs: int = opt(OfflineConfig.max_epochs, "Offline: epochs at most", check=ge(1))
+    offline_patience: int = opt(OfflineConfig.patience, "Offline: early-stopping patience", check=ge(1))
+    offline_batch_size: int = opt(OfflineConfig.batch_size, "Offline: batch size", check=ge(1))
+    hidden: tuple[int, ...] | None = opt(
+        None,
+        "model: hidden units per layer, e.g. 32,32 (default: the preset of each "
+        "uq and strategy; a model option given applies to every run)",
+        check=each(gt(0)),
+    )
+    lr: float | None = opt(None, "model: Adam learning rate", check=gt(0))
+    batch_size: int | None = opt(None, "model: batch size", check=ge(1))
+    patience: int | None = opt(None, "model: early-stopping patience (epochs)", check=ge(1))
+    max_epochs: int | None = opt(None, "model: epochs per retrain at most", check=ge(1))
+    members: int | None = opt(None, "model: ensemble size E", check=ge(2))
+    samples: int | None = opt(None, "model: stochastic passes (dropout, flipout)", check=ge(2))
+    out: str = opt("runs/replay", "output folder", run=False)
+    workers: int | None = opt(None, "parallel runs (default: CPU cores; 0 = in this process)", check=ge(0), run=False)
+    scheduler: str | None = opt(None, "Dask scheduler address (tcp://host:8786): run on that cluster", run=False)
+    force: bool = opt(False, "redo runs that already have a summary", run=False)
+    no_progress: bool = opt(False, "no progress bars", run=False)
+
+    def __post_init__(self) -> None:
+        names: list[str] = []
+        for s in (x.lower() for x in self.strategy):
+            names += [n for n in GROUPS.get(s, (s,)) if n not in names]
+        object.__setattr__(self, "strategy", tuple(names))
+        object.__setattr__(self, "uq", tuple(dict.fromkeys(u.lower() for u in self.uq)))
+        check_fields(self)
+        for name in ("uq", "strategy", "seeds"):
+            if not getattr(self, name):
+                raise ConfigError(name, "expected at least one value")
+
+    def model_overrides(self) -> dict:
+        """The model options given explicitly (they apply to every run)."""
+        keys = ("hidden", "lr", "batch_size", "patience", "max_epochs", "members", "samples")
+        return {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "replay",
+        help="the paper's online-learning experiment on a logged stream",
+        description="Replay a Dagon-format log as a stream and compare selection strategies.",
+    )
+    add_options(p, ReplayConfig)
+    p.set_defaults(run=run)
 
 
 def model_config(uq: str, strategy: str, overrides: dict) -> ModelConfig:
     return ModelConfig(**{**model_preset(uq, strategy), **overrides})
 
 
-def add_parser(sub) -> None:
-    p = sub.add_parser("replay", help="the paper's online-learning experiment on a logged stream",
-                       description="Replay a Dagon-format log as a stream and compare selection strategies.")
-    p.add_argument("--data", default=None, help="Dagon-format CSV (default: $AUV_DAGON_CSV)")
-    p.add_argument("--uq", default="ensemble", help=f"uncertainty model(s): {', '.join(MODELS.names())}")
-    p.add_argument("--strategy", default="paper",
-                   help="comma list of strategies, 'paper' (the paper's seven) or 'all' "
-                        f"({', '.join(STRATEGY_ORDER)})")
-    p.add_argument("--buffer", type=int, default=100, help="rehearsal buffer size B")
-    p.add_argument("--threshold", type=float, default=None, help="t of threshold and threshold-greedy (default: the paper's)")
-    p.add_argument("--accept-prob", type=float, default=None, help="p of riro (default: the paper's)")
-    p.add_argument("--quantile", type=float, default=0.8, help="q of adaptive-threshold")
-    p.add_argument("--window", type=int, default=100, help="recent uncertainties adaptive-threshold looks at")
-    p.add_argument("--adaptive-drop", default="random", choices=["random", "least-uncertain"],
-                   help="which stored point adaptive-threshold drops")
-    p.add_argument("--seeds", default="0", help="comma-separated seeds, e.g. 0,1,2")
-    p.add_argument("--limit", type=int, default=None, help="stream only the first N points (default: all)")
-    p.add_argument("--split", default="subsampled_sequential", choices=["subsampled_sequential", "sequential"])
-    p.add_argument("--eval-split", default="test", choices=["test", "val"],
-                   help="rows the metrics are computed on (val: for tuning presets without touching test)")
-    p.add_argument("--offline-epochs", type=int, default=OfflineConfig.max_epochs)
-    p.add_argument("--offline-patience", type=int, default=OfflineConfig.patience)
-    p.add_argument("--offline-batch-size", type=int, default=OfflineConfig.batch_size)
-    p.add_argument("--out", default="runs/replay", help="output folder")
-    p.add_argument("--workers", type=int, default=None, help="parallel runs (default: CPU cores; 0 = in this process)")
-    p.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:8786): run on that cluster")
-    p.add_argument("--force", action="store_true", help="redo runs that already have a summary")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    add_model_options(p)
-    p.set_defaults(run=run)
-
-
-def build_specs(args) -> tuple[list[RunSpec], list[str], list[str]]:
-    uqs = name_list("--uq", args.uq, MODELS.names())
-    strategies = name_list("--strategy", args.strategy, STRATEGIES.names(),
-                           {"paper": PAPER_STRATEGIES, "all": STRATEGY_ORDER})
-    require(args.buffer >= 1, f"--buffer must be a positive integer (got {args.buffer})")
-    require(args.threshold is None or args.threshold >= 0, f"--threshold must be >= 0 (got {args.threshold})")
-    require(args.accept_prob is None or 0 < args.accept_prob <= 1,
-            f"--accept-prob must be in (0, 1] (got {args.accept_prob})")
-    require(0 <= args.quantile < 1, f"--quantile must be in [0, 1) (got {args.quantile})")
-    require(args.window >= 1, f"--window must be >= 1 (got {args.window})")
-    require(args.limit is None or args.limit >= 1, f"--limit must be >= 1 (got {args.limit})")
-    require(args.workers is None or args.workers >= 0, f"--workers must be >= 0 (got {args.workers})")
-    require(args.offline_epochs >= 1 and args.offline_patience >= 1 and args.offline_batch_size >= 1,
-            "--offline-epochs, --offline-patience and --offline-batch-size must be >= 1")
-    seeds = int_list("--seeds", args.seeds)
-    overrides = model_overrides(args)
-    path = resolve_path(args.data)
-    data = load_dagon(path)  # validates the whole file before any run starts
+def build_specs(cfg: ReplayConfig) -> list[RunSpec]:
+    overrides = cfg.model_overrides()
     try:
-        make_stream(data, buffer=args.buffer, split=args.split, limit=args.limit)
+        path = resolve_path(cfg.data)
+        data = load_dagon(path)  # validates the whole file before any run starts
+    except DataError as exc:
+        raise CLIError(str(exc)) from None
+    try:
+        make_stream(data, buffer=cfg.buffer, split=cfg.split, limit=cfg.limit)
     except ValueError as exc:
         raise CLIError(str(exc)) from None
     sha = file_sha256(path)
-    offline = OfflineConfig(args.offline_epochs, args.offline_patience, args.offline_batch_size)
+    offline = OfflineConfig(cfg.offline_epochs, cfg.offline_patience, cfg.offline_batch_size)
     specs = []
-    for uq in uqs:
-        for strategy in strategies:
+    for uq in cfg.uq:
+        for strategy in cfg.strategy:
             params = default_params(uq, strategy)
-            if strategy in ("threshold", "threshold-greedy") and args.threshold is not None:
-                params["t"] = args.threshold
-            if strategy == "riro" and args.accept_prob is not None:
-                params["p"] = args.accept_prob
+            if strategy in ("threshold", "threshold-greedy") and cfg.threshold is not None:
+                params["t"] = cfg.threshold
+            if strategy == "riro" and cfg.accept_prob is not None:
+                params["p"] = cfg.accept_prob
             if strategy == "adaptive-threshold":
-                params = {"q": args.quantile, "window": args.window, "drop": args.adaptive_drop}
-            for seed in seeds:
-                cfg = model_config(uq, strategy, overrides)
-                specs.append(RunSpec(
-                    uq=uq, strategy=strategy, seed=seed, params=params, model=cfg.to_dict(), buffer=args.buffer,
-                    data=str(path.resolve()), data_sha256=sha, split=args.split, eval_split=args.eval_split,
-                    limit=args.limit,
-                    offline=vars(offline) if strategy == "offline" else {},
-                ))
-    return specs, uqs, strategies
+                params = {"q": cfg.quantile, "window": cfg.window, "drop": cfg.adaptive_drop}
+            for seed in cfg.seeds:
+                mc = model_config(uq, strategy, overrides)
+                specs.append(
+                    RunSpec(
+                        uq=uq,
+                        strategy=strategy,
+                        seed=seed,
+                        params=params,
+                        model=mc.to_dict(),
+                        buffer=cfg.buffer,
+                        data=str(path.resolve()),
+                        data_sha256=sha,
+                        split=cfg.split,
+                        eval_split=cfg.eval_split,
+                        limit=cfg.limit,
+                        scaling=cfg.scaling,
+                        offline=vars(offline) if strategy == "offline" else {},
+                    )
+                )
+    return specs
 
 
 def run(args) -> int:
-    specs, uqs, strategies = build_specs(args)
-    out = Path(args.out)
-    workers = args.workers if args.workers is not None else min(len(specs), os.cpu_count() or 1)
+    cfg = command_settings(ReplayConfig, args)
+    out = check_out_dir(Path(cfg.out), "--out")
+    specs = build_specs(cfg)
+    workers = cfg.workers if cfg.workers is not None else min(len(specs), os.cpu_count() or 1)
+    atomic_write_text(out / "config.toml", to_toml(cfg, "auv replay settings (auv replay --config config.toml)"))
     try:
-        result = sweep(specs, out, workers=workers, scheduler=args.scheduler, force=args.force,
-                       show_progress=not args.no_progress)
+        result = sweep(
+            specs, out, workers=workers, scheduler=cfg.scheduler, force=cfg.force, show_progress=not cfg.no_progress
+        )
     except ConfigMismatch as exc:
         raise CLIError(str(exc)) from None
     if result.skipped:
         print(f"resumed: {len(result.skipped)} finished run(s) reused from {out}", file=sys.stderr)
-    write_report(out, specs, uqs, result.summaries)
+    write_report(out, specs, list(cfg.uq), result.summaries)
     return 1 if result.failed else 0
 
 
@@ -163,7 +189,7 @@ def write_report(out: Path, specs: list[RunSpec], uqs: list[str], summaries: dic
         md_parts.append(tables.markdown(table, title=title, seeds=seeds))
         csv_rows += [[uq, *r] for r in tables.rows(table, columns=columns)[1]]
         print(tables.terminal(table, title=f"\n{title}; the paper's figure in parentheses"))
-        runs = {}
+        runs: dict[str, list[Path]] = {}
         for s in specs:
             if s.uq == uq and s.key in mine:
                 runs.setdefault(s.strategy, []).append(run_dir(out, s) / "metrics.csv")

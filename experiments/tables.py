@@ -1,5 +1,11 @@
-"""The results table in the paper's layout: rows are metrics, columns strategies, cells mean ± std
-over seeds with the paper's figure beside it."""
+"""Tables: one renderer for the terminal and for markdown, one definition of "mean ± std", and the
+replay's table in the paper's layout (rows are metrics, columns strategies, cells mean ± std over
+seeds with the paper's figure beside it).
+
+"mean ± std" everywhere in this project is the mean and the *sample* standard deviation (ddof = 1,
+the unbiased variance) over the values (seeds, cases); one value has no spread (std 0 is shown as
+the value alone).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +15,53 @@ from dataclasses import dataclass
 import numpy as np
 
 from .paper import METRIC_LABELS, METRICS, STRATEGY_ORDER, paper_value
+
+
+def mean_std(values) -> tuple[float | None, float | None]:
+    """(mean, sample std) of the finite values; (None, None) for none, std 0 for one."""
+    v = np.asarray([x for x in values if x is not None], dtype=float)
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return None, None
+    return float(v.mean()), (float(v.std(ddof=1)) if len(v) > 1 else 0.0)
+
+
+def fmt_mean_std(values, digits: int = 4) -> str:
+    """ "mean ± std" (sample std) of the finite values, the value alone for one, "—" for none."""
+    v = [x for x in values if x is not None and np.isfinite(x)]
+    m, s = mean_std(v)
+    if m is None:
+        return "—"
+    return f"{m:.{digits}f} ± {s:.{digits}f}" if len(v) > 1 else f"{m:.{digits}f}"
+
+
+def render_table(
+    header: Sequence[str] | None,
+    body: Sequence[Sequence],
+    markdown: bool = False,
+    style: str | None = None,
+    indent: int = 0,
+) -> str:
+    """A table as markdown (``| a | b |``) or fixed-width text for the terminal (columns padded, a
+    dashed line under the header; no header: aligned name / value lines). Cells are str()-ed."""
+    markdown = markdown or style == "markdown"
+    rows = [[str(c) for c in r] for r in body]
+    head = [str(h) for h in header] if header is not None else None
+    pad = " " * indent
+    if markdown:
+        assert head is not None, "a markdown table needs a header"
+        lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
+        lines += ["| " + " | ".join(r) + " |" for r in rows]
+        return "\n".join(pad + x for x in lines)
+    allr = ([head] if head else []) + rows
+    ncol = max(len(r) for r in allr)
+    widths = [max(len(r[i]) for r in allr if i < len(r)) for i in range(ncol)]
+    line = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip()  # noqa: E731
+    out = []
+    if head:
+        out += [line(head), "  ".join("-" * w for w in widths)]
+    out += [line(r) for r in rows]
+    return "\n".join(pad + x for x in out)
 
 
 @dataclass(frozen=True)
@@ -41,8 +94,7 @@ def aggregate(summaries: Mapping[str, Mapping], uq: str) -> dict[str, dict[str, 
         row = {}
         for metric in METRICS:
             vals = [v for v in (_value(s, metric) for s in runs) if v is not None and np.isfinite(v)]
-            mean = float(np.mean(vals)) if vals else None
-            std = float(np.std(vals, ddof=1)) if len(vals) > 1 else (0.0 if vals else None)
+            mean, std = mean_std(vals)
             row[metric] = Cell(mean, std, len(vals), paper_value(uq, strategy, metric))
         table[strategy] = row
     return table
@@ -72,8 +124,9 @@ def cell_text(metric: str, c: Cell, with_paper: bool = True) -> str:
     return text
 
 
-def rows(table: Mapping[str, Mapping[str, Cell]], with_paper: bool = True,
-         columns: Sequence[str] | None = None) -> tuple[list[str], list[list[str]]]:
+def rows(
+    table: Mapping[str, Mapping[str, Cell]], with_paper: bool = True, columns: Sequence[str] | None = None
+) -> tuple[list[str], list[list[str]]]:
     """Header [metric, strategies...] and one row per metric; a missing strategy shows "—"."""
     columns = list(table) if columns is None else list(columns)
     header = ["metric", *columns]
@@ -86,25 +139,21 @@ def rows(table: Mapping[str, Mapping[str, Cell]], with_paper: bool = True,
 
 def markdown(table: Mapping[str, Mapping[str, Cell]], title: str | None = None, seeds: int | None = None) -> str:
     header, body = rows(table)
-    lines = []
-    if title:
-        lines += [f"### {title}", ""]
-    lines.append("| " + " | ".join(header) + " |")
-    lines.append("|" + "|".join(" --- " for _ in header) + "|")
-    lines += ["| " + " | ".join(r) + " |" for r in body]
-    note = "cells: mean ± std over seeds" if (seeds or 0) > 1 else "cells: one seed"
-    lines += ["", f"{note}; the paper's figure in parentheses. Offline: test MSE of the model trained on all data."]
+    lines = [f"### {title}", ""] if title else []
+    lines.append(render_table(header, body, markdown=True))
+    note = "cells: mean ± std (sample std) over seeds" if (seeds or 0) > 1 else "cells: one seed"
+    lines += [
+        "",
+        f"{note}; the paper's figure in parentheses. Offline: its final test MSE (no checkpoint chosen on the "
+        "test set).",
+    ]
     return "\n".join(lines) + "\n"
 
 
 def terminal(table: Mapping[str, Mapping[str, Cell]], title: str | None = None) -> str:
     """A fixed-width rendering for the terminal."""
     header, body = rows(table)
-    widths = [max(len(r[i]) for r in [header, *body]) for i in range(len(header))]
-    line = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths))  # noqa: E731
-    out = [title] if title else []
-    out += [line(header), "  ".join("-" * w for w in widths)] + [line(r) for r in body]
-    return "\n".join(out)
+    return ((title + "\n") if title else "") + render_table(header, body)
 
 
 def tidy_rows(summaries: Mapping[str, Mapping], uqs: Sequence[str]) -> tuple[list[str], list[list]]:

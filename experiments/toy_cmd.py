@@ -10,11 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from dynamics.buffers import STRATEGIES, make_strategy
-from dynamics.models import MODELS, ModelConfig, make_model
-from dynamics.online import OnlineLearner
+from dynamics.learned.buffers import STRATEGIES, make_strategy
+from dynamics.learned.models import MODELS, ModelConfig, make_model
+from dynamics.learned.online import OnlineLearner
 
-from .cli import name_list, require
+from .cli import check_out_dir, command_settings
+from .config import ConfigError, add_options, check_fields, ge, opt, within
 from .paper import STRATEGY_ORDER
 
 
@@ -34,8 +35,9 @@ def toy_data(points: int, seed: int, noise: float = 0.05) -> tuple[np.ndarray, n
     return x, np.sin(x) + noise * rng.standard_normal(x.shape)
 
 
-def simulate(strategy: str, uq: str, points: int, buffer: int, seed: int, frames: int, params: dict,
-             config: ModelConfig) -> list[Frame]:
+def simulate(
+    strategy: str, uq: str, points: int, buffer: int, seed: int, frames: int, params: dict, config: ModelConfig
+) -> list[Frame]:
     """Stream the toy through one strategy; a Frame every points/frames steps. Offline: one frame."""
     x, y = toy_data(points, seed)
     grid = np.linspace(-0.5, 2 * np.pi + 0.5, 200)[:, None]
@@ -93,38 +95,52 @@ def render_gif(frames: list[Frame], path: Path, title: str, points: int, seed: i
         plt.close(fig)
 
 
+def _choices() -> tuple[str, ...]:
+    return STRATEGIES.names() + ("paper", "all")
+
+
+@dataclass(frozen=True)
+class ToyConfig:
+    """The settings of ``auv toy``."""
+
+    strategy: tuple[str, ...] = opt(("all",), "comma list, 'paper' or 'all'", choices=_choices)
+    uq: str = opt("ensemble", "uncertainty model", choices=MODELS.names)
+    points: int = opt(200, "stream length", check=ge(1))
+    buffer: int = opt(10, "buffer size", check=ge(2))
+    threshold: float = opt(0.05, "t of threshold / threshold-greedy", check=ge(0))
+    accept_prob: float = opt(0.3, "p of riro", check=within(0, 1, lo_open=True))
+    quantile: float = opt(0.8, "q of adaptive-threshold", check=within(0, 1, hi_open=True))
+    frames: int = opt(40, "frames per GIF", check=ge(1))
+    seed: int = opt(0, "seed")
+    out: str = opt("runs/toy", "output folder", run=False)
+
+    def __post_init__(self) -> None:
+        from .paper import PAPER_STRATEGIES
+
+        names: list[str] = []
+        for s in (x.lower() for x in self.strategy):
+            names += [n for n in {"paper": PAPER_STRATEGIES, "all": STRATEGY_ORDER}.get(s, (s,)) if n not in names]
+        object.__setattr__(self, "strategy", tuple(names))
+        check_fields(self)
+        if self.points <= self.buffer:
+            raise ConfigError("points", f"must exceed --buffer (got {self.points} <= {self.buffer})")
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser("toy", help="the paper's appendix: sin(x) served in increasing x, a GIF per strategy")
-    p.add_argument("--strategy", default="all", help="comma list, 'paper' or 'all'")
-    p.add_argument("--uq", default="ensemble", choices=list(MODELS.names()))
-    p.add_argument("--points", type=int, default=200, help="stream length")
-    p.add_argument("--buffer", type=int, default=10)
-    p.add_argument("--threshold", type=float, default=0.05, help="t of threshold / threshold-greedy")
-    p.add_argument("--accept-prob", type=float, default=0.3, help="p of riro")
-    p.add_argument("--quantile", type=float, default=0.8, help="q of adaptive-threshold")
-    p.add_argument("--frames", type=int, default=40)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="runs/toy")
+    add_options(p, ToyConfig)
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
-    from .paper import PAPER_STRATEGIES
-
-    strategies = name_list("--strategy", args.strategy, STRATEGIES.names(), {"paper": PAPER_STRATEGIES, "all": STRATEGY_ORDER})
-    require(args.buffer >= 2, f"--buffer must be >= 2 (got {args.buffer})")
-    require(args.points > args.buffer, f"--points must exceed --buffer (got {args.points} <= {args.buffer})")
-    require(args.threshold >= 0, f"--threshold must be >= 0 (got {args.threshold})")
-    require(0 < args.accept_prob <= 1, f"--accept-prob must be in (0, 1] (got {args.accept_prob})")
-    require(0 <= args.quantile < 1, f"--quantile must be in [0, 1) (got {args.quantile})")
-    require(args.frames >= 1, f"--frames must be >= 1 (got {args.frames})")
+    cfg = command_settings(ToyConfig, args)
+    out = check_out_dir(Path(cfg.out), "--out")
     config = ModelConfig(hidden=(32, 32), lr=1e-2, batch_size=4, patience=5, max_epochs=100)
-    params = {"t": args.threshold, "p": args.accept_prob, "q": args.quantile, "window": 20}
-    out = Path(args.out)
+    params = {"t": cfg.threshold, "p": cfg.accept_prob, "q": cfg.quantile, "window": 20}
     from tqdm.auto import tqdm
 
-    for strategy in tqdm(strategies, desc="toy", unit="strategy", file=sys.stderr):
-        frames = simulate(strategy, args.uq, args.points, args.buffer, args.seed, args.frames, params, config)
-        render_gif(frames, out / f"{strategy}.gif", strategy, args.points, args.seed)
-    print(f"wrote {len(strategies)} GIF(s) to {out}/")
+    for strategy in tqdm(cfg.strategy, desc="toy", unit="strategy", file=sys.stderr):
+        frames = simulate(strategy, cfg.uq, cfg.points, cfg.buffer, cfg.seed, cfg.frames, params, config)
+        render_gif(frames, out / f"{strategy}.gif", strategy, cfg.points, cfg.seed)
+    print(f"wrote {len(cfg.strategy)} GIF(s) to {out}/")
     return 0

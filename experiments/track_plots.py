@@ -19,13 +19,16 @@ def track_figure(cols: dict, path: Path, summary: dict) -> None:
         pred = np.asarray(cols[f"pred_{a}"], dtype=float)
         unc = np.asarray(cols["unc"], dtype=float)
         if np.isfinite(pred).any():
-            ax.fill_between(t, pred - 2 * unc, pred + 2 * unc, color="C1", alpha=0.3, lw=0,
-                            label="model: next step ± 2 std")
+            ax.fill_between(
+                t, pred - 2 * unc, pred + 2 * unc, color="C1", alpha=0.3, lw=0, label="model: next step ± 2 std"
+            )
         ax.set_ylabel(f"{a} [{unit}]")
     axes[0].legend(loc="upper right", fontsize=8)
     c = summary["config"]
-    axes[0].set_title(f"{c['controller']} / {c['strategy']} on {c['scenario']}: RMSE total {summary['rmse_total']:.4f} "
-                      f"(after {c['warmup']:g} s)")
+    axes[0].set_title(
+        f"{c['controller']} / {c['strategy']} on {c['scenario']}: RMSE total {summary['rmse_total']:.4f} "
+        f"(after {c['warmup']:g} s)"
+    )
     for j in range(3):
         axes[3].plot(t, cols[f"n{j + 1}"], lw=0.8, label=f"n{j + 1}")
     axes[3].set_ylabel("command")

@@ -3,18 +3,26 @@
 ``act(state [3], reference [H, 3], t) -> (command [3], ControlInfo)``: the state is the current (u, v, r)
 estimate, the reference the set points at the next H control steps (``mpc.references.window``), the
 command thruster speeds within the limits.
+
+What a controller is, is declared once on its registered class (``ControllerFacts``): which model it
+plans on (``model``: the online-learned one, the simulator's truth, the calibrated nominal plant, or
+none: a baseline built from the nominal plant), which planner it runs (an oracle's is the planner it is
+the bound of), and its default error scales and rate weight. ``mpc.build`` reads them.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import ClassVar, Literal, Protocol
 
 import numpy as np
 
 from dynamics.registry import Registry
 
-CONTROLLERS: Registry = Registry("controller")
+ModelKind = Literal["learned", "truth", "nominal"]
+# the error scales of u [m/s], v [m/s], r [rad/s] in the tracking cost (weight 1 / scale^2) unless a
+# controller declares its own
+DEFAULT_ERROR_SCALE: tuple[float, float, float] = (0.02, 0.02, 0.05)
 
 
 @dataclass
@@ -52,12 +60,33 @@ class Limits:
         return np.clip(cmd, self.n_min, self.n_max)
 
 
+class ControllerFacts:
+    """What a controller is, declared on its class (a mixin of class attributes only)."""
+
+    model: ClassVar[ModelKind | None] = None  # what it plans on; None: a baseline on the nominal plant
+    planner: ClassVar[str] = ""  # the planner it runs (for an oracle: the learned planner it bounds)
+    default_error_scale: ClassVar[tuple[float, float, float]] = DEFAULT_ERROR_SCALE
+    default_rate_weight: ClassVar[float] = 0.5  # weight of the command's rate of change
+
+
+CONTROLLERS: Registry[type[ControllerFacts]] = Registry("controller", group="auv.controllers")
+
+
 class Controller(Protocol):
     limits: Limits
+    model: ClassVar[ModelKind | None]
+    planner: ClassVar[str]
+    default_error_scale: ClassVar[tuple[float, float, float]]
+    default_rate_weight: ClassVar[float]
 
     def reset(self) -> None: ...
 
     def act(self, state: np.ndarray, reference: np.ndarray, t: float) -> tuple[np.ndarray, ControlInfo]: ...
+
+
+def learned_controllers() -> tuple[str, ...]:
+    """The registered controllers that plan on the online-learned model."""
+    return CONTROLLERS.select(model="learned")
 
 
 @dataclass(frozen=True)
@@ -66,7 +95,11 @@ class Weights:
     squared), rate rd (per unit of change / n_max, squared), beta (per unit of predicted std /
     error scale), all summed over the horizon."""
 
-    q: tuple[float, float, float] = (1 / 0.02 ** 2, 1 / 0.02 ** 2, 1 / 0.05 ** 2)
+    q: tuple[float, float, float] = tuple(1 / s**2 for s in DEFAULT_ERROR_SCALE)  # type: ignore[assignment]
     r: float = 0.02
     rd: float = 0.5
     beta: float = 1.0
+
+    @classmethod
+    def from_scales(cls, error_scale, rd: float, beta: float = 1.0, r: float = 0.02) -> Weights:
+        return cls(q=tuple(1.0 / float(s) ** 2 for s in error_scale), r=r, rd=rd, beta=beta)  # type: ignore[arg-type]

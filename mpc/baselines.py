@@ -10,9 +10,9 @@ import time
 
 import numpy as np
 
-from dynamics.plant import Plant
+from dynamics.plant.equations import Plant
 
-from .base import CONTROLLERS, ControlInfo, Limits, Weights
+from .base import CONTROLLERS, ControlInfo, ControllerFacts, Limits, Weights
 
 
 def allocate(plant: Plant, tau: np.ndarray) -> np.ndarray:
@@ -22,17 +22,19 @@ def allocate(plant: Plant, tau: np.ndarray) -> np.ndarray:
 
 
 @CONTROLLERS.register("pid")
-class PID:
+class PID(ControllerFacts):
     """tau_a = kp_a e_a + ki_a int e_a - kd_a d(nu_a)/dt per axis, gains from the plant's inertia m_a
     and linear damping d_a for a critically damped PI loop of natural frequency ``omega`` [rad/s]:
     kp = 2 omega m - d, ki = omega^2 m. The integrator stops while the command saturates."""
+
+    planner = "pid"
 
     def __init__(self, plant: Plant, limits: Limits, omega: float = 0.8, kd: float = 0.0) -> None:
         self.plant, self.limits, self.dt = plant, limits, plant.dt
         m = np.diag(plant.params.M)
         d = plant.params.d_lin
         self.kp = np.maximum(2 * omega * m - d, 0.1 * m)
-        self.ki = omega ** 2 * m
+        self.ki = omega**2 * m
         self.kd = kd * m
         self.reset()
 
@@ -53,8 +55,9 @@ class PID:
         if np.allclose(cmd, raw):  # anti-windup: integrate only while unsaturated
             self.integral += e * self.dt
         self.prev_state, self.prev_cmd = x, cmd
-        return cmd, ControlInfo(predicted=None, uncertainty=np.zeros(1), cost=float(e @ e),
-                                solve_ms=1e3 * (time.perf_counter() - t0))
+        return cmd, ControlInfo(
+            predicted=None, uncertainty=np.zeros(1), cost=float(e @ e), solve_ms=1e3 * (time.perf_counter() - t0)
+        )
 
 
 def linearise(plant: Plant, nu: np.ndarray, n: np.ndarray, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
@@ -69,13 +72,16 @@ def linearise(plant: Plant, nu: np.ndarray, n: np.ndarray, eps: float = 1e-6) ->
 
 
 @CONTROLLERS.register("lqr")
-class LQR:
+class LQR(ControllerFacts):
     """python-control ``dlqr`` on the plant linearised at ``operating_point`` (u, v, r) and its steady
     command, discretised (zero-order hold) at the control period; u = n_ss(ref) - K (x - ref) with
     n_ss the plant's steady command for the set point. Q, R from the MPC weights."""
 
-    def __init__(self, plant: Plant, limits: Limits, weights: Weights = Weights(),
-                 operating_point=(0.15, 0.0, 0.0)) -> None:
+    planner = "lqr"
+
+    def __init__(
+        self, plant: Plant, limits: Limits, weights: Weights = Weights(), operating_point=(0.15, 0.0, 0.0)
+    ) -> None:
         import control
 
         self.plant, self.limits = plant, limits
@@ -86,7 +92,7 @@ class LQR:
         sysd = control.c2d(sys, plant.dt, method="zoh")
         scale = np.maximum(np.abs(limits.n_min), np.abs(limits.n_max))
         Q = np.diag(weights.q)
-        R = np.diag(weights.r / scale ** 2) + np.diag(weights.rd / scale ** 2)
+        R = np.diag(weights.r / scale**2) + np.diag(weights.rd / scale**2)
         K, _, _ = control.dlqr(sysd.A, sysd.B, Q, R)
         self.K = np.asarray(K)
         self.Ad, self.Bd = np.asarray(sysd.A), np.asarray(sysd.B)

@@ -15,11 +15,13 @@ around the new plan and solves again.
 from __future__ import annotations
 
 import time
+from typing import ClassVar
 
 import numpy as np
 import torch
 
-from .base import CONTROLLERS, ControlInfo, Limits, Weights
+from .base import CONTROLLERS, ControlInfo, ControllerFacts, Limits, ModelKind, Weights
+from .disturbance import OffsetFree
 from .predictors import rollout
 
 STATE_BOUND = np.array([0.6, 0.5, 1.2])  # |u|, |v| [m/s], |r| [rad/s]: softened
@@ -43,14 +45,32 @@ def jacobians(predictor, X: torch.Tensor, U: torch.Tensor) -> tuple[torch.Tensor
 
 
 @CONTROLLERS.register("linear")
-class LinearMPC:
-    def __init__(self, predictor, limits: Limits, horizon: int = 20, weights: Weights = Weights(), seed: int = 0,
-                 solver: str = "osqp", iterations: int = 1, offset_free: float = 0.05) -> None:
+class LinearMPC(ControllerFacts):
+    model: ClassVar[ModelKind | None] = "learned"
+    planner = "linear"
+    # the QP weighs u, v, r errors alike, as the score does (RMSE pools them; 3 seeds on survey:
+    # oracle-linear 0.0038 against 0.0048 with 0.05 on r); and it wants a large rate weight (smooth
+    # commands: 0.0098 against 0.0226 RMSE at 0.5 on survey)
+    default_error_scale = (0.02, 0.02, 0.02)
+    default_rate_weight = 50.0
+
+    def __init__(
+        self,
+        predictor,
+        limits: Limits,
+        horizon: int = 20,
+        weights: Weights = Weights(),
+        seed: int = 0,
+        solver: str = "osqp",
+        iterations: int = 1,
+        offset_free: float = 0.05,
+    ) -> None:
         import casadi as ca
 
         self.predictor, self.limits, self.H = predictor, limits, int(horizon)
-        self.weights, self.iterations, self.offset_free = weights, int(iterations), float(offset_free)
+        self.weights, self.iterations = weights, int(iterations)
         self.dt = float(predictor.dt)
+        self.disturbance = OffsetFree(offset_free, self.dt)
         self.scale = np.maximum(np.abs(limits.n_min), np.abs(limits.n_max))
         H = self.H
         X = ca.SX.sym("X", 3, H)
@@ -64,7 +84,7 @@ class LinearMPC:
         up = ca.SX.sym("uprev", 3)
         q = ca.DM(weights.q)
         sc = ca.DM(self.scale)
-        f = 0
+        f: ca.SX = ca.SX(0)
         g = []
         prev_x, prev_u = x0, up
         for k in range(H):
@@ -72,7 +92,11 @@ class LinearMPC:
             Bk = ca.reshape(B[:, k], 3, 3)
             g.append(X[:, k] - (Ak @ prev_x + Bk @ U[:, k] + c[:, k]))
             e = X[:, k] - R[:, k]
-            f += ca.sumsqr(ca.sqrt(q) * e) + weights.r * ca.sumsqr(U[:, k] / sc) + weights.rd * ca.sumsqr((U[:, k] - prev_u) / sc)
+            f += (
+                ca.sumsqr(ca.sqrt(q) * e)
+                + weights.r * ca.sumsqr(U[:, k] / sc)
+                + weights.rd * ca.sumsqr((U[:, k] - prev_u) / sc)
+            )
             f += 1e4 * ca.sumsqr(S[:, k]) + 1e2 * ca.sum1(S[:, k])
             g.append(U[:, k] - prev_u)  # rate
             g.append(X[:, k] - S[:, k])  # <= bound
@@ -80,10 +104,12 @@ class LinearMPC:
             prev_x, prev_u = X[:, k], U[:, k]
         w = ca.veccat(X, U, S)
         p = ca.veccat(x0, A, B, c, R, up)
-        opts = {"printLevel": "none"} if solver == "qpoases" else {}
+        opts: dict = {"printLevel": "none"} if solver == "qpoases" else {}
         if solver == "osqp":
             opts = {"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6}}
-        self.solver = ca.qpsol("lmpc", solver, {"x": w, "p": p, "f": f, "g": ca.veccat(*g)}, {**opts, "error_on_fail": False})
+        self.solver = ca.qpsol(
+            "lmpc", solver, {"x": w, "p": p, "f": f, "g": ca.veccat(*g)}, {**opts, "error_on_fail": False}
+        )
         n = 3 * H
         inf = np.inf
         self.lbx = np.concatenate([np.full(n, -inf), np.tile(limits.n_min, H), np.zeros(n)])
@@ -98,55 +124,70 @@ class LinearMPC:
     def reset(self) -> None:
         self.plan = np.zeros((self.H, 3))
         self.prev = np.zeros(3)
-        self.bias = np.zeros(3)
-        self._expected: np.ndarray | None = None
+        self.disturbance.reset()
         self._w0: np.ndarray | None = None
+
+    @property
+    def bias(self):  # np.ndarray | None
+        """The disturbance added to every predicted step (None: offset-free off)."""
+        return self.disturbance.bias if self.disturbance.active else None
 
     def linearise(self, x0: np.ndarray, plan: np.ndarray):
         """A [H, 3, 3], B [H, 3, 3], c [H, 3] along the rollout of ``plan`` from x0."""
         U = torch.as_tensor(plan, dtype=torch.float32)
-        with torch.no_grad():
-            Xbar = rollout(self.predictor, x0, U.unsqueeze(0)).mean(0)[0, :-1]  # [H, 3] states at which each step starts
-        F, Jx, Ju = jacobians(self.predictor, Xbar, U)
-        F, Jx, Ju = F.double().numpy(), Jx.double().numpy(), Ju.double().numpy()
+        with torch.no_grad():  # [H, 3] the states at which each step starts
+            Xbar = rollout(self.predictor, x0, U.unsqueeze(0)).mean(0)[0, :-1]
+        Ft, Jxt, Jut = jacobians(self.predictor, Xbar, U)
+        F, Jx, Ju = Ft.double().numpy(), Jxt.double().numpy(), Jut.double().numpy()
         Xb, Ub = Xbar.double().numpy(), plan
         A = np.eye(3) + self.dt * Jx
         B = self.dt * Ju
-        c = self.dt * (F - np.einsum("hij,hj->hi", Jx, Xb) - np.einsum("hij,hj->hi", Ju, Ub) + self.bias)
+        c = self.dt * (F - np.einsum("hij,hj->hi", Jx, Xb) - np.einsum("hij,hj->hi", Ju, Ub) + self.disturbance.bias)
         return A, B, c
 
     def act(self, state: np.ndarray, reference: np.ndarray, t: float = 0.0) -> tuple[np.ndarray, ControlInfo]:
         t0 = time.perf_counter()
         x0 = np.asarray(state, dtype=float)
-        if self.offset_free > 0 and self._expected is not None:
-            miss = (x0 - self._expected) / self.dt
-            self.bias = np.clip((1 - self.offset_free) * self.bias + self.offset_free * miss, -0.2, 0.2)
+        self.disturbance.update(x0)
         ref = np.asarray(reference, dtype=float)[: self.H]
         plan = np.clip(self.plan, self.limits.n_min, self.limits.n_max)
         for _ in range(self.iterations):
             A, B, c = self.linearise(x0, plan)
             # CasADi reshapes column-major: A[:, k] holds A_k flattened by columns
-            p = np.concatenate([x0, A.transpose(0, 2, 1).reshape(self.H, 9).T.ravel(order="F"),
-                                B.transpose(0, 2, 1).reshape(self.H, 9).T.ravel(order="F"),
-                                c.T.ravel(order="F"), ref.T.ravel(order="F"), self.prev])
-            sol = self.solver(x0=self._w0 if self._w0 is not None else 0, p=p, lbx=self.lbx, ubx=self.ubx,
-                              lbg=self.lbg, ubg=self.ubg)
+            p = np.concatenate(
+                [
+                    x0,
+                    A.transpose(0, 2, 1).reshape(self.H, 9).T.ravel(order="F"),
+                    B.transpose(0, 2, 1).reshape(self.H, 9).T.ravel(order="F"),
+                    c.T.ravel(order="F"),
+                    ref.T.ravel(order="F"),
+                    self.prev,
+                ]
+            )
+            sol = self.solver(
+                x0=self._w0 if self._w0 is not None else 0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg
+            )
             stats = self.solver.stats()
             w = np.asarray(sol["x"]).ravel()
             if not stats.get("success", False) or not np.all(np.isfinite(w)):
                 raise SolverFailure(f"QP solver: {stats.get('return_status', 'failed')}")
             n = 3 * self.H
             Xs = w[:n].reshape(self.H, 3)
-            plan = w[n:2 * n].reshape(self.H, 3)
+            plan = w[n : 2 * n].reshape(self.H, 3)
             self._w0 = w
         cmd = self.limits.clip(plan[0], self.prev)
         self.prev = cmd
-        self._expected = Xs[0]
+        self.disturbance.expect(Xs[0])
         self.plan = np.vstack([plan[1:], plan[-1:]])
         cost = float(sol["f"])
-        return cmd, ControlInfo(predicted=np.vstack([x0, Xs]), uncertainty=self.uncertainty(x0, plan), cost=cost,
-                                solve_ms=1e3 * (time.perf_counter() - t0), status="ok",
-                                extra={"qp_status": stats.get("return_status", "")})
+        return cmd, ControlInfo(
+            predicted=np.vstack([x0, Xs]),
+            uncertainty=self.uncertainty(x0, plan),
+            cost=cost,
+            solve_ms=1e3 * (time.perf_counter() - t0),
+            status="ok",
+            extra={"qp_status": stats.get("return_status", "")},
+        )
 
     def uncertainty(self, x0: np.ndarray, plan: np.ndarray) -> np.ndarray:
         if self.predictor.copies == 1:
@@ -154,3 +195,10 @@ class LinearMPC:
         with torch.no_grad():
             traj = rollout(self.predictor, x0, torch.as_tensor(plan, dtype=torch.float32).unsqueeze(0))[:, 0]
         return traj[:, 1:].std(0, correction=0).mean(-1).double().numpy()
+
+
+@CONTROLLERS.register("oracle-linear")
+class OracleLinear(LinearMPC):
+    """The linear MPC on the simulator's own model: the best the QP planner can do."""
+
+    model = "truth"

@@ -15,20 +15,37 @@ The averaged plan stays feasible: the box and rate constraints are convex.
 from __future__ import annotations
 
 import time
+from typing import ClassVar
 
 import numpy as np
 import torch
 
-from .base import CONTROLLERS, ControlInfo, Limits, Weights
+from .base import CONTROLLERS, DEFAULT_ERROR_SCALE, ControlInfo, ControllerFacts, Limits, ModelKind, Weights
+from .disturbance import OffsetFree
 from .predictors import rollout
 
-ERROR_SCALE = np.array([0.02, 0.02, 0.05], dtype=np.float32)  # default scales of the beta term
 
+class SamplingMPC(ControllerFacts):
+    model: ClassVar[ModelKind | None] = "learned"
+    # sampling loses with a heavy yaw weight (0.0437 against 0.0243 RMSE for the default track with
+    # 0.02 on r), so it keeps a looser yaw-rate scale; and a small rate weight, as its uncorrelated
+    # sampling noise would pay a large one on every sample
+    default_error_scale = DEFAULT_ERROR_SCALE
+    default_rate_weight = 0.5
 
-class SamplingMPC:
-    def __init__(self, predictor, limits: Limits, horizon: int = 20, samples: int = 1024,
-                 weights: Weights = Weights(), sigma: float = 0.3, propagation: str = "all", seed: int = 0,
-                 offset_free: float = 0.05, error_scale=ERROR_SCALE) -> None:
+    def __init__(
+        self,
+        predictor,
+        limits: Limits,
+        horizon: int = 20,
+        samples: int = 1024,
+        weights: Weights = Weights(),
+        sigma: float = 0.3,
+        propagation: str = "all",
+        seed: int = 0,
+        offset_free: float = 0.05,
+        error_scale=DEFAULT_ERROR_SCALE,
+    ) -> None:
         """``error_scale`` [3]: the u, v, r scales the predicted spread is divided by in the beta
         term (the scales the tracking weights q = 1 / scale^2 were made from)."""
         if propagation not in ("all", "ts1"):
@@ -46,24 +63,19 @@ class SamplingMPC:
         self.err_scale = f(error_scale)
         self.gen = torch.Generator().manual_seed(int(seed))
         self.seed = int(seed)
-        self.offset_free = float(offset_free)
+        self.disturbance = OffsetFree(offset_free, predictor.dt, torch_state=True)
         self.reset()
 
     def reset(self) -> None:
         self.plan = torch.zeros(self.H, 3)
         self.prev = torch.zeros(3)
         self.gen.manual_seed(self.seed)
-        self.bias = torch.zeros(3)
-        self._expected: torch.Tensor | None = None
+        self.disturbance.reset()
 
-    def update_bias(self, state) -> None:
-        """Offset-free MPC: low-pass filter (gain ``offset_free``) the acceleration the model missed
-        on the last step, and add it to every predicted step. 0 turns it off."""
-        x = torch.as_tensor(np.asarray(state, dtype=np.float32))
-        if self.offset_free > 0 and self._expected is not None:
-            miss = (x - self._expected) / self.predictor.dt
-            self.bias = (1 - self.offset_free) * self.bias + self.offset_free * miss
-            self.bias = torch.clamp(self.bias, -0.2, 0.2)
+    @property
+    def bias(self):  # torch.Tensor | None
+        """The disturbance added to every predicted step (None: offset-free off)."""
+        return self.disturbance.bias if self.disturbance.active else None
 
     # -- pieces ----------------------------------------------------------------------------------------
     def project(self, U: torch.Tensor) -> torch.Tensor:
@@ -87,10 +99,10 @@ class SamplingMPC:
             var = ((x * x).mean(0) - m * m).clamp_min_(0.0)
             total = ((((m - ref) ** 2) + var) * self.q).sum((-1, -2))
             if self.weights.beta > 0:
-                total = total + self.weights.beta * (var / self.err_scale ** 2).sum((-1, -2))
+                total = total + self.weights.beta * (var / self.err_scale**2).sum((-1, -2))
         un = U / self.scale
         d = torch.diff(torch.cat([self.prev.expand(U.shape[0], 1, 3), U], 1), dim=1) / self.scale
-        return total + self.weights.r * (un ** 2).sum((-1, -2)) + self.weights.rd * (d ** 2).sum((-1, -2))
+        return total + self.weights.r * (un**2).sum((-1, -2)) + self.weights.rd * (d**2).sum((-1, -2))
 
     def simulate(self, x0, U: torch.Tensor) -> torch.Tensor:
         """[C, K, H + 1, 3] under the propagation mode."""
@@ -110,10 +122,10 @@ class SamplingMPC:
             inv = torch.empty_like(member)
             inv[member] = torch.arange(per * E)
             traj = traj[inv][:K]
-            if self.offset_free > 0:
+            if self.bias is not None:
                 traj = traj + self.predictor.dt * self.bias * torch.arange(self.H + 1).reshape(1, -1, 1)
             return traj.unsqueeze(0)
-        return rollout(self.predictor, x0, U, bias=self.bias if self.offset_free > 0 else None)
+        return rollout(self.predictor, x0, U, bias=self.bias)
 
     def sample(self, mean: torch.Tensor, std: torch.Tensor, K: int) -> torch.Tensor:
         """K sequences around ``mean`` (Gaussian noise of std ``std``), projected onto the limits."""
@@ -122,23 +134,33 @@ class SamplingMPC:
         U[1] = 0.0  # and doing nothing
         return self.project(U)
 
-    def finish(self, state, ref: torch.Tensor, plan: torch.Tensor, t0: float, extra: dict) -> tuple[np.ndarray, ControlInfo]:
+    def finish(
+        self, state, ref: torch.Tensor, plan: torch.Tensor, t0: float, extra: dict
+    ) -> tuple[np.ndarray, ControlInfo]:
         plan = self.project(plan.unsqueeze(0))[0]
-        traj = rollout(self.predictor, state, plan.unsqueeze(0), bias=self.bias if self.offset_free > 0 else None)[:, 0]  # [C, H + 1, 3]
+        traj = rollout(self.predictor, state, plan.unsqueeze(0), bias=self.bias)[:, 0]  # [C, H + 1, 3]
         cost = float(self.cost(traj.unsqueeze(1), plan.unsqueeze(0), ref)[0])
-        unc = (traj[:, 1:].std(0, correction=0).mean(-1) if traj.shape[0] > 1 else torch.zeros(self.H))
+        unc = traj[:, 1:].std(0, correction=0).mean(-1) if traj.shape[0] > 1 else torch.zeros(self.H)
         cmd = plan[0].clone()
         self.prev = cmd
-        self._expected = traj[:, 1].mean(0)
+        self.disturbance.expect(traj[:, 1].mean(0))
         self.plan = torch.cat([plan[1:], plan[-1:]], 0)
-        info = ControlInfo(predicted=traj.mean(0).double().numpy(), uncertainty=unc.double().numpy(), cost=cost,
-                           solve_ms=1e3 * (time.perf_counter() - t0), status="ok", extra=extra)
+        info = ControlInfo(
+            predicted=traj.mean(0).double().numpy(),
+            uncertainty=unc.double().numpy(),
+            cost=cost,
+            solve_ms=1e3 * (time.perf_counter() - t0),
+            status="ok",
+            extra=extra,
+        )
         return cmd.double().numpy(), info
 
 
 @CONTROLLERS.register("mppi")
 class MPPI(SamplingMPC):
     """Model predictive path integral control; ``temperature`` lambda in cost units."""
+
+    planner = "mppi"
 
     def __init__(self, predictor, limits: Limits, temperature: float = 3.0, **kw) -> None:
         super().__init__(predictor, limits, **kw)
@@ -148,12 +170,12 @@ class MPPI(SamplingMPC):
         t0 = time.perf_counter()
         with torch.inference_mode():
             ref = torch.as_tensor(np.asarray(reference, dtype=np.float32))
-            self.update_bias(state)
+            self.disturbance.update(torch.as_tensor(np.asarray(state, dtype=np.float32)))
             U = self.sample(self.plan, self.sigma, self.K)
             c = self.cost(self.simulate(state, U), U, ref)
             w = torch.softmax(-(c - c.min()) / self.lam, 0)
             plan = (w[:, None, None] * U).sum(0)
-            ess = float(1.0 / (w ** 2).sum())
+            ess = float(1.0 / (w**2).sum())
             return self.finish(state, ref, plan, t0, {"ess": ess, "best_cost": float(c.min())})
 
 
@@ -161,6 +183,8 @@ class MPPI(SamplingMPC):
 class CEM(SamplingMPC):
     """Cross-entropy method: ``iterations`` rounds of K / iterations samples, refit to the best
     ``elite`` fraction, std floored at 5% of the initial sigma."""
+
+    planner = "cem"
 
     def __init__(self, predictor, limits: Limits, iterations: int = 4, elite: float = 0.1, **kw) -> None:
         super().__init__(predictor, limits, **kw)
@@ -170,7 +194,7 @@ class CEM(SamplingMPC):
         t0 = time.perf_counter()
         with torch.inference_mode():
             ref = torch.as_tensor(np.asarray(reference, dtype=np.float32))
-            self.update_bias(state)
+            self.disturbance.update(torch.as_tensor(np.asarray(state, dtype=np.float32)))
             mean, std = self.plan.clone(), self.sigma.expand(self.H, 3).clone()
             k = max(2, self.K // self.iterations)
             n_elite = max(2, int(self.elite * k))
@@ -184,3 +208,10 @@ class CEM(SamplingMPC):
                 if float(c[idx[0]]) < best_c:
                     best_c = float(c[idx[0]])
             return self.finish(state, ref, mean, t0, {"best_cost": best_c})
+
+
+@CONTROLLERS.register("oracle")
+class OracleMPPI(MPPI):
+    """MPPI on the simulator's own model: the best the sampling planner can do."""
+
+    model = "truth"

@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dynamics.plant import Plant
+from dynamics.learned.models import DenseParams
+from dynamics.plant.equations import Plant
 
 
 class LearnedPredictor:
@@ -27,7 +28,7 @@ class LearnedPredictor:
 
     @property
     def ready(self) -> bool:
-        return getattr(self.model, "x_scaler", None) is not None
+        return bool(self.model.fitted)
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """x [C, K, 3], u [K, 3] or [C, K, 3] -> [C, K, 3]."""
@@ -64,25 +65,18 @@ class PlantPredictor:
         return self.plant.accel(xu[:, :3], xu[:, 3:])
 
 
-def dense_layers(model):
-    """[(W [E, in, out], b [E, 1, out]), ...] of an ensemble of plain dense ReLU nets, else None."""
-    from dynamics.nn import Dense
-
-    stack = getattr(model, "stack", None)
-    if stack is None or not all(isinstance(layer, Dense) for layer in stack.layers) or model.copies != model.train_copies:
-        return None
-    return [tuple(p) for p in model.trainer.params]
-
-
-def fused_rollout(model, dt: float, x0, U: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
-    """The learned predictor's rollout [E, K, H + 1, 3] for a dense ensemble, computed in a
-    features-by-samples layout (activations [E, features, K]: the small output layer becomes a
-    short-and-wide matmul, the concatenation of state and command a cheap copy), with the input
-    standardisation folded into the first layer and the output scaling, dt and ``bias`` into the last."""
-    layers = dense_layers(model)
-    xm, xs, ym, ys = (torch.as_tensor(a, dtype=torch.float32) for a in
-                      (model.x_scaler.mean, model.x_scaler.std, model.y_scaler.mean, model.y_scaler.std))
-    (W1, b1), *mid, (WL, bL) = layers
+def fused_rollout(
+    params: DenseParams, dt: float, x0, U: torch.Tensor, bias: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The learned predictor's rollout [E, K, H + 1, 3] for a dense ensemble (``params`` from the
+    model's ``dense_params()``), computed in a features-by-samples layout (activations [E, features,
+    K]: the small output layer becomes a short-and-wide matmul, the concatenation of state and command
+    a cheap copy), with the input standardisation folded into the first layer and the output scaling,
+    dt and ``bias`` into the last. Equal to the generic rollout to float32 rounding (tests/test_mpc.py)."""
+    xm, xs, ym, ys = (
+        torch.as_tensor(a, dtype=torch.float32) for a in (params.x_mean, params.x_std, params.y_mean, params.y_std)
+    )
+    (W1, b1), *mid, (WL, bL) = params.layers
     W1t = (W1 / xs[:, None]).transpose(1, 2).contiguous()  # [E, h, 6]
     b1t = (b1 - ((xm / xs) @ W1).unsqueeze(1)).transpose(1, 2).contiguous()  # [E, h, 1]
     midt = [(W.transpose(1, 2).contiguous(), b.transpose(1, 2).contiguous()) for W, b in mid]
@@ -103,16 +97,26 @@ def fused_rollout(model, dt: float, x0, U: torch.Tensor, bias: torch.Tensor | No
     return out.permute(0, 3, 1, 2)
 
 
-def rollout(predictor, x0: np.ndarray | torch.Tensor, U: torch.Tensor, copies: int | None = None,
-            bias: torch.Tensor | None = None) -> torch.Tensor:
+def rollout(
+    predictor,
+    x0: np.ndarray | torch.Tensor,
+    U: torch.Tensor,
+    copies: int | None = None,
+    bias: torch.Tensor | None = None,
+) -> torch.Tensor:
     """States [C, K, H + 1, 3] from x0 [3] under command sequences U [K, H, 3]; ``bias`` [3] is an
     acceleration added at every step (the offset-free MPC's disturbance estimate)."""
     C = predictor.copies if copies is None else copies
-    if isinstance(predictor, LearnedPredictor) and copies is None and dense_layers(predictor.model) is not None:
-        return fused_rollout(predictor.model, predictor.dt, x0, U, bias)
+    if isinstance(predictor, LearnedPredictor) and copies is None:
+        params = predictor.model.dense_params()
+        if params is not None:
+            return fused_rollout(params, predictor.dt, x0, U, bias)
     K, H, _ = U.shape
-    x = torch.as_tensor(np.asarray(x0, dtype=np.float32) if not isinstance(x0, torch.Tensor) else x0,
-                        dtype=U.dtype).reshape(1, 1, 3).expand(C, K, 3)
+    x = (
+        torch.as_tensor(np.asarray(x0, dtype=np.float32) if not isinstance(x0, torch.Tensor) else x0, dtype=U.dtype)
+        .reshape(1, 1, 3)
+        .expand(C, K, 3)
+    )
     out = [x]
     for k in range(H):
         x = predictor.step(x, U[:, k])

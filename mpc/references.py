@@ -62,8 +62,14 @@ def steps(duration: float = 300.0, seed: int = 0, hold: float = 30.0) -> Referen
     rng = np.random.default_rng([seed, 11])
     t = _grid(duration)
     k = (t // hold).astype(int)
-    levels = np.stack([rng.uniform(-0.1, 0.2, k.max() + 1), rng.uniform(-0.06, 0.06, k.max() + 1),
-                       rng.uniform(-0.2, 0.2, k.max() + 1)], 1)
+    levels = np.stack(
+        [
+            rng.uniform(-0.1, 0.2, k.max() + 1),
+            rng.uniform(-0.06, 0.06, k.max() + 1),
+            rng.uniform(-0.2, 0.2, k.max() + 1),
+        ],
+        1,
+    )
     levels[0] = 0.0
     return Reference(t, _smooth(levels[k], t, 1.0), "steps")
 
@@ -72,14 +78,22 @@ def steps(duration: float = 300.0, seed: int = 0, hold: float = 30.0) -> Referen
 def sine(duration: float = 300.0, seed: int = 0) -> Reference:
     """u = 0.1 + 0.08 sin(2 pi t / 60), v = 0.05 sin(2 pi t / 45), r = 0.2 sin(2 pi t / 30)."""
     t = _grid(duration)
-    vals = np.stack([0.1 + 0.08 * np.sin(2 * np.pi * t / 60), 0.05 * np.sin(2 * np.pi * t / 45),
-                     0.2 * np.sin(2 * np.pi * t / 30)], 1)
+    vals = np.stack(
+        [0.1 + 0.08 * np.sin(2 * np.pi * t / 60), 0.05 * np.sin(2 * np.pi * t / 45), 0.2 * np.sin(2 * np.pi * t / 30)],
+        1,
+    )
     return Reference(t, vals, "sine")
 
 
 @REFERENCES.register("survey")
-def survey(duration: float = 300.0, seed: int = 0, leg: float = 40.0, turn: float = 20.0,
-           speed: float = 0.25, sidestep: float = 10.0) -> Reference:
+def survey(
+    duration: float = 300.0,
+    seed: int = 0,
+    leg: float = 40.0,
+    turn: float = 20.0,
+    speed: float = 0.25,
+    sidestep: float = 10.0,
+) -> Reference:
     """A lawnmower pattern: straight legs at ``speed`` (``leg`` s), a sway side-step of ``sidestep``
     seconds at 0.1 m/s, then a 180 degree turn in ``turn`` s (r = pi / turn at reduced surge),
     alternating left and right; transitions smoothed over 1.5 s."""

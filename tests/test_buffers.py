@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dynamics.buffers import STRATEGIES, Buffer, make_strategy
+from dynamics.learned.buffers import STRATEGIES, Buffer, make_strategy
 from dynamics.registry import UnknownNameError
 
 STREAMING = [n for n in STRATEGIES.names() if not STRATEGIES.get(n).offline]
@@ -24,13 +24,28 @@ def offer(strategy, buf, u, x=None, label=None):
     buf.seen += 1
     slot = strategy.select(buf, u) if buf.full else buf.size
     if slot is not None:
-        buf.put(slot, np.zeros(2) if x is None else x, np.zeros(1), arrival=buf.seen - 1 if label is None else label, uncertainty=u)
+        buf.put(
+            slot,
+            np.zeros(2) if x is None else x,
+            np.zeros(1),
+            arrival=buf.seen - 1 if label is None else label,
+            uncertainty=u,
+        )
     return slot
 
 
 def test_registry_names_and_unknown():
-    for name in ["offline", "fifo", "firo", "riro", "greedy", "threshold", "threshold-greedy", "reservoir",
-                 "adaptive-threshold"]:
+    for name in [
+        "offline",
+        "fifo",
+        "firo",
+        "riro",
+        "greedy",
+        "threshold",
+        "threshold-greedy",
+        "reservoir",
+        "adaptive-threshold",
+    ]:
         assert name in STRATEGIES
     with pytest.raises(UnknownNameError, match="unknown strategy 'lifo'.*fifo"):
         STRATEGIES.get("lifo")
@@ -39,7 +54,7 @@ def test_registry_names_and_unknown():
 def test_fifo_drops_the_oldest():
     b = full_buffer()
     s = make_strategy("fifo", np.random.default_rng(0))
-    for k in range(12):
+    for _ in range(12):
         slot = offer(s, b, 0.0)
         assert slot is not None
     # after 12 more points in a buffer of 5, it holds exactly the last 5 arrivals
@@ -121,13 +136,16 @@ def test_adaptive_threshold_adapts_to_the_scale():
     assert max(rates) - min(rates) < 1e-9
 
 
-@pytest.mark.parametrize("name, kwargs, match", [
-    ("riro", {"p": 0.0}, "accept probability"),
-    ("riro", {"p": 1.5}, "accept probability"),
-    ("threshold", {"t": -0.1}, "threshold t"),
-    ("threshold-greedy", {"t": -1}, "threshold t"),
-    ("adaptive-threshold", {"q": 1.0}, "quantile"),
-])
+@pytest.mark.parametrize(
+    "name, kwargs, match",
+    [
+        ("riro", {"p": 0.0}, "accept probability"),
+        ("riro", {"p": 1.5}, "accept probability"),
+        ("threshold", {"t": -0.1}, "threshold t"),
+        ("threshold-greedy", {"t": -1}, "threshold t"),
+        ("adaptive-threshold", {"q": 1.0}, "quantile"),
+    ],
+)
 def test_bad_parameters_are_refused(name, kwargs, match):
     with pytest.raises(ValueError, match=match):
         make_strategy(name, np.random.default_rng(0), **kwargs)
@@ -187,7 +205,7 @@ def test_greedy_never_lowers_the_stored_minimum(us, seed):
 
 def test_a_new_strategy_is_one_class_and_one_line(capsys, dagon_csv, tmp_path):
     """The README's example: register LIFO, then `auv replay --strategy test-lifo` runs it."""
-    from dynamics.buffers import BaseStrategy
+    from dynamics.learned.buffers import BaseStrategy
     from experiments.cli import main
 
     @STRATEGIES.register("test-lifo")
@@ -196,9 +214,28 @@ def test_a_new_strategy_is_one_class_and_one_line(capsys, dagon_csv, tmp_path):
             return int(buffer.arrival.argmax())
 
     try:
-        code = main(["replay", "--data", str(dagon_csv), "--strategy", "test-lifo", "--limit", "15", "--workers",
-                     "0", "--no-progress", "--hidden", "8", "--members", "3", "--max-epochs", "3",
-                     "--out", str(tmp_path)])
+        code = main(
+            [
+                "replay",
+                "--data",
+                str(dagon_csv),
+                "--strategy",
+                "test-lifo",
+                "--limit",
+                "15",
+                "--workers",
+                "0",
+                "--no-progress",
+                "--hidden",
+                "8",
+                "--members",
+                "3",
+                "--max-epochs",
+                "3",
+                "--out",
+                str(tmp_path),
+            ]
+        )
         assert code == 0
         assert "test-lifo" in capsys.readouterr().out
         assert (tmp_path / "ensemble/test-lifo/seed0/summary.json").is_file()

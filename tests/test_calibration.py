@@ -7,12 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from dynamics import calibration as cal
 from dynamics.data import load_dagon, subsampled_sequential
 from dynamics.metrics import r2_per_output
-from dynamics.plant import Plant, PlantState
-from dynamics.plant_params import dagon
-from dynamics.simulate import make_inputs
+from dynamics.plant import calibration as cal
+from dynamics.plant.equations import Plant, PlantState
+from dynamics.plant.params import dagon
+from dynamics.plant.simulate import make_inputs
 from experiments.cli import main
 
 
@@ -57,9 +57,9 @@ def test_committed_dagon_parameters_meet_the_floors(dagon_csv):
     assert np.all(r2 >= 0.80), r2
     # free run from the recorded state under the recorded speeds, 2,000-row segments, all at once
     starts = np.arange(0, len(data) - 1999, 2000)
-    sims = cal.free_run(p, data.X[starts, :3], np.stack([data.X[s:s + 2000, 3:] for s in starts], 1))
+    sims = cal.free_run(p, data.X[starts, :3], np.stack([data.X[s : s + 2000, 3:] for s in starts], 1))
     for i, s in enumerate(starts):
-        seg = r2_per_output(sims[:, i], data.X[s:s + 2000, :3])
+        seg = r2_per_output(sims[:, i], data.X[s : s + 2000, :3])
         assert np.all(seg >= 0.5), (s, seg)
 
 
@@ -70,7 +70,7 @@ def test_calibrate_command_writes_params_and_report(dagon_csv, tmp_path, capsys)
     rep = json.loads((tmp_path / "calibration.json").read_text())
     assert set(rep["onestep_r2"]) == {"u", "v", "r"} and set(rep["freerun_r2"]) == {"u", "v", "r"}
     assert (tmp_path / "calibration.png").stat().st_size > 10_000
-    from dynamics.plant_params import PlantParams
+    from dynamics.plant.params import PlantParams
 
     assert PlantParams.load(out).dt == pytest.approx(0.252, abs=1e-3)
     assert "one-step R2 (held out)" in capsys.readouterr().out
@@ -84,10 +84,29 @@ def test_simulate_then_replay_round_trip(tmp_path, capsys):
     header = log.read_text().splitlines()[0].split(",")
     assert header[:10] == ["t", "u", "v", "r", "th1", "th2", "th3", "udot", "vdot", "rdot"]
     # the recorded accelerations are central differences of the recorded velocities
-    np.testing.assert_allclose(data.Y[1:-1], (data.X[2:, :3] - data.X[:-2, :3]) / (2 * dagon().dt), rtol=1e-3, atol=1e-9)
+    np.testing.assert_allclose(
+        data.Y[1:-1], (data.X[2:, :3] - data.X[:-2, :3]) / (2 * dagon().dt), rtol=1e-3, atol=1e-9
+    )
     out = tmp_path / "replay"
-    assert main(["replay", "--data", str(log), "--strategy", "fifo", "--limit", "30", "--out", str(out),
-                 "--workers", "0", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "replay",
+                "--data",
+                str(log),
+                "--strategy",
+                "fifo",
+                "--limit",
+                "30",
+                "--out",
+                str(out),
+                "--workers",
+                "0",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     s = json.loads((out / "ensemble" / "fifo" / "seed0" / "summary.json").read_text())
     assert np.isfinite(s["cumulative_mse"]) and s["dataset_use"] == 1.0
 
@@ -95,18 +114,26 @@ def test_simulate_then_replay_round_trip(tmp_path, capsys):
 def test_simulate_is_reproducible(tmp_path):
     a, b = tmp_path / "a.csv", tmp_path / "b.csv"
     for p in (a, b):
-        assert main(["simulate", "--duration", "20", "--seed", "7", "--scenario", "process-noise", "--out", str(p)]) == 0
+        assert (
+            main(["simulate", "--duration", "20", "--seed", "7", "--scenario", "process-noise", "--out", str(p)]) == 0
+        )
     assert a.read_bytes() == b.read_bytes()
 
 
 @pytest.mark.parametrize(
     "argv, message",
-    [(["simulate", "--scenario", "storm"], "auv simulate: error: unknown scenario 'storm'"),
-     (["simulate", "--scenario", "thruster-failure", "--duration", "60"], "fault[0].time = 150 s is beyond the duration 60 s"),
-     (["simulate", "--duration", "-1"], "auv simulate: error: --duration must be > 0"),
-     (["simulate", "--inputs", "noise"], "--inputs: 'noise' is neither"),
-     (["simulate", "--params", "nope.toml"], "nope.toml: no such parameter file"),
-     (["calibrate", "--data", "nope.csv"], "auv calibrate: error: nope.csv: no such file")])
+    [
+        (["simulate", "--scenario", "storm"], "auv simulate: error: unknown scenario 'storm'"),
+        (
+            ["simulate", "--scenario", "thruster-failure", "--duration", "60"],
+            "fault[0].time = 150 s is beyond the duration 60 s",
+        ),
+        (["simulate", "--duration", "-1"], "auv simulate: error: --duration: must be a finite number > 0"),
+        (["simulate", "--inputs", "noise"], "--inputs: 'noise' is neither"),
+        (["simulate", "--params", "nope.toml"], "nope.toml: no such parameter file"),
+        (["calibrate", "--data", "nope.csv"], "auv calibrate: error: nope.csv: no such file"),
+    ],
+)
 def test_bad_options_give_one_line_and_exit_2(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert main(argv) == 2

@@ -21,19 +21,23 @@ def run_main(capsys, *argv):
     return code, out.out, out.err
 
 
-@pytest.mark.parametrize("argv, fragment", [
-    (["--buffer", "0"], "--buffer must be a positive integer (got 0)"),
-    (["--threshold", "-1"], "--threshold must be >= 0 (got -1.0)"),
-    (["--accept-prob", "0"], "--accept-prob must be in (0, 1] (got 0.0)"),
-    (["--accept-prob", "1.5"], "--accept-prob must be in (0, 1] (got 1.5)"),
-    (["--strategy", "lifo"], "--strategy: unknown name 'lifo'"),
-    (["--uq", "bayes"], "--uq: unknown name 'bayes'"),
-    (["--seeds", "a,b"], "--seeds: expected comma-separated integers"),
-    (["--buffer", "x"], "argument --buffer: invalid int value: 'x'"),
-    (["--limit", "0"], "--limit must be >= 1"),
-    (["--hidden", "0,4"], "--hidden: units must be positive"),
-    (["--bogus"], "unrecognized arguments: --bogus"),
-])
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["--buffer", "0"], "--buffer: must be a finite number >= 1 (got 0)"),
+        (["--threshold", "-1"], "--threshold: must be a finite number >= 0 (got -1.0)"),
+        (["--accept-prob", "0"], "--accept-prob: must be in (0, 1] (got 0.0)"),
+        (["--accept-prob", "1.5"], "--accept-prob: must be in (0, 1] (got 1.5)"),
+        (["--strategy", "lifo"], "--strategy: unknown name 'lifo'"),
+        (["--uq", "bayes"], "--uq: unknown name 'bayes'"),
+        (["--seeds", "a,b"], "--seeds: expected a comma list of integers, got 'a,b'"),
+        (["--buffer", "x"], "--buffer: expected an integer, got 'x'"),
+        (["--limit", "0"], "--limit: must be a finite number >= 1"),
+        (["--hidden", "0,4"], "--hidden: must be a finite number > 0 (got 0)"),
+        (["--scaling", "log"], "--scaling: unknown name 'log'"),
+        (["--bogus"], "unrecognized arguments: --bogus"),
+    ],
+)
 def test_bad_options_one_line_exit_2(capsys, dagon_csv, tmp_path, argv, fragment):
     code, out, err = run_main(capsys, "replay", "--data", str(dagon_csv), "--out", str(tmp_path), *argv)
     assert code == 2
@@ -58,16 +62,41 @@ def _numbers(summary):
 
 def test_replay_writes_runs_tables_and_figures(capsys, dagon_csv, tmp_path):
     out = tmp_path / "r"
-    code, stdout, _ = run_main(capsys, "replay", "--data", str(dagon_csv), "--strategy", "fifo,threshold,offline",
-                               "--limit", "30", "--seeds", "0,1", "--workers", "0", "--offline-epochs", "3",
-                               "--out", str(out), "--no-progress", *FAST)
+    code, stdout, _ = run_main(
+        capsys,
+        "replay",
+        "--data",
+        str(dagon_csv),
+        "--strategy",
+        "fifo,threshold,offline",
+        "--limit",
+        "30",
+        "--seeds",
+        "0,1",
+        "--workers",
+        "0",
+        "--offline-epochs",
+        "3",
+        "--out",
+        str(out),
+        "--no-progress",
+        *FAST,
+    )
     assert code == 0
     for strategy in ("fifo", "threshold", "offline"):
         for seed in (0, 1):
             d = out / "ensemble" / strategy / f"seed{seed}"
             summary = json.loads((d / "summary.json").read_text())
-            assert {"min_mse", "mean_r2", "cumulative_mse", "dataset_use", "final_mse", "retrains", "wall_s",
-                    "config"} <= set(summary)
+            assert {
+                "min_mse",
+                "mean_r2",
+                "cumulative_mse",
+                "dataset_use",
+                "final_mse",
+                "retrains",
+                "wall_s",
+                "config",
+            } <= set(summary)
             assert 0.0 <= summary["dataset_use"] <= 1.0
             header = (d / "metrics.csv").read_text().splitlines()[0]
             assert header == "iteration,mse,r2,cumulative_mse,uncertainty,stored"
@@ -87,22 +116,47 @@ def test_replay_writes_runs_tables_and_figures(capsys, dagon_csv, tmp_path):
 
 
 def test_same_command_twice_same_numbers(capsys, dagon_csv, tmp_path):
-    args = ["replay", "--data", str(dagon_csv), "--strategy", "riro,greedy", "--limit", "25", "--workers", "0",
-            "--no-progress", *FAST]
+    args = [
+        "replay",
+        "--data",
+        str(dagon_csv),
+        "--strategy",
+        "riro,greedy",
+        "--limit",
+        "25",
+        "--workers",
+        "0",
+        "--no-progress",
+        *FAST,
+    ]
     assert run_main(capsys, *args, "--out", str(tmp_path / "a"))[0] == 0
     assert run_main(capsys, *args, "--out", str(tmp_path / "b"))[0] == 0
     for s in ("riro", "greedy"):
         a = json.loads((tmp_path / f"a/ensemble/{s}/seed0/summary.json").read_text())
         b = json.loads((tmp_path / f"b/ensemble/{s}/seed0/summary.json").read_text())
         assert _numbers(a) == _numbers(b)
-        assert (tmp_path / f"a/ensemble/{s}/seed0/metrics.csv").read_text() == \
-               (tmp_path / f"b/ensemble/{s}/seed0/metrics.csv").read_text()
+        assert (tmp_path / f"a/ensemble/{s}/seed0/metrics.csv").read_text() == (
+            tmp_path / f"b/ensemble/{s}/seed0/metrics.csv"
+        ).read_text()
 
 
 def test_rerun_skips_finished_runs_and_refuses_a_changed_config(capsys, dagon_csv, tmp_path):
     out = tmp_path / "r"
-    args = ["replay", "--data", str(dagon_csv), "--strategy", "fifo,firo", "--limit", "20", "--workers", "0",
-            "--no-progress", "--out", str(out), *FAST]
+    args = [
+        "replay",
+        "--data",
+        str(dagon_csv),
+        "--strategy",
+        "fifo,firo",
+        "--limit",
+        "20",
+        "--workers",
+        "0",
+        "--no-progress",
+        "--out",
+        str(out),
+        *FAST,
+    ]
     assert run_main(capsys, *args)[0] == 0
     done = out / "ensemble/fifo/seed0/summary.json"
     stamp = done.stat().st_mtime_ns
@@ -120,8 +174,24 @@ def test_rerun_skips_finished_runs_and_refuses_a_changed_config(capsys, dagon_cs
 def test_killed_sweep_resumes_with_nothing_lost(dagon_csv, tmp_path):
     """A real interruption: SIGINT the command once the first run is written, then run it again."""
     out = tmp_path / "r"
-    cmd = [sys.executable, "-m", "experiments.cli", "replay", "--data", str(dagon_csv), "--strategy",
-           "fifo,firo,riro,reservoir", "--limit", "60", "--workers", "1", "--no-progress", "--out", str(out), *FAST]
+    cmd = [
+        sys.executable,
+        "-m",
+        "experiments.cli",
+        "replay",
+        "--data",
+        str(dagon_csv),
+        "--strategy",
+        "fifo,firo,riro,reservoir",
+        "--limit",
+        "60",
+        "--workers",
+        "1",
+        "--no-progress",
+        "--out",
+        str(out),
+        *FAST,
+    ]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     first = out / "ensemble/fifo/seed0/summary.json"
@@ -148,9 +218,25 @@ def test_replay_through_the_console_script_with_a_process_pool(dagon_csv, tmp_pa
     out = tmp_path / "ci"
     auv = Path(sys.executable).parent / "auv"  # the console script installed beside this interpreter
     assert auv.is_file(), "install the project first (pip install -e .)"
-    res = subprocess.run([str(auv), "replay", "--data", str(dagon_csv), "--strategy", "fifo,threshold-greedy",
-                          "--limit", "200", "--workers", "2", "--out", str(out)],
-                         capture_output=True, text=True, timeout=600)
+    res = subprocess.run(
+        [
+            str(auv),
+            "replay",
+            "--data",
+            str(dagon_csv),
+            "--strategy",
+            "fifo,threshold-greedy",
+            "--limit",
+            "200",
+            "--workers",
+            "2",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert res.returncode == 0, res.stderr
     s = json.loads((out / "ensemble/fifo/seed0/summary.json").read_text())
     assert s["config"]["limit"] == 200 and s["retrains"] == 200
@@ -159,8 +245,9 @@ def test_replay_through_the_console_script_with_a_process_pool(dagon_csv, tmp_pa
 
 
 def test_toy_writes_a_gif_per_strategy(capsys, tmp_path):
-    code, out, _ = run_main(capsys, "toy", "--strategy", "fifo,greedy,offline", "--points", "40", "--frames", "3",
-                            "--out", str(tmp_path))
+    code, out, _ = run_main(
+        capsys, "toy", "--strategy", "fifo,greedy,offline", "--points", "40", "--frames", "3", "--out", str(tmp_path)
+    )
     assert code == 0
     for s in ("fifo", "greedy", "offline"):
         data = (tmp_path / f"{s}.gif").read_bytes()
@@ -172,9 +259,12 @@ def test_model_presets_per_strategy_and_explicit_overrides(dagon_csv):
     from experiments.cli import build_parser
     from experiments.replay_cmd import build_specs
 
+    from experiments.cli import command_settings
+    from experiments.replay_cmd import ReplayConfig
+
     def specs(*extra):
         args = build_parser().parse_args(["replay", "--data", str(dagon_csv), "--strategy", "all", *extra])
-        return {s.strategy: s for s in build_specs(args)[0]}
+        return {s.strategy: s for s in build_specs(command_settings(ReplayConfig, args))}
 
     s = specs()
     assert s["fifo"].model["hidden"] == [32, 32] and s["fifo"].model["patience"] == 3
@@ -191,8 +281,7 @@ def test_model_presets_per_strategy_and_explicit_overrides(dagon_csv):
 def test_dask_scheduler_runs_the_same_sweep(capsys, dagon_csv, tmp_path):
     """--scheduler ADDR sends the runs to a Dask cluster and gives the numbers of the local pool."""
     distributed = pytest.importorskip("distributed")
-    args = ["replay", "--data", str(dagon_csv), "--strategy", "fifo,threshold", "--limit", "20", "--no-progress",
-            *FAST]
+    args = ["replay", "--data", str(dagon_csv), "--strategy", "fifo,threshold", "--limit", "20", "--no-progress", *FAST]
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as c:
         code, _, err = run_main(capsys, *args, "--scheduler", c.scheduler_address, "--out", str(tmp_path / "dask"))
     assert code == 0, err

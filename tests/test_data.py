@@ -64,7 +64,7 @@ def test_any_column_order_and_extra_columns(tmp_path):
         (HEADER + "\n" + ROW.replace("0.002", "nan") + "\n", ":2:8: column 'vdot': non-finite value 'nan'"),
         (HEADER + "\n" + ROW.replace("1,2,3", "inf,2,3") + "\n", ":2:4: column 'th1': non-finite value 'inf'"),
         (HEADER + "\n" + ROW + ",7\n", ":2: ragged row: 10 fields, the header has 9"),
-        (HEADER + "\n" + ROW + "\n\n" + ROW + "\n", ":3: ragged row: empty row"),
+        (HEADER + "\n\n" + ROW + "\n" + ROW.replace("0.01", "abc") + "\n", ":4:3: column 'r': not a number"),
         (HEADER + "\n" + ROW.replace("0.1,", ",") + "\n", ":2:1: column 'u': not a number: ''"),
     ],
 )
@@ -80,6 +80,36 @@ def test_malformed_files_name_file_line_and_column(tmp_path, text, fragment):
 def test_trailing_blank_lines_are_not_rows(tmp_path):
     p = write_csv(tmp_path / "d.csv", HEADER + "\n" + ROW + "\n" + ROW + "\n\n\n")
     assert len(load_dagon(p)) == 2
+
+
+def test_blank_lines_inside_are_not_rows(tmp_path):
+    p = write_csv(tmp_path / "d.csv", "\n" + HEADER + "\n" + ROW + "\n\n  \n" + ROW.replace("0.1,", "0.3,", 1) + "\n")
+    d = load_dagon(p)
+    assert len(d) == 2 and d.X[1, 0] == 0.3
+
+
+def test_byte_order_mark_is_accepted(tmp_path):
+    p = tmp_path / "bom.csv"
+    p.write_bytes(("\ufeff" + HEADER + "\n" + ROW + "\n").encode("utf-8"))
+    d = load_dagon(p)
+    assert len(d) == 1 and d.X[0, 0] == 0.1
+
+
+def test_crlf_line_ends_are_accepted(tmp_path):
+    p = tmp_path / "crlf.csv"
+    p.write_bytes((HEADER + "\r\n" + ROW + "\r\n" + ROW + "\r\n\r\n").encode("utf-8"))
+    d = load_dagon(p)
+    assert len(d) == 2 and d.Y[1, 2] == float(ROW.split(",")[-1])
+
+
+def test_excel_style_export_gives_the_same_numbers(tmp_path, dagon_csv):
+    """BOM + CRLF + a blank line at the end, as a spreadsheet writes it: the same arrays as the original."""
+    text = dagon_csv.read_text().splitlines()[:200]
+    p = tmp_path / "excel.csv"
+    p.write_bytes(("\ufeff" + "\r\n".join(text) + "\r\n\r\n").encode("utf-8"))
+    a, b = load_dagon(p), load_dagon(dagon_csv)
+    np.testing.assert_array_equal(a.X, b.X[:199])
+    np.testing.assert_array_equal(a.Y, b.Y[:199])
 
 
 def test_missing_file_and_env_var(tmp_path, monkeypatch):

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
-from dynamics.models import ModelConfig, make_model
-from dynamics.plant import Plant
-from dynamics.plant_params import dagon
+from dynamics.learned.models import ModelConfig, make_model
+from dynamics.plant.equations import Plant
+from dynamics.plant.params import dagon
 from estimation.estimators import ESTIMATORS, EstimatorContext, make_estimator
 from estimation.metrics import chi2_bounds, consistency, nees, window_fraction
 from estimation.process import LearnedProcess
@@ -130,7 +130,7 @@ def test_the_learned_process_propagates_every_sigma_point_in_one_call(model):
     calls = []
 
     class Counting:
-        x_scaler = model.x_scaler
+        fitted = True
 
         def sample(self, X):
             calls.append(X.shape)
@@ -149,18 +149,23 @@ def test_the_learned_process_propagates_every_sigma_point_in_one_call(model):
 
 def test_learned_process_noise_is_the_model_variance_plus_floor(model):
     floor = np.diag([1e-6, 2e-6, 3e-6])
-    proc = LearnedProcess(model, q="estimate", q_floor=floor, inflation=np.array([1.0, 2.0, 4.0]),
-                          dropout_inflation=np.array([10.0, 20.0, 40.0]))
+    proc = LearnedProcess(
+        model,
+        q="estimate",
+        q_floor=floor,
+        inflation=np.array([1.0, 2.0, 4.0]),
+        dropout_inflation=np.array([10.0, 20.0, 40.0]),
+    )
     sig = np.array([[0.1, 0.0, 0.05]] * 7) + 0.01 * np.arange(7)[:, None]
     u = np.array([5.0, -3.0, 2.0])
     nxt, Qk = proc(sig, 0.25, u)
     X = np.concatenate([sig, np.broadcast_to(u, (7, 3))], 1)
     mean, std = model.predict(X)
     np.testing.assert_allclose(nxt, sig + 0.25 * mean, rtol=1e-5, atol=1e-7)
-    np.testing.assert_allclose(Qk, np.diag(0.25 ** 2 * np.array([1.0, 2.0, 4.0]) * std[0] ** 2) + floor, rtol=1e-4)
+    np.testing.assert_allclose(Qk, np.diag(0.25**2 * np.array([1.0, 2.0, 4.0]) * std[0] ** 2) + floor, rtol=1e-4)
     proc.missing = np.array([True, True, False])  # the DVL is out: its axes take the dropout scale
     _, Qd = proc(sig, 0.25, u)
-    np.testing.assert_allclose(Qd, np.diag(0.25 ** 2 * np.array([10.0, 20.0, 4.0]) * std[0] ** 2) + floor, rtol=1e-4)
+    np.testing.assert_allclose(Qd, np.diag(0.25**2 * np.array([10.0, 20.0, 4.0]) * std[0] ** 2) + floor, rtol=1e-4)
     with pytest.raises(ValueError, match="q must be one of"):
         LearnedProcess(model, q="magic")
 
@@ -190,8 +195,8 @@ def test_every_estimator_is_registered_and_stays_finite(model, rng):
 
 
 def test_the_q_grid_picks_the_process_noise_of_a_known_random_walk():
-    from estimation.tuning import G_GRID, tune_fixed_q
     from estimation.runner import Record
+    from estimation.tuning import G_GRID, tune_fixed_q
 
     rng = np.random.default_rng(3)
     dt, g_true = 0.25, G_GRID[5]
@@ -205,17 +210,42 @@ def test_the_q_grid_picks_the_process_noise_of_a_known_random_walk():
 
 def test_estimate_command_on_the_real_log(tmp_path, dagon_csv, capsys):
     out = tmp_path / "e"
-    args = ["estimate", "--source", "dagon", "--data", str(dagon_csv), "--duration", "60", "--calibration", "40",
-            "--dvl-dropout", "30:10", "--no-progress", "--out", str(out)]
+    args = [
+        "estimate",
+        "--source",
+        "dagon",
+        "--data",
+        str(dagon_csv),
+        "--duration",
+        "60",
+        "--calibration",
+        "40",
+        "--dvl-dropout",
+        "30:10",
+        "--no-progress",
+        "--out",
+        str(out),
+    ]
     assert main(args) == 0
     s = json.loads((out / "summary.json").read_text())
     for name in ("ukf-learned-q", "ukf-fixed-q", "ukf-physics", "random-walk"):
-        for key in ("rmse_u", "rmse_v", "rmse_r", "nees_mean", "nees_in_bounds", "nis_in_bounds", "coverage_2sigma", "repairs"):
+        for key in (
+            "rmse_u",
+            "rmse_v",
+            "rmse_r",
+            "nees_mean",
+            "nees_in_bounds",
+            "nis_in_bounds",
+            "coverage_2sigma",
+            "repairs",
+        ):
             assert key in s[name], (name, key)
         assert s[name]["in_dropout"]["steps"] > 0 and s[name]["outside_dropout"]["steps"] > 0
         assert s[name]["rmse_r"] < 0.01  # the gyro is there all along
     header = (out / "timeseries.csv").read_text().splitlines()[0].split(",")
-    assert {"t", "dropout", "true_u", "z_u", "ukf-learned-q:u", "ukf-learned-q:std_u", "ukf-learned-q:nees"} <= set(header)
+    assert {"t", "dropout", "true_u", "z_u", "ukf-learned-q:u", "ukf-learned-q:std_u", "ukf-learned-q:nees"} <= set(
+        header
+    )
     assert (out / "estimate.png").stat().st_size > 20_000
     assert "ukf-learned-q" in capsys.readouterr().out
     # the same command again: the finished run is kept, not redone
@@ -223,17 +253,21 @@ def test_estimate_command_on_the_real_log(tmp_path, dagon_csv, capsys):
     assert "finished earlier" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["estimate", "--dvl-dropout", "abc"], "--dvl-dropout: expected START:LENGTH"),
-    (["estimate", "--dvl-dropout", "10:-1"], "need START >= 0 and LENGTH > 0"),
-    (["estimate", "--estimator", "kalman"], "--estimator: unknown name 'kalman'"),
-    (["estimate", "--duration", "100", "--dvl-dropout", "200:20"], "beyond the run's 100 s"),
-    (["estimate", "--dvl-dropout", "700:20"], "beyond the run's 600 s"),
-    (["estimate", "--seed", "-1"], "--seed: seeds must be >= 0"),
-    (["estimate", "--duration", "inf"], "--duration must be a finite number > 0"),
-    (["estimate", "--calibration", "nan"], "--calibration must be a finite number > 0"),
-    (["estimate", "--source", "sim", "--strategy", "lifo"], "unknown strategy 'lifo'"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["estimate", "--dvl-dropout", "abc"], "--dvl-dropout: expected START:LENGTH"),
+        (["estimate", "--dvl-dropout", "10:-1"], "need START >= 0 and LENGTH > 0"),
+        (["estimate", "--estimator", "kalman"], "--estimator: unknown name 'kalman'"),
+        (["estimate", "--duration", "100", "--dvl-dropout", "200:20"], "beyond the run's 100 s"),
+        (["estimate", "--dvl-dropout", "700:20"], "beyond the run's 600 s"),
+        (["estimate", "--seed", "-1"], "--seed: must be a finite number >= 0 (got -1)"),
+        (["estimate", "--duration", "inf"], "--duration: must be a finite number > 0"),
+        (["estimate", "--calibration", "nan"], "--calibration: must be a finite number > 0"),
+        (["estimate", "--source", "sim", "--strategy", "lifo"], "--strategy: unknown name 'lifo'"),
+        (["estimate", "--source", "radar"], "--source: unknown name 'radar'"),
+    ],
+)
 def test_estimate_bad_options(argv, message, capsys, tmp_path):
     assert main(argv + ["--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()

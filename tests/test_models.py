@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from dynamics.models import MODELS, ModelConfig, make_model
+from dynamics.learned.models import MODELS, ModelConfig, make_model
 
 SMALL = ModelConfig(hidden=(16, 16), lr=1e-2, batch_size=8, patience=3, max_epochs=60, members=5, samples=6)
 
@@ -49,8 +49,9 @@ def test_predict_before_fit_and_bad_shapes_are_refused():
         m.fit(np.zeros((4, 6)), np.zeros((3, 3)))
 
 
-@pytest.mark.parametrize("field, value", [("hidden", ()), ("lr", 0.0), ("batch_size", 0), ("patience", 0),
-                                          ("members", 1), ("dropout", 1.0)])
+@pytest.mark.parametrize(
+    "field, value", [("hidden", ()), ("lr", 0.0), ("batch_size", 0), ("patience", 0), ("members", 1), ("dropout", 1.0)]
+)
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"invalid {field}"):
         ModelConfig(**{field: value})
@@ -58,8 +59,13 @@ def test_config_validation_names_the_field(field, value):
 
 def test_ensemble_std_grows_away_from_the_data():
     x, y = toy()
-    m = make_model("ensemble", 1, 1, ModelConfig(hidden=(32, 32), lr=1e-2, batch_size=8, patience=10,
-                                                 max_epochs=200, members=10), seed=0)
+    m = make_model(
+        "ensemble",
+        1,
+        1,
+        ModelConfig(hidden=(32, 32), lr=1e-2, batch_size=8, patience=10, max_epochs=200, members=10),
+        seed=0,
+    )
     m.fit(x, y)
     inside = m.uncertainty(np.linspace(0.3, 2.8, 20)[:, None]).mean()
     outside = m.uncertainty(np.linspace(2 * np.pi, 3 * np.pi, 20)[:, None]).mean()

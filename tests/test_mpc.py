@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from dynamics.models import ModelConfig, make_model
-from dynamics.plant import Plant
-from dynamics.plant_params import dagon
+from dynamics.learned.models import ModelConfig, make_model
+from dynamics.learned.targets import transition
+from dynamics.plant.equations import Plant
+from dynamics.plant.params import dagon
 from experiments.cli import main
-from dynamics.targets import transition
 from experiments.closed_loop import TrackConfig, run_track
 from mpc.base import Limits
 from mpc.mppi import CEM, MPPI
@@ -43,8 +43,9 @@ def test_fused_rollout_equals_the_generic_one(model, plant):
     for k in range(7):
         x = pred.step(x, U[:, k])
         out.append(x)
-    np.testing.assert_allclose(fused_rollout(model, plant.dt, np.array([0.1, -0.05, 0.2]), U).numpy(),
-                               torch.stack(out, 2).numpy(), atol=1e-5)
+    np.testing.assert_allclose(
+        fused_rollout(model.dense_params(), plant.dt, np.array([0.1, -0.05, 0.2]), U).numpy(), torch.stack(out, 2).numpy(), atol=1e-5
+    )
 
 
 @pytest.mark.parametrize("cls, kw", [(MPPI, {}), (CEM, {"iterations": 3}), (MPPI, {"propagation": "ts1"})])
@@ -156,13 +157,39 @@ def test_injected_solver_failure_falls_back_and_is_counted():
 
 
 def test_track_command_writes_its_files_and_is_reproducible(tmp_path, capsys):
-    args = ["track", "--duration", "35", "--warmup", "30", "--samples", "64", "--horizon", "6", "--buffer", "40",
-            "--no-progress", "--seed", "3"]
+    args = [
+        "track",
+        "--duration",
+        "35",
+        "--warmup",
+        "30",
+        "--samples",
+        "64",
+        "--horizon",
+        "6",
+        "--buffer",
+        "40",
+        "--no-progress",
+        "--seed",
+        "3",
+    ]
     assert main(args + ["--out", str(tmp_path / "a")]) == 0
     assert main(args + ["--out", str(tmp_path / "b")]) == 0
     s = json.loads((tmp_path / "a" / "summary.json").read_text())
-    for key in ("rmse_u", "rmse_v", "rmse_r", "rmse_total", "effort", "violations", "solve_ms_median", "solve_ms_p95",
-                "realtime_factor", "dataset_use", "retrains", "config"):
+    for key in (
+        "rmse_u",
+        "rmse_v",
+        "rmse_r",
+        "rmse_total",
+        "effort",
+        "violations",
+        "solve_ms_median",
+        "solve_ms_p95",
+        "realtime_factor",
+        "dataset_use",
+        "retrains",
+        "config",
+    ):
         assert key in s
     a = (tmp_path / "a" / "timeseries.csv").read_text().splitlines()
     b = (tmp_path / "b" / "timeseries.csv").read_text().splitlines()
@@ -178,20 +205,28 @@ def test_track_command_writes_its_files_and_is_reproducible(tmp_path, capsys):
 
 @pytest.mark.parametrize(
     "argv, message",
-    [(["track", "--controller", "magic"], "argument --controller: invalid choice: 'magic'"),
-     (["track", "--strategy", "lifo"], "unknown strategy 'lifo'"),
-     (["track", "--scenario", "storm"], "unknown scenario 'storm'"),
-     (["track", "--reference", "zigzag"], "unknown reference 'zigzag'"),
-     (["track", "--horizon", "0"], "--horizon must be >= 1"),
-     (["track", "--estimator", "kalman"], "unknown estimator 'kalman'"),
-     (["track", "--anchor", "-1"], "--anchor must be a finite number >= 0"),
-     (["track", "--error-scale", "0.02,0.02"], "--error-scale: expected three positive numbers"),
-     (["track", "--error-scale", "a,b,c"], "--error-scale: expected three comma-separated numbers"),
-     (["track", "--error-scale", "1e-200,1,1"], "--error-scale: expected three positive numbers"),
-     (["track", "--rate-weight", "inf"], "--rate-weight must be a finite number >= 0"),
-     (["compare", "--anchor", "nan"], "--anchor must be a finite number >= 0"),
-     (["compare", "--max-epochs", "0"], "--max-epochs must be >= 1"),
-     (["track", "--scenario", "thruster-degradation", "--duration", "100"], "beyond the duration 100 s")])
+    [
+        (["track", "--controller", "magic"], "--controller: unknown name 'magic'"),
+        (["track", "--strategy", "lifo"], "--strategy: unknown name 'lifo'"),
+        (["track", "--strategy", "offline"], "--strategy: unknown name 'offline'"),
+        (["track", "--scenario", "storm"], "--scenario: unknown scenario 'storm'"),
+        (["track", "--reference", "zigzag"], "unknown reference 'zigzag'"),
+        (["track", "--horizon", "0"], "--horizon: must be a finite number >= 1 (got 0)"),
+        (["track", "--horizon", "2.5"], "--horizon: expected an integer, got '2.5'"),
+        (["track", "--estimator", "kalman"], "--estimator: unknown name 'kalman'"),
+        (["track", "--anchor", "-1"], "--anchor: must be a finite number >= 0"),
+        (["track", "--error-scale", "0.02,0.02"], "--error-scale: expected 3 comma-separated values"),
+        (["track", "--error-scale", "a,b,c"], "--error-scale: expected a comma list of numbers"),
+        (["track", "--error-scale", "1e-200,1,1"], "--error-scale: must be in [1e-06, 1e+06]"),
+        (["track", "--rate-weight", "inf"], "--rate-weight: must be a finite number >= 0"),
+        (["track", "--warmup", "400"], "--warmup: must be below the duration 300 s"),
+        (["compare", "--anchor", "nan"], "--anchor: must be a finite number >= 0"),
+        (["compare", "--max-epochs", "0"], "--max-epochs: must be a finite number >= 1"),
+        (["compare", "--horizon", "10,0"], "--horizon: must be a finite number >= 1 (got 0)"),
+        (["compare", "--controllers", "pid"], "--controllers: unknown name 'pid'"),
+        (["track", "--scenario", "thruster-degradation", "--duration", "100"], "beyond the duration 100 s"),
+    ],
+)
 def test_track_bad_options(argv, message, capsys, tmp_path):
     assert main(argv + ["--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
@@ -202,17 +237,22 @@ def test_track_bad_options(argv, message, capsys, tmp_path):
 def test_error_scales_per_controller_and_override(plant, model):
     """The QP weighs u, v, r errors alike (the score pools them); sampling keeps a looser yaw-rate
     scale; ``error_scale`` overrides both, also for the oracles that share the planner."""
-    from experiments.closed_loop import make_controller
+    from mpc.build import make_controller
 
     limits = Limits.from_plant(plant)
-    q = lambda **kw: np.array(make_controller(TrackConfig(horizon=4, samples=8, **kw), plant, model, limits).weights.q)  # noqa: E731
+
+    def build(controller="mppi", error_scale=None):
+        return make_controller(controller, plant, model, limits, horizon=4, samples=8, beta=1.0, rate_weight=None,
+                               error_scale=error_scale, propagation="all", seed=0)
+
+    q = lambda **kw: np.array(build(**kw).weights.q)  # noqa: E731
     np.testing.assert_allclose(q(controller="linear"), [2500.0, 2500.0, 2500.0])
     np.testing.assert_allclose(q(controller="oracle-linear"), [2500.0, 2500.0, 2500.0])
     np.testing.assert_allclose(q(controller="mppi"), [2500.0, 2500.0, 400.0])
     np.testing.assert_allclose(q(controller="oracle"), [2500.0, 2500.0, 400.0])
     np.testing.assert_allclose(q(controller="linear", error_scale=(0.1, 0.05, 0.01)), [100.0, 400.0, 1e4])
     # the sampling planner's uncertainty term is scaled by the same error scales
-    mppi = lambda **kw: make_controller(TrackConfig(controller="mppi", horizon=4, samples=8, **kw), plant, model, limits)  # noqa: E731
+    mppi = lambda **kw: build("mppi", **kw)  # noqa: E731
     np.testing.assert_allclose(mppi().err_scale.numpy(), [0.02, 0.02, 0.05], rtol=1e-6)
     np.testing.assert_allclose(mppi(error_scale=(0.1, 0.05, 0.01)).err_scale.numpy(), [0.1, 0.05, 0.01], rtol=1e-6)
 
@@ -228,8 +268,17 @@ def test_linearisation_jacobians_match_finite_differences(model, plant):
     xu = torch.cat([X, U], -1).double()
     f = lambda z: pred.accel_mean(z.float()).double()  # noqa: E731
     eps = torch.tensor([1e-3] * 3 + [1e-2] * 3, dtype=torch.float64)
-    num = torch.stack([(f(xu + eps[j] * torch.eye(6, dtype=torch.float64)[j]) - f(xu - eps[j] * torch.eye(6, dtype=torch.float64)[j])) / (2 * eps[j])
-                       for j in range(6)], -1)
+    num = torch.stack(
+        [
+            (
+                f(xu + eps[j] * torch.eye(6, dtype=torch.float64)[j])
+                - f(xu - eps[j] * torch.eye(6, dtype=torch.float64)[j])
+            )
+            / (2 * eps[j])
+            for j in range(6)
+        ],
+        -1,
+    )
     # ReLU kinks make a few rows disagree; the bulk must match
     err_x = (num[:, :, :3] - Jx.double()).abs().amax(dim=(1, 2))
     err_u = (num[:, :, 3:] - Ju.double()).abs().amax(dim=(1, 2))
@@ -287,9 +336,26 @@ def test_linear_mpc_solver_failure_raises_for_the_loop_to_catch(plant, model):
 
 
 def test_compare_runs_resumes_and_tabulates(tmp_path, capsys):
-    args = ["compare", "--strategies", "fifo", "--controllers", "linear", "--baselines", "pid",
-            "--scenarios", "nominal", "--seeds", "0,1", "--duration", "65", "--out", str(tmp_path), "--workers", "0",
-            "--no-progress"]
+    args = [
+        "compare",
+        "--strategies",
+        "fifo",
+        "--controllers",
+        "linear",
+        "--baselines",
+        "pid",
+        "--scenarios",
+        "nominal",
+        "--seeds",
+        "0,1",
+        "--duration",
+        "65",
+        "--out",
+        str(tmp_path),
+        "--workers",
+        "0",
+        "--no-progress",
+    ]
     assert main(args) == 0
     table = (tmp_path / "table.md").read_text()
     assert "| linear | fifo |" in table and "| pid | - |" in table and "±" in table
@@ -303,24 +369,28 @@ def test_compare_runs_resumes_and_tabulates(tmp_path, capsys):
     changed = [("70" if a == "65" else a) for a in args]
     assert main(changed) == 2
     assert "another configuration" in capsys.readouterr().err
-    # a summary from before an option existed counts as made with its default
+    # a summary of another schema (an older version) is refused, not patched; --force redoes it
     s1 = json.loads(summary.read_text())
-    del s1["config"]["anchor"]
-    summary.write_text(json.dumps(s1))
-    assert main(args) == 0
-    assert json.loads(summary.read_text())["config"].get("anchor") is None  # not redone
-    assert main(args + ["--anchor", "1"]) == 2
-    capsys.readouterr()
-    # before error_scale existed every controller ran with (0.02, 0.02, 0.05): an old PID run still
-    # counts, an old linear run (whose default is now 0.02 on r) does not
-    pid = tmp_path / "nominal" / "pid" / "-" / "seed1" / "summary.json"
-    sp = json.loads(pid.read_text())
-    del sp["config"]["error_scale"]
-    pid.write_text(json.dumps(sp))
-    assert main(args) == 0
-    del s1["config"]["error_scale"]
-    summary.write_text(json.dumps(s1))
+    summary.write_text(json.dumps({**s1, "schema": 1}))
+    assert main(args) == 2
+    assert "written by another version" in capsys.readouterr().err
+    summary.write_text(json.dumps({**s1, "config": ["not", "a", "dict"]}))
     assert main(args) == 2
     assert "another configuration" in capsys.readouterr().err
-    summary.write_text(json.dumps({"config": ["not", "a", "dict"]}))
-    assert main(args) == 2
+    assert main(args + ["--force"]) == 0
+    assert json.loads(summary.read_text())["rmse_total"] == s1["rmse_total"]  # redone, the same numbers
+    assert (tmp_path / "config.toml").is_file()
+
+
+def test_compare_sweeps_a_track_setting(tmp_path, capsys):
+    """A comma list of any track setting sweeps it: one row (and one folder) per value."""
+    out = tmp_path / "c"
+    args = ["compare", "--strategies", "reservoir", "--controllers", "linear", "--baselines", "", "--scenarios",
+            "nominal", "--seeds", "0", "--duration", "62", "--horizon", "6,10", "--out", str(out), "--workers", "0",
+            "--no-progress"]
+    assert main(args) == 0
+    table = (out / "table.md").read_text()
+    assert "| linear | reservoir | horizon=6 |" in table and "| linear | reservoir | horizon=10 |" in table
+    a = json.loads((out / "nominal/linear/reservoir/horizon-6/seed0/summary.json").read_text())
+    b = json.loads((out / "nominal/linear/reservoir/horizon-10/seed0/summary.json").read_text())
+    assert (a["config"]["horizon"], b["config"]["horizon"]) == (6, 10) and a["rmse_total"] != b["rmse_total"]

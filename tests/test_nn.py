@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from dynamics.nn import stack_from
-from dynamics.training import Trainer
+from dynamics.learned.nn import stack_from
+from dynamics.learned.training import Trainer
 
 
 def _autograd_check(stack, members, x, gy, gen_seed=0):

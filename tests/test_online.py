@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from dynamics.buffers import make_strategy
 from dynamics.data import make_split
-from dynamics.models import ModelConfig, make_model
-from dynamics.online import OnlineLearner, Stream, make_stream, run_offline, run_stream
+from dynamics.learned.buffers import make_strategy
+from dynamics.learned.models import ModelConfig, make_model
+from dynamics.learned.online import OnlineLearner, Stream, make_stream, run_offline, run_stream
 
 CFG = ModelConfig(hidden=(8,), lr=1e-2, batch_size=8, patience=2, max_epochs=10, members=3)
 
@@ -49,9 +49,17 @@ class CountingModel:
         return self.inner.rollbacks
 
 
-@pytest.mark.parametrize("name, params", [("fifo", {}), ("riro", {"p": 0.3}), ("threshold", {"t": 0.05}),
-                                          ("greedy", {}), ("threshold-greedy", {"t": 0.02}),
-                                          ("adaptive-threshold", {"q": 0.7})])
+@pytest.mark.parametrize(
+    "name, params",
+    [
+        ("fifo", {}),
+        ("riro", {"p": 0.3}),
+        ("threshold", {"t": 0.05}),
+        ("greedy", {}),
+        ("threshold-greedy", {"t": 0.02}),
+        ("adaptive-threshold", {"q": 0.7}),
+    ],
+)
 def test_record_semantics(name, params):
     s = synthetic_stream()
     lr = learner(name, **params)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from dynamics.plant import Conditions, Plant, PlantState
-from dynamics.plant_params import DAGON_PARAMS, ParamError, PlantParams, ThrusterParams, dagon
+from dynamics.plant.equations import Conditions, Plant, PlantState
+from dynamics.plant.params import DAGON_PARAMS, ParamError, PlantParams, ThrusterParams, dagon
 
 
 @pytest.fixture(scope="module")
@@ -52,10 +52,24 @@ def test_kinetic_energy_never_increases_without_thrust(plant):
 def test_mirror_symmetry_of_a_symmetric_plant():
     """A port/starboard-symmetric vehicle (diagonal M, no lift, mirrored thrusters): mirrored
     inputs give mirrored motion (u, v, r) -> (u, -v, -r)."""
-    th = lambda a, arm: ThrusterParams(alpha=a, arm=arm, k_fwd_lin=0.02, k_fwd_quad=0.02, k_rev_lin=0.02,  # noqa: E731
-                                       k_rev_quad=0.02, n_min=-10, n_max=10, tau=0.0)
-    p = PlantParams(M=np.diag([80.0, 110.0, 20.0]), d_lin=np.array([10.0, 20.0, 3.0]), d_quad=np.array([5.0, 15.0, 2.0]),
-                    lift=np.zeros((3, 3)), thrusters=(th(0.3, 0.5), th(-0.3, -0.5), th(np.pi / 2, 0.0)))
+    th = lambda a, arm: ThrusterParams(
+        alpha=a,
+        arm=arm,
+        k_fwd_lin=0.02,
+        k_fwd_quad=0.02,
+        k_rev_lin=0.02,  # noqa: E731
+        k_rev_quad=0.02,
+        n_min=-10,
+        n_max=10,
+        tau=0.0,
+    )
+    p = PlantParams(
+        M=np.diag([80.0, 110.0, 20.0]),
+        d_lin=np.array([10.0, 20.0, 3.0]),
+        d_quad=np.array([5.0, 15.0, 2.0]),
+        lift=np.zeros((3, 3)),
+        thrusters=(th(0.3, 0.5), th(-0.3, -0.5), th(np.pi / 2, 0.0)),
+    )
     pl = Plant(p)
     rng = np.random.default_rng(0)
     n = rng.uniform(-10, 10, (50, 3))
@@ -89,7 +103,7 @@ def test_numpy_torch_and_batch_agree(plant):
     a = plant.accel(nu, n)
     at = plant.accel(torch.tensor(nu), torch.tensor(n)).numpy()
     np.testing.assert_allclose(at, a, rtol=1e-12, atol=1e-14)
-    one = np.stack([plant.accel(nu[i:i + 1], n[i:i + 1])[0] for i in range(5)])
+    one = np.stack([plant.accel(nu[i : i + 1], n[i : i + 1])[0] for i in range(5)])
     np.testing.assert_allclose(one, a[:5], rtol=1e-12)
     # a batch of thousands through the same rollout code, in torch
     seq = torch.tensor(np.random.default_rng(7).uniform(-10, 10, (5, 2048, 3)))
@@ -120,7 +134,9 @@ def test_thruster_lag_saturation_and_rate_limit():
     lag = Plant(dagon().with_thrusters(tau=0.5))
     n1 = lag.thruster_update(np.zeros((1, 3)), np.full((1, 3), 5.0), 0.5)
     np.testing.assert_allclose(n1, 5.0 * (1 - np.exp(-1.0)))
-    stuck = lag.thruster_update(np.ones((1, 3)), np.full((1, 3), 5.0), 0.1, Conditions(stuck=np.array([False, True, False])))
+    stuck = lag.thruster_update(
+        np.ones((1, 3)), np.full((1, 3), 5.0), 0.1, Conditions(stuck=np.array([False, True, False]))
+    )
     assert stuck[0, 1] == 0.0 and stuck[0, 0] > 1.0
 
 
@@ -131,19 +147,26 @@ def test_current_makes_a_still_vehicle_drift_with_the_water(plant):
         state = plant.step(state, np.zeros((1, 3)), cond)
     # over the ground the vehicle ends up moving with the water (heading turns it in the body frame)
     psi = state.pose[0, 2]
-    world = np.array([state.nu[0, 0] * np.cos(psi) - state.nu[0, 1] * np.sin(psi),
-                      state.nu[0, 0] * np.sin(psi) + state.nu[0, 1] * np.cos(psi)])
+    world = np.array(
+        [
+            state.nu[0, 0] * np.cos(psi) - state.nu[0, 1] * np.sin(psi),
+            state.nu[0, 0] * np.sin(psi) + state.nu[0, 1] * np.cos(psi),
+        ]
+    )
     np.testing.assert_allclose(world, [0.05, 0.0], atol=5e-3)
 
 
 @pytest.mark.parametrize(
     "change, field",
-    [({"M": np.diag([1.0, -1.0, 1.0])}, "M: not positive definite"),
-     ({"M": np.array([[1.0, 0.5, 0], [0, 1, 0], [0, 0, 1]])}, "M: not symmetric"),
-     ({"d_lin": np.array([1.0, -0.1, 1.0])}, "d_lin[1]: negative damping"),
-     ({"d_quad": np.array([-1.0, 0.1, 1.0])}, "d_quad[0]: negative damping"),
-     ({"dt": 0.0}, "dt: must be > 0"),
-     ({"substeps": 0}, "substeps: must be an integer >= 1")])
+    [
+        ({"M": np.diag([1.0, -1.0, 1.0])}, "M: not positive definite"),
+        ({"M": np.array([[1.0, 0.5, 0], [0, 1, 0], [0, 0, 1]])}, "M: not symmetric"),
+        ({"d_lin": np.array([1.0, -0.1, 1.0])}, "d_lin[1]: negative damping"),
+        ({"d_quad": np.array([-1.0, 0.1, 1.0])}, "d_quad[0]: negative damping"),
+        ({"dt": 0.0}, "dt: must be > 0"),
+        ({"substeps": 0}, "substeps: must be an integer >= 1"),
+    ],
+)
 def test_bad_parameters_are_refused_naming_the_field(change, field):
     with pytest.raises(ParamError, match=field.replace("[", r"\[").replace("]", r"\]")):
         dagon().with_(**change)

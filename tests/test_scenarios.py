@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dynamics import scenarios
-from dynamics.plant import Plant
-from dynamics.plant_params import dagon
-from dynamics.scenarios import ScenarioError
-from dynamics.sensors import Sensors, SensorSpec
-from dynamics.simulate import make_inputs, simulate
+from dynamics.plant import scenarios
+from dynamics.plant.equations import Plant
+from dynamics.plant.params import dagon
+from dynamics.plant.scenarios import ScenarioError
+from dynamics.plant.sensors import Sensors, SensorSpec
+from dynamics.plant.simulate import make_inputs, simulate
 
 DURATION = 200.0
 
@@ -39,13 +39,24 @@ def quiet(name: str) -> scenarios.Scenario:
 
 
 def test_presets_exist():
-    assert {"nominal", "thruster-degradation", "thruster-failure", "current", "payload", "process-noise",
-            "dvl-dropout"} <= set(scenarios.preset_names())
+    assert {
+        "nominal",
+        "thruster-degradation",
+        "thruster-failure",
+        "current",
+        "payload",
+        "process-noise",
+        "dvl-dropout",
+    } <= set(scenarios.preset_names())
 
 
 def conds_equal(a, b) -> bool:
-    return (np.array_equal(a.efficiency, b.efficiency) and np.array_equal(a.stuck, b.stuck)
-            and np.array_equal(a.dM, b.dM) and np.array_equal(a.current, b.current))
+    return (
+        np.array_equal(a.efficiency, b.efficiency)
+        and np.array_equal(a.stuck, b.stuck)
+        and np.array_equal(a.dM, b.dM)
+        and np.array_equal(a.current, b.current)
+    )
 
 
 @pytest.mark.parametrize("t", [0.0, 149.9, 150.0, 199.0])
@@ -57,19 +68,29 @@ def test_conditions_change_only_what_the_scenario_says(t):
     cur = scenarios.load("current").conditions(t)
     after = t >= 150.0
     np.testing.assert_array_equal(deg.efficiency, [0.5 if after else 1.0, 1.0, 1.0])
-    assert np.array_equal(deg.stuck, nom.stuck) and np.array_equal(deg.dM, nom.dM) and np.array_equal(deg.current, nom.current)
+    assert (
+        np.array_equal(deg.stuck, nom.stuck)
+        and np.array_equal(deg.dM, nom.dM)
+        and np.array_equal(deg.current, nom.current)
+    )
     np.testing.assert_array_equal(fail.stuck, [False, after, False])
     np.testing.assert_array_equal(fail.efficiency, [1.0, 0.0 if after else 1.0, 1.0])
     np.testing.assert_array_equal(pay.dM, np.diag([20.0, 20.0, 3.0]) if after else np.zeros((3, 3)))
     assert np.array_equal(pay.efficiency, nom.efficiency) and np.array_equal(pay.current, nom.current)
-    assert np.linalg.norm(cur.current) > 0 and np.array_equal(cur.efficiency, nom.efficiency) and np.array_equal(cur.dM, nom.dM)
+    assert (
+        np.linalg.norm(cur.current) > 0
+        and np.array_equal(cur.efficiency, nom.efficiency)
+        and np.array_equal(cur.dM, nom.dM)
+    )
 
 
 def test_ramped_degradation(tmp_path):
     f = tmp_path / "ramp.toml"
     f.write_text('[[fault]]\nkind = "degradation"\nthruster = 3\ntime = 10.0\nfraction = 0.4\nramp = 20.0\n')
     s = scenarios.load(str(f))
-    assert [s.conditions(t).efficiency[2] for t in (5.0, 10.0, 20.0, 30.0, 50.0)] == pytest.approx([1, 1, 0.8, 0.6, 0.6])
+    assert [s.conditions(t).efficiency[2] for t in (5.0, 10.0, 20.0, 30.0, 50.0)] == pytest.approx(
+        [1, 1, 0.8, 0.6, 0.6]
+    )
 
 
 @pytest.mark.parametrize("name", ["thruster-degradation", "thruster-failure", "payload"])
@@ -78,9 +99,9 @@ def test_fault_scenarios_match_nominal_before_the_fault_and_differ_after(plant, 
     b = simulate(plant, quiet(name), cmd, DURATION, seed=0)
     k = int(150.0 / plant.dt)
     np.testing.assert_array_equal(a.nu[:k], b.nu[:k])
-    assert np.abs(a.nu[k + 20:] - b.nu[k + 20:]).max() > 1e-3
+    assert np.abs(a.nu[k + 20 :] - b.nu[k + 20 :]).max() > 1e-3
     if name == "thruster-failure":
-        assert np.all(b.n[k + 2:, 1] == 0.0) and np.any(a.n[k + 2:, 1] != 0.0)
+        assert np.all(b.n[k + 2 :, 1] == 0.0) and np.any(a.n[k + 2 :, 1] != 0.0)
 
 
 def test_process_noise_and_current_change_the_motion(plant, cmd):
@@ -131,14 +152,23 @@ def test_dvl_dropout_preset_removes_only_dvl(plant, cmd):
 
 @pytest.mark.parametrize(
     "text, message",
-    [('[[fault]]\nkind = "melt"\nthruster = 1\ntime = 1.0\n', r"fault\[0\].kind: expected 'degradation' or 'failure'"),
-     ('[[fault]]\nkind = "failure"\nthruster = 4\ntime = 1.0\n', r"fault\[0\].thruster: expected 1, 2 or 3"),
-     ('[[fault]]\nkind = "degradation"\nthruster = 1\ntime = 1.0\nfraction = 1.5\n', r"fault\[0\].fraction: 1.5 outside"),
-     ('[current]\nspeed = "fast"\n', r"current.speed: expected a number"),
-     ('[sensors]\ndvl_std = -1\n', r"sensors.dvl_std: expected a number >= 0"),
-     ('[noise]\nprocess_std = [1, 2]\n', r"noise.process_std: expected three numbers"),
-     ('wind = 3\n', r"wind: unknown field"),
-     ('[payload]\nmass = 3\n', r"payload.time: missing")])
+    [
+        (
+            '[[fault]]\nkind = "melt"\nthruster = 1\ntime = 1.0\n',
+            r"fault\[0\].kind: expected 'degradation' or 'failure'",
+        ),
+        ('[[fault]]\nkind = "failure"\nthruster = 4\ntime = 1.0\n', r"fault\[0\].thruster: expected 1, 2 or 3"),
+        (
+            '[[fault]]\nkind = "degradation"\nthruster = 1\ntime = 1.0\nfraction = 1.5\n',
+            r"fault\[0\].fraction: 1.5 outside",
+        ),
+        ('[current]\nspeed = "fast"\n', r"current.speed: expected a number"),
+        ("[sensors]\ndvl_std = -1\n", r"sensors.dvl_std: expected a number >= 0"),
+        ("[noise]\nprocess_std = [1, 2]\n", r"noise.process_std: expected three numbers"),
+        ("wind = 3\n", r"wind: unknown field"),
+        ("[payload]\nmass = 3\n", r"payload.time: missing"),
+    ],
+)
 def test_bad_scenario_files_name_the_field(tmp_path, text, message):
     f = tmp_path / "s.toml"
     f.write_text(text)
@@ -168,4 +198,7 @@ def test_gymnasium_env_passes_the_checker():
         assert not terminated and reward <= 0 and np.all(np.isfinite(obs))
         steps += 1
     assert steps == round(20.0 / env.unwrapped.dt)
-    np.testing.assert_allclose(info["command"], [env.unwrapped.plant.n_max[0], -(-env.unwrapped.plant.n_min[1]), 0.5 * env.unwrapped.plant.n_max[2]])
+    np.testing.assert_allclose(
+        info["command"],
+        [env.unwrapped.plant.n_max[0], env.unwrapped.plant.n_min[1], 0.5 * env.unwrapped.plant.n_max[2]],
+    )

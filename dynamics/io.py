@@ -61,8 +61,12 @@ def read_json(path: str | os.PathLike):
         return json.load(f)
 
 
-def atomic_write_csv(path: str | os.PathLike, columns: Mapping[str, Sequence] | None = None,
-                     rows: Sequence[Sequence] | None = None, header: Sequence[str] | None = None) -> None:
+def atomic_write_csv(
+    path: str | os.PathLike,
+    columns: Mapping[str, Sequence | np.ndarray] | None = None,
+    rows: Sequence[Sequence] | None = None,
+    header: Sequence[str] | None = None,
+) -> None:
     """Write either named equal-length columns or a header plus rows."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import metrics
+from .. import metrics
+from ..data import Dataset, make_split
 from .buffers import Buffer, SelectionStrategy
-from .data import Dataset, make_split
 from .models import UncertaintyModel
 
 Progress = Callable[[int, int], None]  # (done, total)
@@ -95,17 +95,39 @@ class Stream:
     test_Y: np.ndarray
 
 
+SCALINGS = ("none", "minmax")
+
+
+def scale_columns(data: Dataset, scaling: str = "none") -> Dataset:
+    """The data in the units a run learns in: ``none`` keeps the file's (m/s, m/s^2, rad/s^2);
+    ``minmax`` maps every column, targets included, to [0, 1] with the min and max over the whole file,
+    as the paper's code did for its flipout runs (its flipout MSEs and t = 0.02 are in those units)."""
+    if scaling == "none":
+        return data
+    if scaling != "minmax":
+        raise ValueError(f"scaling must be one of {', '.join(SCALINGS)}, got {scaling!r}")
+
+    def mm(a: np.ndarray) -> np.ndarray:
+        lo, hi = a.min(0), a.max(0)
+        return (a - lo) / np.where(hi > lo, hi - lo, 1.0)
+
+    return Dataset(X=mm(data.X), Y=mm(data.Y), source=data.source)
+
+
 def make_stream(
     data: Dataset,
     buffer: int = 100,
     split: str = "subsampled_sequential",
     limit: int | None = None,
     evaluate_on: str = "test",
+    scaling: str = "none",
 ) -> Stream:
     """The first ``buffer`` training rows start the buffer; the rest of the training rows stream in.
-    Metrics are computed on the test rows, or on the validation rows (``evaluate_on="val"``, for tuning)."""
+    Metrics are computed on the test rows, or on the validation rows (``evaluate_on="val"``, for tuning),
+    in the units of ``scaling`` (:func:`scale_columns`)."""
     if evaluate_on not in ("test", "val"):
         raise ValueError(f"evaluate_on must be 'test' or 'val', got {evaluate_on!r}")
+    data = scale_columns(data, scaling)
     s = make_split(split, len(data))
     if len(s.train) <= buffer:
         raise ValueError(f"--buffer {buffer} leaves no stream: the training split has {len(s.train)} rows")
@@ -213,7 +235,9 @@ def run_offline(
         "stored": np.ones(len(rows)),
     }
     summary = {
-        "min_mse": float(np.nanmin(mse)),
+        # the final model's test MSE: the best checkpoint on the test set would be chosen on the test set
+        "min_mse": float(mse[-1]),
+        "best_checkpoint_mse": float(np.nanmin(mse)),
         "mean_r2": float(r2[-1]),
         "cumulative_mse": None,
         "dataset_use": 1.0,
@@ -225,3 +249,41 @@ def run_offline(
         "nan_rollbacks": model.rollbacks,
     }
     return RunResult(metrics=out, summary=summary)
+
+
+# -- building a learner --------------------------------------------------------------------------------
+PRIORS = ("none", "dagon")
+
+
+def build_learner(
+    uq: str,
+    strategy: str,
+    buffer: int,
+    seed: int,
+    max_epochs: int | None = 20,
+    prior: str = "none",
+    data: str | None = None,
+    train_rows: np.ndarray | None = None,
+    anchor: float = 0.0,
+) -> OnlineLearner:
+    """An :class:`OnlineLearner` on a fresh ``uq`` model with the presets of ``strategy``
+    (``dynamics.learned.presets``); ``prior="dagon"`` fits it first (30 epochs) on the real log's rows
+    ``train_rows`` (default: the paper's train split) and, with ``anchor`` > 0, anchors later fits there."""
+    from .buffers import make_strategy
+    from .models import ModelConfig, make_model
+    from .presets import default_params, model_preset
+
+    if prior not in PRIORS:
+        raise ValueError(f"prior must be one of {', '.join(PRIORS)}, got {prior!r}")
+    model = make_model(uq, 6, 3, ModelConfig(**model_preset(uq, strategy)), seed=seed)
+    strat = make_strategy(strategy, np.random.default_rng([seed, 6]), **default_params(uq, strategy))
+    learner = OnlineLearner(model, strat, buffer, 6, 3, max_epochs=max_epochs)
+    if prior == "dagon":
+        from ..data import load_dagon, subsampled_sequential
+
+        d = load_dagon(data)
+        tr = subsampled_sequential(len(d)).train if train_rows is None else train_rows
+        model.fit(d.X[tr], d.Y[tr], max_epochs=30)
+        learner.fitted = True
+        model.set_anchor(anchor)
+    return learner

@@ -1,4 +1,4 @@
-"""Warm-started, vectorised mini-batch training of an :class:`~dynamics.nn.MLPStack`.
+"""Warm-started, vectorised mini-batch training of an :class:`~dynamics.learned.nn.MLPStack`.
 
 Adam (PyTorch's formulation, betas 0.9/0.999, eps 1e-7) with its state kept across ``fit`` calls, MSE
 loss, per-member shuffling, and per-member early stopping on the epoch's training loss with Keras's
@@ -56,7 +56,8 @@ class Trainer:
     def set_anchor(self, decay: float, bias_decay: float = 0.0) -> None:
         """Pull every later fit toward the present weights (L2-SP, decoupled like AdamW's weight
         decay): after each Adam step theta -= min(1, lr_t * decay) * (theta - anchor) for the
-        weight matrices (lr_t the step's bias-corrected Adam rate, lr once the step count is large), ``bias_decay`` (default 0: free) for the bias vectors. Both 0 removes the anchor."""
+        weight matrices (lr_t the step's bias-corrected Adam rate, lr once the step count is large),
+        ``bias_decay`` (default 0: free) for the bias vectors. Both 0 removes the anchor."""
         for name, d in (("decay", decay), ("bias decay", bias_decay)):
             if not (d >= 0 and math.isfinite(d)):
                 raise ValueError(f"anchor {name} must be >= 0, got {d!r}")
@@ -64,8 +65,10 @@ class Trainer:
             self.anchor, self.anchor_rate = None, None
             return
         self.anchor = self.theta.clone()
-        rates = [torch.full((self.members * n,), float(bias_decay if is_bias else decay))
-                 for is_bias, n in zip(self.stack.is_bias, self.stack.numel)]
+        rates = [
+            torch.full((self.members * n,), float(bias_decay if is_bias else decay))
+            for is_bias, n in zip(self.stack.is_bias, self.stack.numel)
+        ]
         self.anchor_rate = torch.cat(rates)  # [E * P]
 
     def _per_element(self, per_member: torch.Tensor) -> torch.Tensor:
@@ -168,8 +171,8 @@ class Trainer:
             kl_sum = torch.zeros(e) if flipout else None
             for xb, yb, db, scale, lr_j, w_j in zip(xs, ys, d_views, scales, lr_rows, weights):
                 step(xb, yb, db, scale)
-                if flipout:
-                    kl_sum.add_(stack.penalty(params, grads, kl_weight), alpha=w_j)
+                if kl_sum is not None:
+                    kl_sum.add_(stack.penalty(params, grads, kl_weight), alpha=w_j)  # type: ignore[arg-type]
                 m.lerp_(grad, a1)
                 v.lerp_(grad.square_(), a2)
                 theta.sub_(m * lr_j / v.sqrt().add_(eps))

@@ -67,7 +67,7 @@ class PlantParams:
     d_lin: np.ndarray
     d_quad: np.ndarray
     lift: np.ndarray
-    thrusters: tuple[ThrusterParams, ThrusterParams, ThrusterParams]
+    thrusters: tuple[ThrusterParams, ...]  # three
     tau_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
     dt: float = 0.252
     substeps: int = 4
@@ -113,9 +113,13 @@ class PlantParams:
     @property
     def B(self) -> np.ndarray:
         """[3, 3] thrust allocation: column j = (cos alpha_j, sin alpha_j, arm_j)."""
-        return np.array([[math.cos(t.alpha) for t in self.thrusters],
-                         [math.sin(t.alpha) for t in self.thrusters],
-                         [t.arm for t in self.thrusters]])
+        return np.array(
+            [
+                [math.cos(t.alpha) for t in self.thrusters],
+                [math.sin(t.alpha) for t in self.thrusters],
+                [t.arm for t in self.thrusters],
+            ]
+        )
 
     def thruster_array(self, name: str) -> np.ndarray:
         """[3] one thruster field for the three thrusters."""
@@ -134,7 +138,8 @@ class PlantParams:
 
     def with_thrusters(self, **changes) -> PlantParams:
         """The same plant with a field changed on every thruster (e.g. ``tau=0``)."""
-        return replace(self, thrusters=tuple(replace(t, **changes) for t in self.thrusters))
+        a, b, c = (replace(t, **changes) for t in self.thrusters)
+        return replace(self, thrusters=(a, b, c))
 
     # -- TOML -----------------------------------------------------------------------------------
     def to_toml(self, header: str = "") -> str:
@@ -154,7 +159,7 @@ class PlantParams:
         return "\n".join(lines) + "\n"
 
     def save(self, path: str | Path, header: str = "") -> None:
-        from experiments.io import atomic_write_text
+        from dynamics.io import atomic_write_text
 
         atomic_write_text(Path(path), self.to_toml(header))
 

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .plant import Conditions
+from .equations import Conditions
 from .sensors import SensorSpec
 
 PRESET_DIR = Path(__file__).with_name("scenarios")
@@ -116,9 +116,13 @@ class Scenario:
         """Refuse events that would never happen within ``duration`` seconds."""
         for i, f in enumerate(self.faults):
             if f.time > duration:
-                raise ScenarioError(f"scenario {self.name!r}: fault[{i}].time = {f.time:g} s is beyond the duration {duration:g} s")
+                raise ScenarioError(
+                    f"scenario {self.name!r}: fault[{i}].time = {f.time:g} s is beyond the duration {duration:g} s"
+                )
         if self.payload is not None and self.payload.time > duration:
-            raise ScenarioError(f"scenario {self.name!r}: payload.time = {self.payload.time:g} s is beyond the duration {duration:g} s")
+            raise ScenarioError(
+                f"scenario {self.name!r}: payload.time = {self.payload.time:g} s is beyond the duration {duration:g} s"
+            )
         self.sensors.validate(duration, self.name)
 
 
@@ -160,21 +164,29 @@ def parse(doc: dict, source: str) -> dict:
         th = f.get("thruster")
         if th not in (1, 2, 3):
             raise ScenarioError(f"{where}.thruster: expected 1, 2 or 3, got {th!r}")
-        parts["faults"].append(Fault(kind=kind, thruster=int(th), time=_num(f, "time", where, lo=0),
-                                     fraction=_num(f, "fraction", where, 0, 1, default=1.0),
-                                     ramp=_num(f, "ramp", where, lo=0, default=0.0)))
+        parts["faults"].append(
+            Fault(
+                kind=kind,
+                thruster=int(th),
+                time=_num(f, "time", where, lo=0),
+                fraction=_num(f, "fraction", where, 0, 1, default=1.0),
+                ramp=_num(f, "ramp", where, lo=0, default=0.0),
+            )
+        )
     if "current" in doc:
         c, where = doc["current"], f"{source}: current"
         _check_keys(c, Current, where)
-        parts["current"] = {k: _num(c, k, where, lo=0 if k in ("speed", "variation") else None)
-                            for k in c}
+        parts["current"] = {k: _num(c, k, where, lo=0 if k in ("speed", "variation") else None) for k in c}
         if "period" in c and c["period"] <= 0:
             raise ScenarioError(f"{where}.period: must be > 0")
     if "payload" in doc:
         p, where = doc["payload"], f"{source}: payload"
         _check_keys(p, Payload, where)
-        parts["payload"] = {"time": _num(p, "time", where, lo=0), "mass": _num(p, "mass", where, default=0.0),
-                            "inertia": _num(p, "inertia", where, default=0.0)}
+        parts["payload"] = {
+            "time": _num(p, "time", where, lo=0),
+            "mass": _num(p, "mass", where, default=0.0),
+            "inertia": _num(p, "inertia", where, default=0.0),
+        }
     if "noise" in doc:
         n, where = doc["noise"], f"{source}: noise"
         for k in n:
@@ -206,9 +218,14 @@ def compose(parts_list: list[dict]) -> Scenario:
             std = p["process_std"]
         if "sensors" in p:
             sensors.update(p["sensors"])
-    return Scenario(name=name, faults=tuple(faults), current=Current(**current) if current else None,
-                    payload=Payload(**payload) if payload else None, process_std=std,
-                    sensors=SensorSpec(**sensors))
+    return Scenario(
+        name=name,
+        faults=tuple(faults),
+        current=Current(**current) if current else None,
+        payload=Payload(**payload) if payload else None,
+        process_std=std,
+        sensors=SensorSpec(**sensors),
+    )
 
 
 def preset_names() -> tuple[str, ...]:

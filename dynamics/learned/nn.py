@@ -63,6 +63,7 @@ class Dropout:
     """Inverted dropout at rate ``rate``, active in training and in MC prediction. No params."""
 
     shapes = ()
+    biases = ()
 
     def __init__(self, rate: float) -> None:
         if not 0.0 <= rate < 1.0:
@@ -169,9 +170,10 @@ class MLPStack:
         layers.append(Flipout(sizes[-1], spec.n_out) if spec.flipout else Dense(sizes[-1], spec.n_out, relu=False))
         self.layers = layers
         self.shapes = [s for layer in layers for s in layer.shapes]
-        self.is_bias = [j in getattr(layer, "biases", ()) for layer in layers for j in range(len(layer.shapes))]
+        self.is_bias = [j in layer.biases for layer in layers for j in range(len(layer.shapes))]
         self.numel = [math.prod(s) for s in self.shapes]
         self.size = sum(self.numel)  # parameters per member
+        self.dense = all(isinstance(layer, Dense) for layer in layers)  # plain dense ReLU layers only
 
     def init(self, gen: torch.Generator, members: int) -> torch.Tensor:
         """Fresh parameters, flat [members * size] (Glorot-uniform weights, zero biases)."""
@@ -213,7 +215,7 @@ class MLPStack:
         Dense-only stacks (the ensemble) get an unrolled path with the weight transposes bound once;
         a training step is then ~20 kernels and little Python. Other stacks go through the layers.
         """
-        if not all(isinstance(layer, Dense) for layer in self.layers):
+        if not self.dense:
 
             def generic(x, y, d, scale):
                 out, caches = self.forward(params, x, gen)

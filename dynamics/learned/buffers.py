@@ -18,7 +18,7 @@ from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
-from .registry import Registry
+from ..registry import Registry
 
 
 class Buffer:
@@ -75,7 +75,6 @@ class Buffer:
 class SelectionStrategy(Protocol):
     """Decides, for a full buffer and an incoming point of uncertainty ``u``, which slot to drop."""
 
-    name: ClassVar[str]
     needs_uncertainty: ClassVar[bool]  # the strategy reads the stored points' uncertainty
 
     def select(self, buffer: Buffer, u: float) -> int | None:
@@ -83,15 +82,12 @@ class SelectionStrategy(Protocol):
         ...
 
 
-STRATEGIES: Registry[SelectionStrategy] = Registry("strategy")
-
-
 @dataclass
 class BaseStrategy:
-    """Common fields of the built-in strategies: the random generator and the registry name."""
+    """Common fields of the built-in strategies: the random generator; what a strategy is (it reads the
+    stored points' uncertainty, it is the offline bound) is declared on its class."""
 
     rng: np.random.Generator
-    name: ClassVar[str] = ""
     needs_uncertainty: ClassVar[bool] = False
     offline: ClassVar[bool] = False
 
@@ -99,12 +95,14 @@ class BaseStrategy:
         return {}
 
 
+STRATEGIES: Registry[type[BaseStrategy]] = Registry("strategy", group="auv.strategies")
+
+
 @STRATEGIES.register("offline")
 @dataclass
 class Offline(BaseStrategy):
     """Not a streaming policy: the learner trains once on all training data (the upper bound)."""
 
-    name: ClassVar[str] = "offline"
     offline: ClassVar[bool] = True
 
     def select(self, buffer: Buffer, u: float) -> int | None:
@@ -116,8 +114,6 @@ class Offline(BaseStrategy):
 class FIFO(BaseStrategy):
     """Always store; drop the oldest stored point."""
 
-    name: ClassVar[str] = "fifo"
-
     def select(self, buffer: Buffer, u: float) -> int | None:
         return int(np.argmin(buffer.arrival))
 
@@ -126,8 +122,6 @@ class FIFO(BaseStrategy):
 @dataclass
 class FIRO(BaseStrategy):
     """Always store; drop a uniformly random stored point."""
-
-    name: ClassVar[str] = "firo"
 
     def select(self, buffer: Buffer, u: float) -> int | None:
         return int(self.rng.integers(buffer.size))
@@ -151,7 +145,6 @@ class RIRO(BaseStrategy):
     """Store with probability p; drop a uniformly random stored point."""
 
     p: float = 0.2
-    name: ClassVar[str] = "riro"
 
     def __post_init__(self) -> None:
         self.p = _check_prob(self.p)
@@ -170,7 +163,6 @@ class RIRO(BaseStrategy):
 class Greedy(BaseStrategy):
     """Store when u exceeds the smallest stored uncertainty; drop that least uncertain point."""
 
-    name: ClassVar[str] = "greedy"
     needs_uncertainty: ClassVar[bool] = True
 
     def select(self, buffer: Buffer, u: float) -> int | None:
@@ -184,7 +176,6 @@ class Threshold(BaseStrategy):
     """Store when u >= t; drop a uniformly random stored point."""
 
     t: float = 0.0156
-    name: ClassVar[str] = "threshold"
 
     def __post_init__(self) -> None:
         self.t = _check_threshold(self.t)
@@ -202,7 +193,6 @@ class ThresholdGreedy(BaseStrategy):
     """Store when u >= t and u exceeds the smallest stored uncertainty; drop that point."""
 
     t: float = 0.0228
-    name: ClassVar[str] = "threshold-greedy"
     needs_uncertainty: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
@@ -224,8 +214,6 @@ class Reservoir(BaseStrategy):
     """Vitter's algorithm R: the n-th point offered replaces slot j ~ U{0..n-1} when j < capacity,
     so every point seen is kept with probability capacity / n."""
 
-    name: ClassVar[str] = "reservoir"
-
     def select(self, buffer: Buffer, u: float) -> int | None:
         j = int(self.rng.integers(buffer.seen))
         return j if j < buffer.capacity else None
@@ -242,7 +230,6 @@ class AdaptiveThreshold(BaseStrategy):
     q: float = 0.8
     window: int = 100
     drop: str = "random"
-    name: ClassVar[str] = "adaptive-threshold"
     needs_uncertainty: ClassVar[bool] = False
 
     def __post_init__(self) -> None:
@@ -253,7 +240,7 @@ class AdaptiveThreshold(BaseStrategy):
         if self.drop not in ("random", "least-uncertain"):
             raise ValueError(f"drop must be 'random' or 'least-uncertain', got {self.drop!r}")
         # an instance attribute shadows the class default: only least-uncertain reads the buffer's u
-        self.needs_uncertainty = self.drop == "least-uncertain"
+        self.needs_uncertainty = self.drop == "least-uncertain"  # type: ignore[misc]
         self._recent: deque[float] = deque(maxlen=int(self.window))
 
     def params(self) -> dict:
@@ -275,4 +262,4 @@ def make_strategy(name: str, rng: np.random.Generator, **params) -> SelectionStr
     cls = STRATEGIES.get(name)
     fields = getattr(cls, "__dataclass_fields__", {})
     kwargs = {k: v for k, v in params.items() if k in fields and v is not None and k != "rng"}
-    return cls(rng=rng, **kwargs)
+    return cls(rng=rng, **kwargs)  # type: ignore[return-value]

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import DataError, load_csv
-from .plant import Plant, PlantState
-from .registry import Registry
+from ..data import DataError, load_csv
+from ..registry import Registry
+from .equations import Plant, PlantState
 from .scenarios import Scenario
 from .sensors import Sensors, SensorSpec
 
@@ -45,7 +45,9 @@ def sinusoid(t: np.ndarray, plant: Plant, rng: np.random.Generator) -> InputSign
     cmd = np.zeros((len(t), 3))
     for j in range(3):
         p1, p2 = rng.uniform(20, 60), rng.uniform(7, 15)
-        x = np.sin(2 * np.pi * t / p1 + rng.uniform(0, 2 * np.pi)) + 0.3 * np.sin(2 * np.pi * t / p2 + rng.uniform(0, 2 * np.pi))
+        x = np.sin(2 * np.pi * t / p1 + rng.uniform(0, 2 * np.pi)) + 0.3 * np.sin(
+            2 * np.pi * t / p2 + rng.uniform(0, 2 * np.pi)
+        )
         x = 1.1 * x / 1.3
         cmd[:, j] = np.clip(np.where(x >= 0, x * hi[j], -x * lo[j]), lo[j], hi[j])
     return InputSignal(cmd, "sinusoid")
@@ -57,7 +59,7 @@ def chirp(t: np.ndarray, plant: Plant, rng: np.random.Generator) -> InputSignal:
     lo, hi = _limits(plant)
     T = max(float(t[-1]), 1e-9)
     f0, f1 = 0.005, 0.4
-    phase = 2 * np.pi * (f0 * t + 0.5 * (f1 - f0) / T * t ** 2)
+    phase = 2 * np.pi * (f0 * t + 0.5 * (f1 - f0) / T * t**2)
     cmd = np.zeros((len(t), 3))
     for j in range(3):
         x = np.sin(phase + rng.uniform(0, 2 * np.pi))
@@ -74,7 +76,7 @@ def steps(t: np.ndarray, plant: Plant, rng: np.random.Generator) -> InputSignal:
         k = 0
         while k < len(t):
             hold = max(1, int(rng.uniform(4, 20) / max(t[1] - t[0], 1e-9))) if len(t) > 1 else 1
-            cmd[k:k + hold, j] = rng.uniform(lo[j], hi[j]) * 0.8
+            cmd[k : k + hold, j] = rng.uniform(lo[j], hi[j]) * 0.8
             k += hold
     return InputSignal(cmd, "steps")
 
@@ -112,11 +114,14 @@ class SimLog:
 
     def write_csv(self, path: str | Path, sensors: SensorSpec, seed: int) -> None:
         """The Dagon-format log: measured velocities at every row (noise, no gaps), central differences."""
-        from experiments.io import atomic_write_csv
+        from dynamics.io import atomic_write_csv
 
         # the same sensor model as the loop's, at every row: a log row always has a value
-        every_row = Sensors(replace(sensors, dvl_rate=0.0, gyro_rate=0.0, dvl_dropouts=()),
-                            dt=float(self.t[1] - self.t[0]) if len(self.t) > 1 else 1.0, seed=seed + 2 ** 20)
+        every_row = Sensors(
+            replace(sensors, dvl_rate=0.0, gyro_rate=0.0, dvl_dropouts=()),
+            dt=float(self.t[1] - self.t[0]) if len(self.t) > 1 else 1.0,
+            seed=seed + 2**20,
+        )
         z = np.stack([every_row.measure(nu, k) for k, nu in enumerate(self.nu)])
         acc = np.gradient(z, self.t, axis=0) if len(self.t) > 1 else np.zeros_like(z)
         cols = {"t": self.t}
@@ -133,8 +138,14 @@ class SimLog:
         atomic_write_csv(path, cols)
 
 
-def simulate(plant: Plant, scenario: Scenario, cmd: np.ndarray | Callable[[float, np.ndarray], np.ndarray],
-             duration: float, seed: int = 0, nu0=(0.0, 0.0, 0.0)) -> SimLog:
+def simulate(
+    plant: Plant,
+    scenario: Scenario,
+    cmd: np.ndarray | Callable[[float, np.ndarray], np.ndarray],
+    duration: float,
+    seed: int = 0,
+    nu0=(0.0, 0.0, 0.0),
+) -> SimLog:
     """Run the plant for ``duration`` seconds at its control period under ``scenario``.
 
     ``cmd`` is an array [T, 3] of commands (T = steps + 1, the last unused) or a function
@@ -147,8 +158,9 @@ def simulate(plant: Plant, scenario: Scenario, cmd: np.ndarray | Callable[[float
     rng = np.random.default_rng([seed, 0])
     sensors = Sensors(scenario.sensors, dt, seed=seed)
     state = PlantState.at(nu0)
-    log = SimLog(t, np.zeros((T, 3)), np.zeros((T, 3)), np.zeros((T, 3)), np.zeros((T, 3)), np.zeros((T, 3)),
-                 np.zeros((T, 3)))
+    log = SimLog(
+        t, np.zeros((T, 3)), np.zeros((T, 3)), np.zeros((T, 3)), np.zeros((T, 3)), np.zeros((T, 3)), np.zeros((T, 3))
+    )
     for k in range(T):
         cond = scenario.conditions(t[k])
         log.nu[k], log.n[k], log.pose[k] = state.nu[0], state.n[0], state.pose[0]

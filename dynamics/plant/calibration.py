@@ -18,9 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from .metrics import r2_per_output
-from .plant import Plant, PlantState
-from .plant_params import PlantParams, ThrusterParams
+from ..metrics import r2_per_output
+from .equations import Plant, PlantState
+from .params import PlantParams, ThrusterParams
 
 N_THETA = 41
 SURGE_MASS = 82.5  # kg: 75 kg rigid body plus 10% surge added mass (fixes the force scale)
@@ -33,9 +33,15 @@ def lower_bounds() -> np.ndarray:
     return lo
 
 
-def params_from_theta(theta: np.ndarray, template: ThrusterParams | None = None, m11: float = SURGE_MASS,
-                      n_limits: np.ndarray | None = None, dt: float = 0.252, lift: bool = True,
-                      bias: bool = True) -> PlantParams:
+def params_from_theta(
+    theta: np.ndarray,
+    template: ThrusterParams | None = None,
+    m11: float = SURGE_MASS,
+    n_limits: np.ndarray | None = None,
+    dt: float = 0.252,
+    lift: bool = True,
+    bias: bool = True,
+) -> PlantParams:
     th = np.asarray(theta, dtype=float)
     L = np.zeros((3, 3))
     L[0, 0] = np.sqrt(m11)
@@ -46,12 +52,28 @@ def params_from_theta(theta: np.ndarray, template: ThrusterParams | None = None,
     lim = np.array([[-12.2, 13.2]] * 3) if n_limits is None else n_limits
     tau = 0.1 if template is None else template.tau
     thrusters = tuple(
-        ThrusterParams(alpha=float(th[11 + j]), arm=float(th[14 + j]), k_fwd_lin=float(k[j, 0]),
-                       k_fwd_quad=float(k[j, 1]), k_rev_lin=float(k[j, 2]), k_rev_quad=float(k[j, 3]),
-                       n_min=float(lim[j, 0]), n_max=float(lim[j, 1]), tau=tau)
-        for j in range(3))
-    return PlantParams(M=M, d_lin=th[5:8], d_quad=th[8:11], lift=canonical_lift(th[32:41].reshape(3, 3)) if lift else np.zeros((3, 3)),
-                       thrusters=thrusters, tau_bias=th[29:32] if bias else np.zeros(3), dt=dt)
+        ThrusterParams(
+            alpha=float(th[11 + j]),
+            arm=float(th[14 + j]),
+            k_fwd_lin=float(k[j, 0]),
+            k_fwd_quad=float(k[j, 1]),
+            k_rev_lin=float(k[j, 2]),
+            k_rev_quad=float(k[j, 3]),
+            n_min=float(lim[j, 0]),
+            n_max=float(lim[j, 1]),
+            tau=tau,
+        )
+        for j in range(3)
+    )
+    return PlantParams(
+        M=M,
+        d_lin=th[5:8],
+        d_quad=th[8:11],
+        lift=canonical_lift(th[32:41].reshape(3, 3)) if lift else np.zeros((3, 3)),
+        thrusters=thrusters,
+        tau_bias=th[29:32] if bias else np.zeros(3),
+        dt=dt,
+    )
 
 
 LIFT_NULL = np.array([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]]) / np.sqrt(3.0)
@@ -105,14 +127,18 @@ def equation_error_start(X: np.ndarray, Y: np.ndarray, m11: float = SURGE_MASS) 
     # M nu_dot + C(M) nu, with a1 = m11 u + m12 v + m13 r, a2 = m12 u + m22 v + m23 r;
     # C nu = (-a2 r, a1 r, a2 u - a1 v)
     cols.append(np.stack([vd - u * r, ud + v * r, -v * v + u * u], 1))  # m12
-    cols.append(np.stack([rd, z + r * r, ud - r * v], 1))                  # m13
-    cols.append(np.stack([z - v * r, vd, v * u], 1))                      # m22
-    cols.append(np.stack([z - r * r, rd, vd + r * u], 1))                 # m23
-    cols.append(np.stack([z, z, rd], 1))                                  # m33
+    cols.append(np.stack([rd, z + r * r, ud - r * v], 1))  # m13
+    cols.append(np.stack([z - v * r, vd, v * u], 1))  # m22
+    cols.append(np.stack([z - r * r, rd, vd + r * u], 1))  # m23
+    cols.append(np.stack([z, z, rd], 1))  # m33
     for i in range(3):
-        e = np.zeros((N, 3)); e[:, i] = nu[:, i]; cols.append(e)           # d_lin
+        e = np.zeros((N, 3))
+        e[:, i] = nu[:, i]
+        cols.append(e)  # d_lin
     for i in range(3):
-        e = np.zeros((N, 3)); e[:, i] = a[:, i] * nu[:, i]; cols.append(e)  # d_quad
+        e = np.zeros((N, 3))
+        e[:, i] = a[:, i] * nu[:, i]
+        cols.append(e)  # d_quad
     for row in range(3):  # -L nu: s_row = lift[row] . nu
         for c in range(3):
             s = nu[:, c]
@@ -124,15 +150,23 @@ def equation_error_start(X: np.ndarray, Y: np.ndarray, m11: float = SURGE_MASS) 
                 e = np.stack([z, s * r, -s * v], 1)
             cols.append(-e)
     for i in range(3):
-        e = np.zeros((N, 3)); e[:, i] = -1.0; cols.append(e)               # bias
+        e = np.zeros((N, 3))
+        e[:, i] = -1.0
+        cols.append(e)  # bias
     feats = []
     for j in range(3):
         nj = n[:, j]
-        feats += [np.where(pos[:, j], nj, 0), np.where(pos[:, j], nj * np.abs(nj), 0),
-                  np.where(neg[:, j], nj, 0), np.where(neg[:, j], nj * np.abs(nj), 0)]
+        feats += [
+            np.where(pos[:, j], nj, 0),
+            np.where(pos[:, j], nj * np.abs(nj), 0),
+            np.where(neg[:, j], nj, 0),
+            np.where(neg[:, j], nj * np.abs(nj), 0),
+        ]
     for f in feats:
         for i in range(3):
-            e = np.zeros((N, 3)); e[:, i] = -f; cols.append(e)
+            e = np.zeros((N, 3))
+            e[:, i] = -f
+            cols.append(e)
     A = np.stack(cols, -1)  # [N, 3, P]
     b = -np.stack([m11 * ud, m11 * u * r, -m11 * u * v], 1)  # the m11 terms, moved to the right
     scale = np.maximum(Y.std(0), 1e-9) * m11
@@ -165,7 +199,7 @@ def equation_error_start(X: np.ndarray, Y: np.ndarray, m11: float = SURGE_MASS) 
         norm = np.linalg.norm(planar) / typical.sum()
         arm = float((W[j, :, 2] * typical).sum() / max(np.linalg.norm(planar), 1e-12))
         theta[11 + j], theta[14 + j] = alpha, arm
-        theta[17 + 4 * j:21 + 4 * j] = ks if ks.sum() > 0 else norm
+        theta[17 + 4 * j : 21 + 4 * j] = ks if ks.sum() > 0 else norm
     theta[29:32] = bias
     theta[32:41] = lift.ravel()
     return theta
@@ -180,9 +214,17 @@ class Fit:
     nfev: int
 
 
-def fit(X: np.ndarray, Y: np.ndarray, m11: float = SURGE_MASS, dt: float = 0.252,
-        n_limits: np.ndarray | None = None, max_nfev: int = 200, lift: bool = True, bias: bool = False,
-        theta0: np.ndarray | None = None) -> Fit:
+def fit(
+    X: np.ndarray,
+    Y: np.ndarray,
+    m11: float = SURGE_MASS,
+    dt: float = 0.252,
+    n_limits: np.ndarray | None = None,
+    max_nfev: int = 200,
+    lift: bool = True,
+    bias: bool = False,
+    theta0: np.ndarray | None = None,
+) -> Fit:
     """Least-squares calibration on rows X [N, 6], Y [N, 3]; ``lift``/``bias`` False pin those to 0."""
     scale = np.maximum(Y.std(0), 1e-12)
     free = np.ones(N_THETA, dtype=bool)
@@ -203,11 +245,21 @@ def fit(X: np.ndarray, Y: np.ndarray, m11: float = SURGE_MASS, dt: float = 0.252
     def residual(x):
         return ((accel_theta(full(x), X, m11) - Y) / scale).ravel()
 
-    sol = least_squares(residual, th0[free], bounds=(lo[free], np.full(free.sum(), np.inf)),
-                        method="trf", x_scale="jac", max_nfev=max_nfev)
+    sol = least_squares(
+        residual,
+        th0[free],
+        bounds=(lo[free], np.full(free.sum(), np.inf)),
+        method="trf",
+        x_scale="jac",
+        max_nfev=max_nfev,
+    )
     theta = full(sol.x)
-    return Fit(params=params_from_theta(theta, m11=m11, n_limits=n_limits, dt=dt, lift=lift, bias=bias),
-               theta=theta, cost=float(sol.cost), nfev=int(sol.nfev))
+    return Fit(
+        params=params_from_theta(theta, m11=m11, n_limits=n_limits, dt=dt, lift=lift, bias=bias),
+        theta=theta,
+        cost=float(sol.cost),
+        nfev=int(sol.nfev),
+    )
 
 
 # -- checks on held-out data --------------------------------------------------------------------------

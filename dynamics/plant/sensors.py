@@ -34,7 +34,7 @@ class SensorSpec:
     @property
     def R(self) -> np.ndarray:
         """[3, 3] measurement noise covariance diag(dvl^2, dvl^2, gyro^2)."""
-        return np.diag([self.dvl_std ** 2, self.dvl_std ** 2, self.gyro_std ** 2])
+        return np.diag([self.dvl_std**2, self.dvl_std**2, self.gyro_std**2])
 
     def in_dropout(self, t: float) -> bool:
         return any(s <= t < s + length for s, length in self.dvl_dropouts)
@@ -42,7 +42,10 @@ class SensorSpec:
     def validate(self, duration: float, scenario: str = "") -> None:
         for i, (s, _length) in enumerate(self.dvl_dropouts):
             if s > duration:
-                raise SensorError(f"scenario {scenario!r}: sensors.dvl_dropouts[{i}] starts at {s:g} s, beyond the duration {duration:g} s")
+                raise SensorError(
+                    f"scenario {scenario!r}: sensors.dvl_dropouts[{i}] starts at {s:g} s, "
+                    f"beyond the duration {duration:g} s"
+                )
 
     @staticmethod
     def parse(table: dict, where: str) -> dict:

@@ -25,7 +25,7 @@ def transition(z_hist: list, cmd_hist: list, dt: float) -> tuple[np.ndarray, np.
     j = len(z_hist) - 4
     if j < 2 or j >= len(cmd_hist):
         return None
-    w = np.array(z_hist[j - 2:j + 4])
+    w = np.array(z_hist[j - 2 : j + 4])
     if not np.all(np.isfinite(w)):
         return None
     mean = w.mean(0)
@@ -76,7 +76,7 @@ class MeasuredLearning:
                 L.warm_start(np.array(self._wx), np.array(self._wy))
                 L.model.fit(L.buffer.X, L.buffer.Y, max_epochs=500, patience=20)
                 if self.anchor > 0:
-                    L.model.trainer.set_anchor(self.anchor)
+                    L.model.set_anchor(self.anchor)
             return Offer(k, None, True)
         if not L.fitted:
             return None

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .plant_params import PlantParams
+from .params import PlantParams
 
 
 def _xp(x):
@@ -76,8 +76,14 @@ class Plant:
         self.substeps = int(params.substeps)
         k = np.array([[t.k_fwd_lin, t.k_fwd_quad, t.k_rev_lin, t.k_rev_quad] for t in params.thrusters])
         self._np = {
-            "M": params.M, "Minv": np.linalg.inv(params.M), "d_lin": params.d_lin, "d_quad": params.d_quad,
-            "lift": params.lift, "B": params.B, "k": k, "bias": params.tau_bias,
+            "M": params.M,
+            "Minv": np.linalg.inv(params.M),
+            "d_lin": params.d_lin,
+            "d_quad": params.d_quad,
+            "lift": params.lift,
+            "B": params.B,
+            "k": k,
+            "bias": params.tau_bias,
         }
         self._torch: dict = {}
         self._mass_cache: dict = {}
@@ -93,7 +99,9 @@ class Plant:
             return self._np
         key = (like.dtype, like.device)
         if key not in self._torch:
-            self._torch[key] = {k: torch.as_tensor(v, dtype=like.dtype, device=like.device) for k, v in self._np.items()}
+            self._torch[key] = {
+                k: torch.as_tensor(v, dtype=like.dtype, device=like.device) for k, v in self._np.items()
+            }
         return self._torch[key]
 
     # -- forces -----------------------------------------------------------------------------------
@@ -130,7 +138,11 @@ class Plant:
         if cond is None or cond is NOMINAL:
             rhs = self.thrust(n) + self.forces(nu) + c["bias"]
             return rhs @ c["Minv"].T
-        conv = (lambda a: a) if xp is np else (lambda a: torch.as_tensor(np.asarray(a, dtype=float), dtype=nu.dtype, device=nu.device))
+        conv = (
+            (lambda a: a)
+            if xp is np
+            else (lambda a: torch.as_tensor(np.asarray(a, dtype=float), dtype=nu.dtype, device=nu.device))
+        )
         M, Minv = self._mass(cond.dM, conv, c)
         nu_c = None
         if np.any(cond.current != 0):
@@ -160,8 +172,15 @@ class Plant:
             eff = np.ones(3) if cond is None else cond.efficiency
             Bk = [(tuple(c["B"][:, j] * eff[j]), tuple(c["k"][j])) for j in range(3)]
             bias = c["bias"] + (0.0 if cond is None else cond.tau_extra)
-            cache[key] = (M.tolist(), Minv.tolist(), c["d_lin"].tolist(), c["d_quad"].tolist(),
-                          c["lift"].tolist(), Bk, bias.tolist())
+            cache[key] = (
+                M.tolist(),
+                Minv.tolist(),
+                c["d_lin"].tolist(),
+                c["d_quad"].tolist(),
+                c["lift"].tolist(),
+                Bk,
+                bias.tolist(),
+            )
             if len(cache) > 64:
                 cache.pop(next(iter(cache)))
         return cache[key]
@@ -210,7 +229,7 @@ class Plant:
             n = self.thruster_update(n, cmd, h, cond)
             nl = n[0].tolist()
 
-            def d(s):  # (u, v, r, x, y, psi) -> derivative
+            def d(s, nl=nl):  # (u, v, r, x, y, psi) -> derivative
                 a = f(s[:3], nl, c, s[5])
                 cp, sp = math.cos(s[5]), math.sin(s[5])
                 return (a[0], a[1], a[2], s[0] * cp - s[1] * sp, s[0] * sp + s[1] * cp, s[2])
@@ -243,8 +262,11 @@ class Plant:
 
         def solve(g, lin, quad):  # quad n^2 + lin n = |g|, n >= 0
             with np.errstate(divide="ignore", invalid="ignore"):
-                root = np.where(quad > 0, (-lin + np.sqrt(lin ** 2 + 4 * quad * np.abs(g))) / (2 * np.where(quad > 0, quad, 1)),
-                                np.abs(g) / np.where(lin > 0, lin, np.inf))
+                root = np.where(
+                    quad > 0,
+                    (-lin + np.sqrt(lin**2 + 4 * quad * np.abs(g))) / (2 * np.where(quad > 0, quad, 1)),
+                    np.abs(g) / np.where(lin > 0, lin, np.inf),
+                )
             return root
 
         pos = solve(g, k[:, 0], k[:, 1])
@@ -308,8 +330,9 @@ class Plant:
         k4, p4 = self._deriv(nu + h * k3, pose + h * p3, n, cond)
         return nu + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), pose + h / 6 * (p1 + 2 * p2 + 2 * p3 + p4)
 
-    def step(self, state: PlantState, cmd, cond: Conditions = NOMINAL, dt: float | None = None,
-             substeps: int | None = None) -> PlantState:
+    def step(
+        self, state: PlantState, cmd, cond: Conditions = NOMINAL, dt: float | None = None, substeps: int | None = None
+    ) -> PlantState:
         """Advance a batch of states [N, ...] by one control period with thruster commands cmd [N, 3]."""
         dt = self.dt if dt is None else dt
         m = self.substeps if substeps is None else substeps

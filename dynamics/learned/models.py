@@ -18,8 +18,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from ..registry import Registry
 from .nn import MLPStack, stack_from
-from .registry import Registry
 from .training import FitReport, Trainer
 
 
@@ -58,13 +58,50 @@ class ModelConfig:
         return d
 
 
+@dataclass(frozen=True)
+class DenseParams:
+    """What the planners' fused rollout needs of a plain dense ReLU ensemble: its layers
+    [(W [E, in, out], b [E, 1, out]), ...] (views of the live weights) and the standardisation of its
+    inputs and targets (mean, std per column, original units)."""
+
+    layers: list[tuple[torch.Tensor, torch.Tensor]]
+    x_mean: np.ndarray
+    x_std: np.ndarray
+    y_mean: np.ndarray
+    y_std: np.ndarray
+
+
 @runtime_checkable
 class UncertaintyModel(Protocol):
-    """What the online learner, the MPC and the UKF need from a learned model."""
+    """What the online learner, the MPC and the UKF need from a learned model.
+
+    Arrays in original units: X [N, d_in], Y [N, d_out]. ``copies`` predictions per input (members or
+    stochastic passes); ``torch_forward`` the same function in torch for the planners (per-copy inputs
+    [S, N, d_in] -> [S, N, d_out], differentiable); ``dense_params`` the weights for the fused rollout,
+    or None where the model is not a plain dense ensemble; ``set_anchor`` pulls later fits toward the
+    present weights (L2-SP).
+    """
 
     config: ModelConfig
 
-    def fit(self, X: np.ndarray, Y: np.ndarray) -> FitReport: ...
+    @property
+    def fitted(self) -> bool: ...
+
+    @property
+    def copies(self) -> int: ...
+
+    @property
+    def rollbacks(self) -> int: ...
+
+    def fit(
+        self,
+        X: np.ndarray,
+        Y: np.ndarray,
+        max_epochs: int | None = None,
+        patience: int | None = None,
+        batch_size: int | None = None,
+        on_epoch: Callable[[int], None] | None = None,
+    ) -> FitReport: ...
 
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
@@ -72,8 +109,14 @@ class UncertaintyModel(Protocol):
 
     def uncertainty(self, X: np.ndarray) -> np.ndarray: ...
 
+    def torch_forward(self, X: torch.Tensor) -> torch.Tensor: ...
 
-MODELS: Registry[UncertaintyModel] = Registry("uncertainty model")
+    def dense_params(self) -> DenseParams | None: ...
+
+    def set_anchor(self, decay: float, bias_decay: float = 0.0) -> None: ...
+
+
+MODELS: Registry[Callable[..., UncertaintyModel]] = Registry("uncertainty model", group="auv.models")
 
 
 @dataclass
@@ -109,6 +152,7 @@ class _NetModel:
         self.trainer = Trainer(self.stack, self.train_copies, self.gen, self.config.lr)
         self.x_scaler: Scaler | None = None
         self.y_scaler: Scaler | None = None
+        self._tscale: tuple[torch.Tensor, ...] | None = None  # the scalers as float32 tensors
         self.stats = _Stats()
 
     def _make_stack(self) -> MLPStack:
@@ -137,7 +181,7 @@ class _NetModel:
         cfg = self.config
         report = self.trainer.fit(
             self._xt(X),
-            torch.as_tensor((Y - self.y_scaler.mean) / self.y_scaler.std, dtype=torch.float32),
+            torch.as_tensor((Y - self._y.mean) / self._y.std, dtype=torch.float32),
             batch_size=cfg.batch_size if batch_size is None else int(batch_size),
             max_epochs=cfg.max_epochs if max_epochs is None else int(max_epochs),
             patience=cfg.patience if patience is None else int(patience),
@@ -168,27 +212,48 @@ class _NetModel:
             raise RuntimeError("the model has not been fitted yet")
         return self._forward_std(self._xt(self._check(X, "X", self.d_in)))
 
+    @property
+    def _y(self) -> Scaler:
+        if self.y_scaler is None:
+            raise RuntimeError("the model has not been fitted yet")
+        return self.y_scaler
+
     def sample(self, X: np.ndarray) -> np.ndarray:
         """Predictions of each member / stochastic pass in original units: [S, N, d_out]."""
         with torch.inference_mode():
             out = self._copies(X).double().numpy()
-        return out * self.y_scaler.std + self.y_scaler.mean
+        return out * self._y.std + self._y.mean
 
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(mean [N, d_out], std [N, d_out]) over the members / passes (population std), original units."""
         with torch.inference_mode():
             out = self._copies(X)
             std, mean = torch.std_mean(out, dim=0, correction=0)
-        return (mean.double().numpy() * self.y_scaler.std + self.y_scaler.mean,
-                std.double().numpy() * self.y_scaler.std)
+        return (
+            mean.double().numpy() * self._y.std + self._y.mean,
+            std.double().numpy() * self._y.std,
+        )
 
     def uncertainty(self, X: np.ndarray) -> np.ndarray:
         """Mean over the outputs of the predictive std: [N]."""
         return self.predict(X)[1].mean(axis=1)
 
     @property
+    def fitted(self) -> bool:
+        """Whether a first fit has set the scaling (before it the model cannot predict)."""
+        return self.x_scaler is not None
+
+    @property
     def rollbacks(self) -> int:
         return self.trainer.rollbacks
+
+    def set_anchor(self, decay: float, bias_decay: float = 0.0) -> None:
+        """Pull every later fit toward the present weights (``Trainer.set_anchor``; 0 removes it)."""
+        self.trainer.set_anchor(decay, bias_decay)
+
+    def dense_params(self) -> DenseParams | None:
+        """The weights for the fused rollout: only a fitted ensemble of plain dense ReLU layers."""
+        return None
 
     @property
     def copies(self) -> int:
@@ -199,13 +264,11 @@ class _NetModel:
         """Per-copy inputs X [S, N, d_in] (float32, original units; S = ``copies``, each member may see
         its own inputs) -> outputs [S, N, d_out] in original units. Differentiable in X; the planners
         call it inside ``torch.inference_mode`` or with autograd for Jacobians."""
-        if self.x_scaler is None:
+        if self.x_scaler is None or self.y_scaler is None:
             raise RuntimeError("the model has not been fitted yet")
-        key = id(self.x_scaler)
-        if getattr(self, "_tscale_key", None) != key:
+        if self._tscale is None:  # the scaling is frozen at the first fit: converted once
             f = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
             self._tscale = (f(self.x_scaler.mean), f(self.x_scaler.std), f(self.y_scaler.mean), f(self.y_scaler.std))
-            self._tscale_key = key
         xm, xs, ym, ys = self._tscale
         y = self.stack.forward(self.trainer.params, (X - xm) / xs, self.gen)[0]
         return y * ys + ym
@@ -225,6 +288,17 @@ class EnsembleModel(_NetModel):
     def _forward_std(self, xn: torch.Tensor) -> torch.Tensor:
         x = xn.unsqueeze(0).expand(self.train_copies, -1, -1)
         return self.stack.forward(self.trainer.params, x, self.gen)[0]
+
+    def dense_params(self) -> DenseParams | None:
+        if self.x_scaler is None or self.y_scaler is None or not self.stack.dense:
+            return None
+        return DenseParams(
+            [(p[0], p[1]) for p in self.trainer.params],
+            self.x_scaler.mean,
+            self.x_scaler.std,
+            self.y_scaler.mean,
+            self.y_scaler.std,
+        )
 
 
 class _SingleNet(_NetModel):

@@ -1,0 +1,4 @@
+"""The learned model: E small MLPs as one tensor (nn, training), the uncertainty models behind one
+protocol (models), the rehearsal buffer and its selection strategies (buffers), the online learner and
+the paper's replay protocol (online), learning points from measurements (targets), and the presets
+that build a learner (presets)."""

@@ -1,0 +1,61 @@
+"""Compose a closed loop by hand: a learned model, a selection strategy, a controller and an estimator.
+
+    python examples/compose.py [seconds]
+
+The same pieces ``auv track`` builds from its settings, put together in a script: an ensemble learned
+online under a 100-point buffer (reservoir selection), the linear MPC planning on it, and the UKF
+whose process noise is the ensemble's spread, on the calibrated Dagon plant.
+"""
+
+import sys
+
+import numpy as np
+import torch
+
+from dynamics.learned.buffers import make_strategy
+from dynamics.learned.models import ModelConfig, make_model
+from dynamics.learned.online import OnlineLearner
+from dynamics.learned.targets import MeasuredLearning
+from dynamics.plant import scenarios
+from dynamics.plant.equations import Plant
+from dynamics.plant.params import dagon
+from dynamics.plant.sensors import Sensors
+from estimation.estimators import EstimatorContext, make_estimator
+from experiments.closed_loop import ClosedLoop, excitation_signal, rmse
+from mpc.base import Limits, Weights
+from mpc.linear import LinearMPC
+from mpc.predictors import LearnedPredictor
+from mpc.references import make_reference
+
+torch.set_num_threads(1)  # these nets are tiny: one thread is fastest
+duration = float(sys.argv[1]) if len(sys.argv) > 1 else 120.0
+plant, scenario = Plant(dagon()), scenarios.load("nominal")
+model = make_model("ensemble", 6, 3, ModelConfig(hidden=(32, 32), members=10), seed=0)
+learner = OnlineLearner(
+    model, make_strategy("reservoir", np.random.default_rng(0)), capacity=100, d_in=6, d_out=3, max_epochs=20
+)
+controller = LinearMPC(
+    LearnedPredictor(model, plant.dt),
+    Limits.from_plant(plant),
+    horizon=20,
+    weights=Weights.from_scales((0.02, 0.02, 0.02), rd=50.0),
+)
+estimator = make_estimator("ukf-learned-q", EstimatorContext(dt=plant.dt, R=scenario.sensors.R, model=model))
+T = int(round(duration / plant.dt))
+loop = ClosedLoop(
+    plant,
+    scenario,
+    Sensors(scenario.sensors, plant.dt, seed=0),
+    estimator,
+    controller,
+    make_reference("survey", duration + 10),
+    duration,
+    horizon=20,
+    learning=MeasuredLearning(learner, plant.dt, warm=True),
+    excitation=excitation_signal(T, plant, 0),
+)
+cols, wall = loop.run()
+score = rmse(cols, cols["t"] >= 60.0)
+print(
+    f"RMSE total after 60 s: {score['rmse_total']:.4f} ({learner.retrains} retrains, {duration / wall:.1f}x real time)"
+)

@@ -1,0 +1,66 @@
+"""Building a controller by name from its settings, reading what it is from its class.
+
+``make_controller`` gives each registered controller the model its class declares (``model``): the
+online-learned one, the simulator's truth, the calibrated nominal plant, or, for a baseline with no
+model of its own (PID, LQR), the nominal plant to build its gains from. Unset weights come from the
+class (``default_error_scale``, ``default_rate_weight``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from dynamics.plant.equations import Plant
+
+from .base import CONTROLLERS, Controller, Limits, Weights
+from .mppi import SamplingMPC
+from .predictors import LearnedPredictor, PlantPredictor
+
+
+def resolved_error_scale(name: str, error_scale: Sequence[float] | None) -> tuple[float, float, float]:
+    """The u, v, r error scales controller ``name`` runs with: ``error_scale``, else its class default."""
+    scale = CONTROLLERS.get(name).default_error_scale if error_scale is None else error_scale
+    out: tuple = tuple(float(s) for s in scale)
+    if len(out) != 3:
+        raise ValueError(f"error scale needs three values (u, v, r), got {list(scale)}")
+    return out
+
+
+def resolved_rate_weight(name: str, rate_weight: float | None) -> float:
+    return float(CONTROLLERS.get(name).default_rate_weight if rate_weight is None else rate_weight)
+
+
+def make_controller(
+    name: str,
+    plant: Plant,
+    model,
+    limits: Limits,
+    *,
+    horizon: int,
+    samples: int,
+    beta: float,
+    rate_weight: float | None,
+    error_scale: Sequence[float] | None,
+    propagation: str,
+    seed: int,
+) -> Controller:
+    """Controller ``name`` on ``plant`` (the truth of an oracle; the gains of a baseline) or on the
+    online-learned ``model``."""
+    cls: Any = CONTROLLERS.get(name)  # a ControllerFacts class; constructors differ by kind
+    if cls.model is None:
+        return cls(plant, limits)
+    scale = resolved_error_scale(name, error_scale)
+    w = Weights.from_scales(scale, rd=resolved_rate_weight(name, rate_weight), beta=beta)
+    if cls.model == "learned":
+        if model is None:
+            raise ValueError(f"controller {name!r} plans on a learned model; none was given")
+        pred: LearnedPredictor | PlantPredictor = LearnedPredictor(model, plant.dt)
+    else:
+        pred = PlantPredictor(plant)
+    kw: dict = dict(horizon=horizon, weights=w, seed=seed)
+    if issubclass(cls, SamplingMPC):
+        kw.update(samples=samples, propagation=propagation, error_scale=np.asarray(scale, dtype=np.float32))
+    return cls(pred, limits, **kw)
