@@ -71,9 +71,9 @@ def build_parser() -> Parser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
     prog = "auv"
     try:
+        parser = build_parser()
         args, extra = parser.parse_known_args(argv)
         prog = f"auv {args.command}"
         if extra:

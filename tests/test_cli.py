@@ -104,7 +104,7 @@ def test_replay_writes_runs_tables_and_figures(capsys, dagon_csv, tmp_path):
     assert fifo["dataset_use"] == 1.0 and fifo["retrains"] == 30
     thr = json.loads((out / "ensemble/threshold/seed0/summary.json").read_text())
     assert thr["config"]["params"] == {"t": 0.0156}  # the paper's ensemble threshold
-    rows = (out / "metrics.csv") if False else (out / "ensemble/fifo/seed0/metrics.csv").read_text().splitlines()
+    rows = (out / "ensemble/fifo/seed0/metrics.csv").read_text().splitlines()
     assert len(rows) == 31
     md = (out / "table.md").read_text()
     assert "| metric | offline | fifo | threshold |" in md and "cumulative MSE" in md and "(45.87)" in md

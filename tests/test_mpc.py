@@ -44,7 +44,9 @@ def test_fused_rollout_equals_the_generic_one(model, plant):
         x = pred.step(x, U[:, k])
         out.append(x)
     np.testing.assert_allclose(
-        fused_rollout(model.dense_params(), plant.dt, np.array([0.1, -0.05, 0.2]), U).numpy(), torch.stack(out, 2).numpy(), atol=1e-5
+        fused_rollout(model.dense_params(), plant.dt, np.array([0.1, -0.05, 0.2]), U).numpy(),
+        torch.stack(out, 2).numpy(),
+        atol=1e-5,
     )
 
 
@@ -100,6 +102,10 @@ def test_transition_recovers_the_acceleration_of_a_line():
     assert transition(zs[:6], cmds, dt) is not None and transition(zs[:3], cmds, dt) is None
 
 
+# RMSE of these 40 s loops when the test was written: a bound of 1.5x catches a 2x regression
+SHORT_LOOP_RMSE = {"pid": 0.0028, "lqr": 0.0078, "mppi": 0.0089}
+
+
 @pytest.mark.parametrize("controller", ["pid", "lqr", "mppi"])
 def test_short_closed_loop_stays_within_the_limits(controller):
     cfg = TrackConfig(controller=controller, duration=40.0, warmup=30.0, samples=128, horizon=8, buffer=40)
@@ -108,7 +114,7 @@ def test_short_closed_loop_stays_within_the_limits(controller):
     n = np.stack([cols["n1"], cols["n2"], cols["n3"]], 1)
     assert np.all(n <= plant.n_max + 1e-9) and np.all(n >= plant.n_min - 1e-9)
     assert s["violations"] == 0 and s["fallbacks"] == 0
-    assert np.isfinite(s["rmse_total"]) and s["rmse_total"] < 0.2
+    assert np.isfinite(s["rmse_total"]) and s["rmse_total"] < 1.5 * SHORT_LOOP_RMSE[controller]
     if controller == "mppi":
         assert s["retrains"] > 0 and 0 < s["dataset_use"] <= 1
 
@@ -242,8 +248,19 @@ def test_error_scales_per_controller_and_override(plant, model):
     limits = Limits.from_plant(plant)
 
     def build(controller="mppi", error_scale=None):
-        return make_controller(controller, plant, model, limits, horizon=4, samples=8, beta=1.0, rate_weight=None,
-                               error_scale=error_scale, propagation="all", seed=0)
+        return make_controller(
+            controller,
+            plant,
+            model,
+            limits,
+            horizon=4,
+            samples=8,
+            beta=1.0,
+            rate_weight=None,
+            error_scale=error_scale,
+            propagation="all",
+            seed=0,
+        )
 
     q = lambda **kw: np.array(build(**kw).weights.q)  # noqa: E731
     np.testing.assert_allclose(q(controller="linear"), [2500.0, 2500.0, 2500.0])
@@ -385,9 +402,28 @@ def test_compare_runs_resumes_and_tabulates(tmp_path, capsys):
 def test_compare_sweeps_a_track_setting(tmp_path, capsys):
     """A comma list of any track setting sweeps it: one row (and one folder) per value."""
     out = tmp_path / "c"
-    args = ["compare", "--strategies", "reservoir", "--controllers", "linear", "--baselines", "", "--scenarios",
-            "nominal", "--seeds", "0", "--duration", "62", "--horizon", "6,10", "--out", str(out), "--workers", "0",
-            "--no-progress"]
+    args = [
+        "compare",
+        "--strategies",
+        "reservoir",
+        "--controllers",
+        "linear",
+        "--baselines",
+        "",
+        "--scenarios",
+        "nominal",
+        "--seeds",
+        "0",
+        "--duration",
+        "62",
+        "--horizon",
+        "6,10",
+        "--out",
+        str(out),
+        "--workers",
+        "0",
+        "--no-progress",
+    ]
     assert main(args) == 0
     table = (out / "table.md").read_text()
     assert "| linear | reservoir | horizon=6 |" in table and "| linear | reservoir | horizon=10 |" in table

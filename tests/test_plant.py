@@ -111,6 +111,29 @@ def test_numpy_torch_and_batch_agree(plant):
     assert traj.shape == (6, 2048, 3) and torch.isfinite(traj).all()
 
 
+@pytest.mark.parametrize("scenario", ["nominal", "thruster-failure+current", "payload+thruster-degradation"])
+def test_single_state_fast_path_equals_the_batched_path(plant, scenario):
+    """Plant.step on one state runs plain-float equations (the closed loop's hot path); the same
+    state in a batch goes through the vectorised numpy code: they must agree under every condition."""
+    from dynamics.plant import scenarios
+    from dynamics.plant.equations import PlantState
+
+    scen = scenarios.load(scenario)
+    rng = np.random.default_rng(3)
+    one = PlantState(np.array([[0.1, -0.05, 0.2]]), np.array([[2.0, -3.0, 1.0]]), np.array([[1.0, -2.0, 0.4]]))
+    batch = PlantState(np.repeat(one.nu, 2, 0), np.repeat(one.n, 2, 0), np.repeat(one.pose, 2, 0))
+    for k in range(60):
+        t = 150.0 + 0.5 * k  # the faults and the payload act from 150 s
+        cmd = rng.uniform(-12, 12, 3)
+        cond = scen.conditions(t)
+        one = plant.step(one, cmd[None], cond)
+        batch = plant.step(batch, np.repeat(cmd[None], 2, 0), cond)
+    np.testing.assert_allclose(one.nu[0], batch.nu[0], rtol=1e-10, atol=1e-13)
+    np.testing.assert_allclose(one.pose[0], batch.pose[0], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(one.n[0], batch.n[0], rtol=0, atol=0)
+    assert np.abs(one.nu).max() > 0.05  # it moved: the comparison is not of two resting states
+
+
 def test_thruster_map_is_monotone_and_inverse(plant):
     n = np.linspace(-12, 13, 501)[:, None].repeat(3, 1)
     k = plant._np["k"]

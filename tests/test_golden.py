@@ -1,0 +1,163 @@
+"""Golden-file regression tests (as do-mpc's closed-loop tests): short ``auv replay``, ``auv track`` and
+``auv estimate`` runs compared with the numbers stored in tests/golden/.
+
+A difference beyond the tolerance fails with the largest one named. The tolerance (relative 1e-4)
+leaves room for the last-bit differences of float32 kernels between CPUs while catching any change of
+logic; after an intended change, regenerate with ``AUV_UPDATE_GOLDEN=1 python -m pytest
+tests/test_golden.py`` and say in the commit why the numbers moved.
+"""
+
+import csv
+import json
+import math
+import os
+from pathlib import Path
+
+import pytest
+
+from experiments.cli import main
+
+GOLDEN = Path(__file__).with_name("golden")
+UPDATE = os.environ.get("AUV_UPDATE_GOLDEN") == "1"
+RTOL, ATOL = 1e-4, 1e-9
+
+
+def flatten(x, prefix=""):
+    if isinstance(x, dict):
+        out = {}
+        for k, v in x.items():
+            out.update(flatten(v, f"{prefix}{k}."))
+        return out
+    if isinstance(x, (list, tuple)):
+        out = {}
+        for i, v in enumerate(x):
+            out.update(flatten(v, f"{prefix}{i}."))
+        return out
+    return {prefix[:-1]: x}
+
+
+def check(name: str, got: dict) -> None:
+    path = GOLDEN / f"{name}.json"
+    if UPDATE:
+        path.write_text(json.dumps(got, indent=1, sort_keys=True) + "\n")
+        pytest.skip(f"wrote {path}")
+    want = json.loads(path.read_text())
+    g, w = flatten(got), flatten(want)
+    assert set(g) == set(w), f"{name}: keys differ: missing {sorted(set(w) - set(g))}, new {sorted(set(g) - set(w))}"
+    worst, where = 0.0, None
+    for k, a in w.items():
+        b = g[k]
+        if isinstance(a, str) or a is None or isinstance(a, bool):
+            assert b == a, f"{name}: {k} is {b!r}, golden {a!r}"
+            continue
+        if math.isnan(a) and math.isnan(b):
+            continue
+        excess = abs(b - a) / (ATOL + RTOL * abs(a))
+        if excess > worst:
+            worst, where = excess, (k, a, b)
+    if worst > 1:
+        k, a, b = where
+        raise AssertionError(
+            f"{name}: the largest difference is at {k}: {b!r} against the golden {a!r} "
+            f"(relative {abs(b - a) / max(abs(a), 1e-300):.2e}, tolerance {RTOL:g})"
+        )
+
+
+def column(path: Path, name: str, every: int) -> list[float]:
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return [float(r[name]) if r[name] != "" else float("nan") for r in rows[::every]]
+
+
+def test_replay_golden(tmp_path, dagon_csv):
+    out = tmp_path / "r"
+    assert (
+        main(
+            [
+                "replay",
+                "--data",
+                str(dagon_csv),
+                "--strategy",
+                "fifo,riro,threshold,reservoir",
+                "--limit",
+                "60",
+                "--hidden",
+                "16,16",
+                "--members",
+                "5",
+                "--workers",
+                "0",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    got = {}
+    for s in ("fifo", "riro", "threshold", "reservoir"):
+        d = out / "ensemble" / s / "seed0"
+        summ = json.loads((d / "summary.json").read_text())
+        got[s] = {k: summ[k] for k in ("min_mse", "mean_r2", "cumulative_mse", "dataset_use", "final_mse", "retrains")}
+        got[s]["mse_trace"] = column(d / "metrics.csv", "mse", 10)
+        got[s]["uncertainty_trace"] = column(d / "metrics.csv", "uncertainty", 10)
+    check("replay", got)
+
+
+@pytest.mark.parametrize("controller", ["linear", "mppi", "pid"])
+def test_track_golden(tmp_path, controller):
+    out = tmp_path / "t"
+    extra = ["--samples", "256", "--horizon", "10"] if controller == "mppi" else []
+    assert (
+        main(
+            [
+                "track",
+                "--controller",
+                controller,
+                "--duration",
+                "75",
+                "--warmup",
+                "30",
+                "--out",
+                str(out),
+                "--no-progress",
+                *extra,
+            ]
+        )
+        == 0
+    )
+    s = json.loads((out / "summary.json").read_text())
+    keys = ("rmse_u", "rmse_v", "rmse_r", "rmse_total", "effort", "dataset_use", "retrains", "estimate_rmse_total")
+    got = {k: s[k] for k in keys}
+    for c in ("u", "v", "r", "n1", "est_u"):
+        got[c] = column(out / "timeseries.csv", c, 25)
+    check(f"track-{controller}", got)
+
+
+def test_estimate_golden(tmp_path):
+    out = tmp_path / "e"
+    assert (
+        main(
+            [
+                "estimate",
+                "--source",
+                "sim",
+                "--duration",
+                "90",
+                "--calibration",
+                "90",
+                "--estimator",
+                "ukf-learned-q,ukf-physics,random-walk",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    s = json.loads((out / "summary.json").read_text())
+    got = {"tuned_g": s["tuned_g"]}
+    for n in ("ukf-learned-q", "ukf-physics", "random-walk"):
+        got[n] = {k: s[n][k] for k in ("rmse_u", "rmse_v", "rmse_r", "nees_mean", "nees_in_bounds", "coverage_2sigma")}
+        got[n]["dropout_rmse_u"] = s[n]["in_dropout"]["rmse_u"]
+    check("estimate", got)
