@@ -256,11 +256,8 @@ def test_toy_writes_a_gif_per_strategy(capsys, tmp_path):
 
 
 def test_model_presets_per_strategy_and_explicit_overrides(dagon_csv):
-    from experiments.cli import build_parser
-    from experiments.replay_cmd import build_specs
-
-    from experiments.cli import command_settings
-    from experiments.replay_cmd import ReplayConfig
+    from experiments.cli import build_parser, command_settings
+    from experiments.replay_cmd import ReplayConfig, build_specs
 
     def specs(*extra):
         args = build_parser().parse_args(["replay", "--data", str(dagon_csv), "--strategy", "all", *extra])
