@@ -69,6 +69,8 @@ class Estimator(Protocol):
     needs_model: ClassVar[bool]
     tuned: ClassVar[bool]
     repairs: int
+    nis: float  # of the last update (NaN: none)
+    nz: int  # measurements in the last update
 
     def reset(self, x0: np.ndarray, P0: np.ndarray) -> None: ...
 
@@ -113,7 +115,7 @@ class _UKFEstimator(EstimatorFacts):
             process.weights = self.ukf.kf.Wc
 
     def _fx(self, sigmas, dt, u):
-        if getattr(self.process, "ready", True):
+        if self.process.ready:
             return self.process(sigmas, dt, u)
         return self.fallback(sigmas, dt, u)[0], self.ctx.Q()
 
@@ -146,7 +148,7 @@ class _UKFEstimator(EstimatorFacts):
             self.process.bias = np.asarray(bias, dtype=float).reshape(3)
 
     def step(self, u, z):
-        if hasattr(self.process, "missing"):
+        if isinstance(self.process, LearnedProcess):
             self.process.missing = ~np.isfinite(np.asarray(z, dtype=float))
         return self.ukf.step(u, z)
 
@@ -197,7 +199,7 @@ class Raw(EstimatorFacts):
     """The measurement as the estimate (what ``auv track`` did before the filter)."""
 
     repairs = 0
-    nis = float("nan")
+    nis = float("nan")  # no innovation
     nz = 0
 
     def __init__(self, ctx: EstimatorContext) -> None:

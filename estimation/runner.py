@@ -48,7 +48,7 @@ def run_filters(
         for name, f in filters.items():
             x, P = (f.x.copy(), f.P.copy()) if k == 0 else f.step(u, rec.z[k])
             o = out[name]
-            o["x"][k], o["P"][k], o["nis"][k], o["nz"][k] = x, P, getattr(f, "nis", np.nan), getattr(f, "nz", 0)
+            o["x"][k], o["P"][k], o["nis"][k], o["nz"][k] = x, P, f.nis, f.nz
         if stream is not None:
             stream.push_measurement(rec.z[k])
             stream.push_command(rec.n[k])

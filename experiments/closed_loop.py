@@ -31,7 +31,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from dynamics.learned.buffers import STRATEGIES
+from dynamics.learned.buffers import online_strategies
 from dynamics.learned.models import MODELS
 from dynamics.learned.online import PRIORS, OnlineLearner, build_learner
 from dynamics.learned.targets import MeasuredLearning
@@ -49,10 +49,6 @@ from .config import ConfigError, check_fields, each, ge, gt, identity, opt, with
 SCHEMA = 2  # of a run's summary.json; a summary of another schema is not reused
 
 
-def _strategy_names() -> tuple[str, ...]:
-    return tuple(n for n in STRATEGIES.names() if not getattr(STRATEGIES.get(n), "offline", False))
-
-
 @dataclass(frozen=True)
 class TrackConfig:
     """The settings of one ``auv track`` run (its identity: every field with ``run`` True)."""
@@ -61,7 +57,7 @@ class TrackConfig:
     strategy: str = opt(
         "reservoir",
         "buffer selection strategy of the online-learned model (reservoir: the lowest cumulative MSE of the replay)",
-        choices=_strategy_names,
+        choices=online_strategies,
     )
     uq: str = opt("ensemble", "uncertainty model", choices=MODELS.names)
     scenario: str = opt("nominal", f"scenario preset ({', '.join(scenarios.preset_names())}), a TOML file, or a+b")
@@ -146,7 +142,7 @@ class TrackConfig:
 def safe_command(controller, prev: np.ndarray, limits: Limits) -> tuple[np.ndarray, str]:
     """The fallback after a failure: the next step of the previous plan if there is one, else a
     gentle decay of the previous command toward zero."""
-    plan = getattr(controller, "plan", None)
+    plan = controller.plan
     if plan is not None:
         p = np.asarray(plan[0], dtype=float)
         if np.all(np.isfinite(p)):
@@ -312,7 +308,7 @@ class ClosedLoop:
         t0 = time.perf_counter()
         # offset-free: the filter predicts with the disturbance the controller has estimated, or it
         # would pull the estimate toward the uncorrected model and hide the miss from the controller
-        bias = getattr(self.controller, "bias", None)
+        bias = self.controller.bias
         if self.share_disturbance and bias is not None:
             self.estimator.set_disturbance(np.asarray(bias, dtype=float).reshape(3))
         est, P = self.estimator.step(self.prev_cmd, z)

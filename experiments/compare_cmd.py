@@ -21,11 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from dynamics.io import atomic_write_csv, atomic_write_json, atomic_write_text, read_json
+from dynamics.learned.buffers import online_strategies
 from dynamics.plant import scenarios
 from mpc.base import CONTROLLERS, learned_controllers
 
 from .cli import CLIError, check_out_dir, command_settings
-from .closed_loop import SCHEMA, TrackConfig, _strategy_names, run_track
+from .closed_loop import SCHEMA, TrackConfig, run_track
 from .config import ConfigError, add_options, check_fields, ge, hints, nonempty, opt, to_toml
 from .executors import Reporter, make_pool, run_jobs
 from .progress import Bars
@@ -35,7 +36,7 @@ OWN = ("controller", "strategy", "scenario", "seed")  # TrackConfig fields that 
 
 
 def _online() -> tuple[str, ...]:
-    return _strategy_names() + ("all",)
+    return online_strategies() + ("all",)
 
 
 def _baseline_names() -> tuple[str, ...]:
@@ -99,7 +100,7 @@ def _compare_fields() -> list:
 def _post_init(self) -> None:
     strategies = []
     for s in (x.lower() for x in self.strategies):
-        strategies += [n for n in (_strategy_names() if s == "all" else (s,)) if n not in strategies]
+        strategies += [n for n in (online_strategies() if s == "all" else (s,)) if n not in strategies]
     object.__setattr__(self, "strategies", tuple(strategies))
     object.__setattr__(self, "controllers", tuple(c.lower() for c in self.controllers))
     object.__setattr__(self, "baselines", tuple(c.lower() for c in self.baselines))

@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from dynamics.learned.buffers import STRATEGIES
+from dynamics.learned.buffers import online_strategies
 from dynamics.learned.models import MODELS
 from dynamics.learned.online import build_learner
 from dynamics.learned.targets import MeasuredLearning
@@ -31,12 +31,9 @@ from estimation.runner import Record, run_filters
 
 from .config import ConfigError, check_fields, each, ge, gt, opt
 
+SCHEMA = 2  # of a seed's summary.json; a summary of another schema is not reused
 SOURCES = ("sim", "dagon")
 MODES = ("online", "pretrained")
-
-
-def _online_strategies() -> tuple[str, ...]:
-    return tuple(n for n in STRATEGIES.names() if not getattr(STRATEGIES.get(n), "offline", False))
 
 
 def parse_dropouts(text: str | None) -> tuple[tuple[float, float], ...] | None:
@@ -70,7 +67,7 @@ class EstimateConfig:
         "estimators side by side",
         choices=ESTIMATORS.names,
     )
-    strategy: str = opt("reservoir", "buffer strategy of the online-learned model", choices=_online_strategies)
+    strategy: str = opt("reservoir", "buffer strategy of the online-learned model", choices=online_strategies)
     uq: str = opt("ensemble", "uncertainty model", choices=MODELS.names)
     model: str = opt(
         "online",
@@ -308,7 +305,12 @@ def run_estimate(cfg: RunConfig, progress: Callable[[int, int], None] | None = N
     for j, a in enumerate("uvr"):
         cols[f"true_{a}"] = rec.truth[:, j]
         cols[f"z_{a}"] = rec.z[:, j]
-    summary: dict = {"config": cfg.to_dict(), "tuned_g": {k: v.tolist() for k, v in g.items()}, "grid": list(G_GRID)}
+    summary: dict = {
+        "schema": SCHEMA,
+        "config": cfg.to_dict(),
+        "tuned_g": {k: v.tolist() for k, v in g.items()},
+        "grid": list(G_GRID),
+    }
     keep = rec.t >= cfg.warmup
     for n, r in res.items():
         for j, a in enumerate("uvr"):

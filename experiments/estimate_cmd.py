@@ -17,7 +17,7 @@ from dynamics.io import _jsonable, atomic_write_csv, atomic_write_json, atomic_w
 
 from .cli import check_out_dir, command_settings
 from .config import add_options, to_toml
-from .estimate import EstimateConfig, run_estimate
+from .estimate import SCHEMA, EstimateConfig, run_estimate
 from .tables import mean_std, render_table
 
 
@@ -40,7 +40,7 @@ def run(args) -> int:
         d = out / f"seed{rc.seed}" if len(runs) > 1 else out
         if (d / "summary.json").exists() and not cfg.force:
             s = read_json(d / "summary.json")
-            if s.get("config", {}) == json.loads(json.dumps(_jsonable(rc.to_dict()))):
+            if s.get("schema") == SCHEMA and s.get("config", {}) == json.loads(json.dumps(_jsonable(rc.to_dict()))):
                 print(f"seed {rc.seed}: finished earlier, kept ({d}/summary.json; --force to redo)", file=sys.stderr)
                 summaries.append(s)
                 continue

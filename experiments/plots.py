@@ -74,7 +74,8 @@ def replay_figures(runs: Mapping[str, Sequence[Path]], out_dir: Path, title: str
         ax.set_ylabel(label)
         ax.set_title(f"{title}: {label}")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, ncol=2)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8, ncol=2)
         path = out_dir / f"{key}.png"
         save_png(fig, path)
         written.append(path)

@@ -13,7 +13,7 @@ the bound of), and its default error scales and rate weight. ``mpc.build`` reads
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import ClassVar, Literal, Protocol
+from typing import Any, ClassVar, Literal, Protocol
 
 import numpy as np
 
@@ -67,6 +67,10 @@ class ControllerFacts:
     planner: ClassVar[str] = ""  # the planner it runs (for an oracle: the learned planner it bounds)
     default_error_scale: ClassVar[tuple[float, float, float]] = DEFAULT_ERROR_SCALE
     default_rate_weight: ClassVar[float] = 0.5  # weight of the command's rate of change
+    # what a planner exposes to the loop (None for a controller without): the shifted previous plan
+    # [H, 3], the loop's fallback; the offset-free disturbance [3], shared with the filter
+    plan: Any = None
+    bias: Any = None
 
 
 CONTROLLERS: Registry[type[ControllerFacts]] = Registry("controller", group="auv.controllers")
@@ -74,6 +78,8 @@ CONTROLLERS: Registry[type[ControllerFacts]] = Registry("controller", group="auv
 
 class Controller(Protocol):
     limits: Limits
+    plan: Any
+    bias: Any
     model: ClassVar[ModelKind | None]
     planner: ClassVar[str]
     default_error_scale: ClassVar[tuple[float, float, float]]

@@ -143,6 +143,10 @@ def test_injected_solver_failure_falls_back_and_is_counted():
         def plan(self):
             return self.inner.plan
 
+        @property
+        def bias(self):
+            return self.inner.bias
+
         def reset(self):
             self.inner.reset()
 

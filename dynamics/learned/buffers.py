@@ -257,6 +257,11 @@ class AdaptiveThreshold(BaseStrategy):
         return int(np.argmin(buffer.uncertainty))
 
 
+def online_strategies() -> tuple[str, ...]:
+    """The registered streaming strategies (every one but the offline bound)."""
+    return tuple(n for n in STRATEGIES.names() if not STRATEGIES.get(n).offline)
+
+
 def make_strategy(name: str, rng: np.random.Generator, **params) -> SelectionStrategy:
     """Build a strategy by name, passing only the parameters it takes (p, t, q, window, drop)."""
     cls = STRATEGIES.get(name)
