@@ -33,8 +33,8 @@ from dynamics.plant.params import dagon  # noqa: E402
 from dynamics.plant.simulate import make_inputs, simulate  # noqa: E402
 from mpc.base import Limits, Weights  # noqa: E402
 from mpc.linear import LinearMPC  # noqa: E402
-from mpc.mppi import ERROR_SCALE, MPPI  # noqa: E402
-from mpc.predictors import LearnedPredictor  # noqa: E402
+from mpc.mppi import MPPI  # noqa: E402
+from mpc.predictors import LearnedPredictor, PlantPredictor  # noqa: E402
 from mpc.references import make_reference, window  # noqa: E402
 
 
@@ -64,7 +64,7 @@ def pytorch_mppi_controller(model, plant, limits, K, H, weights, ref_const, sigm
     E = model.copies
     pred = LearnedPredictor(model, plant.dt)
     q = torch.tensor(weights.q, dtype=torch.float32)
-    es = torch.tensor(ERROR_SCALE)
+    es = torch.tensor(MPPI.default_error_scale)
     scale = torch.tensor(np.maximum(np.abs(limits.n_min), np.abs(limits.n_max)), dtype=torch.float32)
     ref = torch.tensor(ref_const, dtype=torch.float32)
 
@@ -98,14 +98,14 @@ def pytorch_mppi_controller(model, plant, limits, K, H, weights, ref_const, sigm
     return act
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--samples", type=int, default=1024)
     ap.add_argument("--horizon", type=int, default=20)
     ap.add_argument("--members", type=int, default=10)
     ap.add_argument("--out", default="runs/bench/mpc.json")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     torch.set_num_threads(1)
     plant = Plant(dagon())
     limits = Limits.from_plant(plant)
@@ -128,6 +128,11 @@ def main() -> None:
         print("pytorch-mppi is not installed (pip install pytorch-mppi): skipped", file=sys.stderr)
     lin = LinearMPC(LearnedPredictor(model, plant.dt), limits, horizon=H, weights=Weights(rd=50.0))
     res["linear"] = time_steps(lin.act, states, refs)
+    # the oracles: the same planners on the simulator's model (thruster lag, RK4 sub-steps)
+    oracle = MPPI(PlantPredictor(plant, None, truth=True), limits, horizon=H, samples=K)
+    res["oracle (mppi on the plant)"] = time_steps(oracle.act, states, refs)
+    oracle_lin = LinearMPC(PlantPredictor(plant, None, truth=True), limits, horizon=H, weights=Weights(rd=50.0))
+    res["oracle-linear"] = time_steps(oracle_lin.act, states, refs)
     out = {name: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))} for name, v in res.items()}
     out["config"] = {
         "samples": K,
@@ -139,7 +144,7 @@ def main() -> None:
     }
     print(f"K = {K}, H = {H}, E = {args.members}, one thread, {args.steps} steps")
     for name, v in res.items():
-        print(f"  {name:<22s} median {np.median(v):7.2f} ms   p95 {np.percentile(v, 95):7.2f} ms")
+        print(f"  {name:<28s} median {np.median(v):7.2f} ms   p95 {np.percentile(v, 95):7.2f} ms")
     if "pytorch-mppi" in res:
         ratio = np.median(res["pytorch-mppi"]) / np.median(res["mppi (rate weight 0)"])
         out["pytorch_mppi_over_ours"] = float(ratio)

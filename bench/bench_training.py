@@ -58,13 +58,13 @@ def train_baseline(nets, opts, x, y, epochs_per_member, batch_size):
                 opt.step()
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=None)
     ap.add_argument("--points", type=int, default=60, help="stream points timed (after the initial buffer)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="runs/bench/training.json")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     cfg = ModelConfig(hidden=(32, 32), lr=1e-3, batch_size=16, patience=5, max_epochs=100, members=10)
     data = load_dagon(args.data)

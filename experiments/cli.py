@@ -58,7 +58,7 @@ def build_parser() -> Parser:
     parser = Parser(prog="auv", description="Online-learned AUV dynamics: replay, control, estimation.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     sub.required = True
-    from . import calibrate_cmd, compare_cmd, estimate_cmd, replay_cmd, simulate_cmd, toy_cmd, track_cmd
+    from . import benchmark_cmd, calibrate_cmd, compare_cmd, estimate_cmd, replay_cmd, simulate_cmd, toy_cmd, track_cmd
 
     replay_cmd.add_parser(sub)
     toy_cmd.add_parser(sub)
@@ -67,6 +67,7 @@ def build_parser() -> Parser:
     track_cmd.add_parser(sub)
     compare_cmd.add_parser(sub)
     estimate_cmd.add_parser(sub)
+    benchmark_cmd.add_parser(sub)
     return parser
 
 

@@ -27,6 +27,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -41,6 +42,7 @@ from dynamics.plant.params import PlantParams
 from dynamics.plant.sensors import Sensors
 from estimation.estimators import ESTIMATORS, EstimatorContext, make_estimator
 from mpc.base import CONTROLLERS, ControlInfo, Limits
+from mpc.baselines import PID
 from mpc.build import make_controller
 from mpc.references import make_reference, window
 
@@ -62,9 +64,16 @@ class TrackConfig:
     uq: str = opt("ensemble", "uncertainty model", choices=MODELS.names)
     scenario: str = opt("nominal", f"scenario preset ({', '.join(scenarios.preset_names())}), a TOML file, or a+b")
     params: str | None = opt(
-        None, "plant parameter file of the simulated vehicle (default: the calibrated Dagon set)", metavar="FILE"
+        None,
+        "the simulated vehicle: a parameter file or a shipped variant (heavy, weak-thruster, slow-lag); default: the "
+        "calibrated Dagon set. Only oracles see it; every other controller plans on the calibrated nominal plant",
+        metavar="FILE",
     )
-    reference: str = opt("survey", "reference: steps|sine|survey|random-smooth or a CSV with u,v,r")
+    reference: str = opt(
+        "survey",
+        "the set points: a built-in reference (survey, steps, sine, random-smooth, zigzag, figure-eight, sprint), "
+        "dagon (the real log's recorded velocities, from --data) or a CSV with u,v,r",
+    )
     duration: float = opt(300.0, "simulated seconds", check=gt(0))
     seed: int = opt(0, "seed of every random draw of the run")
     horizon: int = opt(20, "MPC horizon H (steps)", check=ge(1))
@@ -89,7 +98,9 @@ class TrackConfig:
         "(pretrained on the real log)",
         choices=PRIORS,
     )
-    data: str | None = opt(None, "the real log for --prior dagon (default: $AUV_DAGON_CSV)", metavar="CSV")
+    data: str | None = opt(
+        None, "the real log for --prior dagon and --reference dagon (default: $AUV_DAGON_CSV)", metavar="CSV"
+    )
     buffer: int = opt(100, "rehearsal buffer size", check=ge(2))
     max_epochs: int = opt(20, "cap on epochs per retrain (the real-time budget)", check=ge(1))
     warmup: float = opt(60.0, "seconds left out of the RMSE", check=ge(0))
@@ -104,6 +115,10 @@ class TrackConfig:
         "pull of each online fit's weight matrices back toward the first model's (L2-SP, biases free; 0: none)",
         check=ge(0),
     )
+    pid_omega: float = opt(
+        PID.default_omega, "PID: natural frequency of the critically damped PI loops [rad/s]", check=gt(0)
+    )
+    pid_kd: float = opt(PID.default_kd, "PID: derivative gain, per unit of inertia", check=ge(0))
     out: str = opt("runs/track", "output folder", run=False, sweep=False)
     no_progress: bool = opt(False, "no progress bar", run=False, sweep=False)
 
@@ -121,7 +136,21 @@ class TrackConfig:
             scenarios.load(self.scenario).validate(self.duration)
         except ValueError as exc:
             raise ConfigError("scenario", str(exc)) from None
-        if self.prior == "dagon":
+        from mpc.references import REFERENCES
+
+        if self.reference.lower() not in (*REFERENCES.names(), "dagon") and not Path(self.reference).is_file():
+            raise ConfigError(
+                "reference",
+                f"unknown reference {self.reference!r} (known: "
+                f"{', '.join(REFERENCES.names())}, dagon; or a CSV file with u,v,r)",
+            )
+        try:
+            from dynamics.plant.params import PlantParams as _P
+
+            _P.load(self.params) if self.params is not None else None
+        except ValueError as exc:
+            raise ConfigError("params", str(exc)) from None
+        if self.prior == "dagon" or self.reference.lower() == "dagon":
             from dynamics.data import DataError, resolve_path
 
             try:
@@ -238,12 +267,13 @@ class ClosedLoop:
 
     @classmethod
     def from_config(cls, cfg: TrackConfig, controller_hook: Callable | None = None) -> ClosedLoop:
-        plant = Plant(PlantParams.load(cfg.params))
+        plant = Plant(PlantParams.load(cfg.params))  # the simulated vehicle
+        nominal = Plant(PlantParams.load(None))  # the calibrated model every non-oracle row knows
         scen = scenarios.load(cfg.scenario)
         scen.validate(cfg.duration)
         dt = plant.dt
         T = int(round(cfg.duration / dt))
-        ref = make_reference(cfg.reference, cfg.duration + (cfg.horizon + 2) * dt, seed=cfg.seed, dt=dt)
+        ref = make_reference(cfg.reference, cfg.duration + (cfg.horizon + 2) * dt, seed=cfg.seed, dt=dt, data=cfg.data)
         reach = plant.reachable(ref(dt * np.arange(T)))
         if not reach.all():
             print(
@@ -251,7 +281,7 @@ class ClosedLoop:
                 f"on {100 * (1 - reach.mean()):.1f}% of its steps",
                 file=sys.stderr,
             )
-        limits = Limits.from_plant(plant)
+        limits = Limits.from_plant(nominal)
         sensors = Sensors(scen.sensors, dt, seed=cfg.seed)
         learner: OnlineLearner | None = None
         learning = None
@@ -263,9 +293,13 @@ class ClosedLoop:
         model = learner.model if learner is not None else None
         controller = make_controller(
             cfg.controller,
-            plant,
+            nominal,
             model,
             limits,
+            truth=plant,
+            scenario=scen,
+            pid_omega=cfg.pid_omega,
+            pid_kd=cfg.pid_kd,
             horizon=cfg.horizon,
             samples=cfg.samples,
             beta=cfg.beta,
@@ -279,9 +313,9 @@ class ClosedLoop:
         # a learned controller with no prior drives the plant open loop until its first fit
         excite_steps = int(round(cfg.excitation / dt))
         excitation = (
-            excitation_signal(T, plant, cfg.seed) if cfg.learned and (cfg.prior == "none" or excite_steps) else None
+            excitation_signal(T, nominal, cfg.seed) if cfg.learned and (cfg.prior == "none" or excite_steps) else None
         )
-        estimator = make_estimator(cfg.estimator, EstimatorContext(dt=dt, R=scen.sensors.R, model=model, plant=plant))
+        estimator = make_estimator(cfg.estimator, EstimatorContext(dt=dt, R=scen.sensors.R, model=model, plant=nominal))
         return cls(
             plant,
             scen,
@@ -340,6 +374,7 @@ class ClosedLoop:
             cmd, info.status = self.limits.clip(self.excitation[self.k], self.prev_cmd), "open-loop"
         else:
             try:
+                self.controller.observe(t, self.state, self.prev_cmd)
                 cmd, info = self.controller.act(est, refw, t)
                 if not np.all(np.isfinite(cmd)):
                     raise FloatingPointError("non-finite command")

@@ -184,10 +184,25 @@ def _scalar_from_text(text: str, base: type):
     raise TypeError(base)
 
 
+def split_list(text: str) -> list[str]:
+    """'a,b(x=1,y=2),c' -> ['a', 'b(x=1,y=2)', 'c']: a comma list whose items may hold commas inside
+    parentheses (a benchmark row with its own settings)."""
+    parts, depth, cur = [], 0, ""
+    for ch in text:
+        if ch == "," and depth == 0:
+            parts.append(cur)
+            cur = ""
+            continue
+        depth += {"(": 1, ")": -1}.get(ch, 0)
+        cur += ch
+    parts.append(cur)
+    return [p.strip() for p in parts if p.strip() != ""]
+
+
 def from_text(text: str, kind: Kind):
     """A command-line value: a scalar, or a comma list for a tuple."""
     if kind.tuple_:
-        items = [t for t in text.split(",") if t.strip() != ""]
+        items = split_list(text)
         try:
             value = tuple(_scalar_from_text(t, kind.base) for t in items)
         except ValueError:

@@ -32,9 +32,6 @@ def run(args) -> int:
 
     torch.set_num_threads(1)
     cfg = command_settings(TrackConfig, args)
-    from mpc.references import make_reference
-
-    make_reference(cfg.reference, 1.0)  # refuse a bad reference before the run starts
     out = check_out_dir(Path(cfg.out), "--out")
     bar = None
 

@@ -72,6 +72,11 @@ class ControllerFacts:
     plan: Any = None
     bias: Any = None
 
+    def observe(self, t: float, state, applied: np.ndarray) -> None:
+        """Before each plan, the loop hands over the time, the plant's state and the command applied
+        over the last period; each controller takes only what its model may know (an oracle: the true
+        thruster speeds and heading; a nominal model: its own lag estimate from the commands)."""
+
 
 CONTROLLERS: Registry[type[ControllerFacts]] = Registry("controller", group="auv.controllers")
 
@@ -80,6 +85,9 @@ class Controller(Protocol):
     limits: Limits
     plan: Any
     bias: Any
+
+    def observe(self, t: float, state, applied: np.ndarray) -> None: ...
+
     model: ClassVar[ModelKind | None]
     planner: ClassVar[str]
     default_error_scale: ClassVar[tuple[float, float, float]]

@@ -29,7 +29,10 @@ class PID(ControllerFacts):
 
     planner = "pid"
 
-    def __init__(self, plant: Plant, limits: Limits, omega: float = 0.8, kd: float = 0.0) -> None:
+    default_omega = 0.8  # rad/s; chosen on the benchmark's tune split (docs/tracking.md)
+    default_kd = 0.0
+
+    def __init__(self, plant: Plant, limits: Limits, omega: float = default_omega, kd: float = default_kd) -> None:
         self.plant, self.limits, self.dt = plant, limits, plant.dt
         m = np.diag(plant.params.M)
         d = plant.params.d_lin

@@ -1,9 +1,10 @@
 """Building a controller by name from its settings, reading what it is from its class.
 
 ``make_controller`` gives each registered controller the model its class declares (``model``): the
-online-learned one, the simulator's truth, the calibrated nominal plant, or, for a baseline with no
-model of its own (PID, LQR), the nominal plant to build its gains from. Unset weights come from the
-class (``default_error_scale``, ``default_rate_weight``).
+online-learned one, the simulator's truth (an oracle: the simulated vehicle and the scenario), the
+calibrated nominal plant, or, for a baseline with no model of its own (PID, LQR), the nominal plant to
+build its gains from: a practitioner's baseline never sees the simulated vehicle's parameters. Unset
+weights come from the class (``default_error_scale``, ``default_rate_weight``).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 from dynamics.plant.equations import Plant
 
 from .base import CONTROLLERS, Controller, Limits, Weights
+from .baselines import PID
 from .mppi import SamplingMPC
 from .predictors import LearnedPredictor, PlantPredictor
 
@@ -35,7 +37,7 @@ def resolved_rate_weight(name: str, rate_weight: float | None) -> float:
 
 def make_controller(
     name: str,
-    plant: Plant,
+    nominal: Plant,
     model,
     limits: Limits,
     *,
@@ -46,21 +48,33 @@ def make_controller(
     error_scale: Sequence[float] | None,
     propagation: str,
     seed: int,
+    truth: Plant | None = None,
+    scenario=None,
+    pid_omega: float | None = None,
+    pid_kd: float | None = None,
 ) -> Controller:
-    """Controller ``name`` on ``plant`` (the truth of an oracle; the gains of a baseline) or on the
-    online-learned ``model``."""
+    """Controller ``name``, given what its class says it may know: an oracle plans on ``truth`` (the
+    simulated vehicle) under ``scenario``; a nominal-model MPC on ``nominal``, the calibrated plant; a
+    learned one on ``model``; PID and LQR take their gains from ``nominal``. ``truth`` defaults to
+    ``nominal`` (the simulated vehicle is the calibrated one)."""
     cls: Any = CONTROLLERS.get(name)  # a ControllerFacts class; constructors differ by kind
     if cls.model is None:
-        return cls(plant, limits)
+        if issubclass(cls, PID):
+            gains = {k: v for k, v in (("omega", pid_omega), ("kd", pid_kd)) if v is not None}
+            return cls(nominal, limits, **gains)
+        return cls(nominal, limits)
     scale = resolved_error_scale(name, error_scale)
     w = Weights.from_scales(scale, rd=resolved_rate_weight(name, rate_weight), beta=beta)
+    pred: LearnedPredictor | PlantPredictor
     if cls.model == "learned":
         if model is None:
             raise ValueError(f"controller {name!r} plans on a learned model; none was given")
-        pred: LearnedPredictor | PlantPredictor = LearnedPredictor(model, plant.dt)
+        pred = LearnedPredictor(model, nominal.dt)
+    elif cls.model == "truth":
+        pred = PlantPredictor(nominal if truth is None else truth, scenario, truth=True)
     else:
-        pred = PlantPredictor(plant)
-    kw: dict = dict(horizon=horizon, weights=w, seed=seed)
+        pred = PlantPredictor(nominal, None, truth=False)
+    kw: dict[str, Any] = dict(horizon=horizon, weights=w, seed=seed)
     if issubclass(cls, SamplingMPC):
         kw.update(samples=samples, propagation=propagation, error_scale=np.asarray(scale, dtype=np.float32))
     return cls(pred, limits, **kw)

@@ -22,26 +22,13 @@ import torch
 
 from .base import CONTROLLERS, ControlInfo, ControllerFacts, Limits, ModelKind, Weights
 from .disturbance import OffsetFree
-from .predictors import rollout
+from .predictors import jacobians, rollout  # noqa: F401  (jacobians: the learned linearisation)
 
 STATE_BOUND = np.array([0.6, 0.5, 1.2])  # |u|, |v| [m/s], |r| [rad/s]: softened
 
 
 class SolverFailure(RuntimeError):
     """The QP solver did not return a solution."""
-
-
-def jacobians(predictor, X: torch.Tensor, U: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """F [H, 3], dF/dx [H, 3, 3], dF/du [H, 3, 3] of the predictor's mean at the rows (X [H, 3], U [H, 3])."""
-    xu = torch.cat([X, U], -1).detach()
-
-    def f(row):
-        return predictor.accel_mean(row.unsqueeze(0))[0]
-
-    J = torch.func.vmap(torch.func.jacrev(f))(xu)  # [H, 3, 6]
-    with torch.no_grad():
-        F = predictor.accel_mean(xu)
-    return F, J[:, :, :3], J[:, :, 3:]
 
 
 @CONTROLLERS.register("linear")
@@ -73,13 +60,14 @@ class LinearMPC(ControllerFacts):
         self.disturbance = OffsetFree(offset_free, self.dt)
         self.scale = np.maximum(np.abs(limits.n_min), np.abs(limits.n_max))
         H = self.H
-        X = ca.SX.sym("X", 3, H)
+        nx = self.nx = int(predictor.nx)  # 3: (u, v, r); a plant model adds the thruster speeds (their lag)
+        X = ca.SX.sym("X", nx, H)
         U = ca.SX.sym("U", 3, H)
         S = ca.SX.sym("S", 3, H)
-        x0 = ca.SX.sym("x0", 3)
-        A = ca.SX.sym("A", 9, H)
-        B = ca.SX.sym("B", 9, H)
-        c = ca.SX.sym("c", 3, H)
+        x0 = ca.SX.sym("x0", nx)
+        A = ca.SX.sym("A", nx * nx, H)
+        B = ca.SX.sym("B", nx * 3, H)
+        c = ca.SX.sym("c", nx, H)
         R = ca.SX.sym("ref", 3, H)
         up = ca.SX.sym("uprev", 3)
         q = ca.DM(weights.q)
@@ -88,10 +76,10 @@ class LinearMPC(ControllerFacts):
         g = []
         prev_x, prev_u = x0, up
         for k in range(H):
-            Ak = ca.reshape(A[:, k], 3, 3)
-            Bk = ca.reshape(B[:, k], 3, 3)
+            Ak = ca.reshape(A[:, k], nx, nx)
+            Bk = ca.reshape(B[:, k], nx, 3)
             g.append(X[:, k] - (Ak @ prev_x + Bk @ U[:, k] + c[:, k]))
-            e = X[:, k] - R[:, k]
+            e = X[:3, k] - R[:, k]
             f += (
                 ca.sumsqr(ca.sqrt(q) * e)
                 + weights.r * ca.sumsqr(U[:, k] / sc)
@@ -99,8 +87,8 @@ class LinearMPC(ControllerFacts):
             )
             f += 1e4 * ca.sumsqr(S[:, k]) + 1e2 * ca.sum1(S[:, k])
             g.append(U[:, k] - prev_u)  # rate
-            g.append(X[:, k] - S[:, k])  # <= bound
-            g.append(X[:, k] + S[:, k])  # >= -bound
+            g.append(X[:3, k] - S[:, k])  # <= bound
+            g.append(X[:3, k] + S[:, k])  # >= -bound
             prev_x, prev_u = X[:, k], U[:, k]
         w = ca.veccat(X, U, S)
         p = ca.veccat(x0, A, B, c, R, up)
@@ -112,12 +100,12 @@ class LinearMPC(ControllerFacts):
         )
         n = 3 * H
         inf = np.inf
-        self.lbx = np.concatenate([np.full(n, -inf), np.tile(limits.n_min, H), np.zeros(n)])
-        self.ubx = np.concatenate([np.full(n, inf), np.tile(limits.n_max, H), np.full(n, inf)])
+        self.lbx = np.concatenate([np.full(nx * H, -inf), np.tile(limits.n_min, H), np.zeros(n)])
+        self.ubx = np.concatenate([np.full(nx * H, inf), np.tile(limits.n_max, H), np.full(n, inf)])
         lbg, ubg = [], []
         for _ in range(H):
-            lbg += [np.zeros(3), -limits.rate, np.full(3, -inf), -STATE_BOUND]
-            ubg += [np.zeros(3), limits.rate, STATE_BOUND, np.full(3, inf)]
+            lbg += [np.zeros(nx), -limits.rate, np.full(3, -inf), -STATE_BOUND]
+            ubg += [np.zeros(nx), limits.rate, STATE_BOUND, np.full(3, inf)]
         self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
         self.reset()
 
@@ -127,23 +115,17 @@ class LinearMPC(ControllerFacts):
         self.disturbance.reset()
         self._w0: np.ndarray | None = None
 
+    def observe(self, t: float, state, applied: np.ndarray) -> None:
+        self.predictor.observe(t, state, applied)
+
     @property
     def bias(self):  # np.ndarray | None
         """The disturbance added to every predicted step (None: offset-free off)."""
         return self.disturbance.bias if self.disturbance.active else None
 
     def linearise(self, x0: np.ndarray, plan: np.ndarray):
-        """A [H, 3, 3], B [H, 3, 3], c [H, 3] along the rollout of ``plan`` from x0."""
-        U = torch.as_tensor(plan, dtype=torch.float32)
-        with torch.no_grad():  # [H, 3] the states at which each step starts
-            Xbar = rollout(self.predictor, x0, U.unsqueeze(0)).mean(0)[0, :-1]
-        Ft, Jxt, Jut = jacobians(self.predictor, Xbar, U)
-        F, Jx, Ju = Ft.double().numpy(), Jxt.double().numpy(), Jut.double().numpy()
-        Xb, Ub = Xbar.double().numpy(), plan
-        A = np.eye(3) + self.dt * Jx
-        B = self.dt * Ju
-        c = self.dt * (F - np.einsum("hij,hj->hi", Jx, Xb) - np.einsum("hij,hj->hi", Ju, Ub) + self.disturbance.bias)
-        return A, B, c
+        """A [H, nx, nx], B [H, nx, 3], c [H, nx] along the rollout of ``plan`` from x0 (the predictor's)."""
+        return self.predictor.linearise(x0, plan, self.disturbance.bias)
 
     def act(self, state: np.ndarray, reference: np.ndarray, t: float = 0.0) -> tuple[np.ndarray, ControlInfo]:
         t0 = time.perf_counter()
@@ -153,12 +135,13 @@ class LinearMPC(ControllerFacts):
         plan = np.clip(self.plan, self.limits.n_min, self.limits.n_max)
         for _ in range(self.iterations):
             A, B, c = self.linearise(x0, plan)
+            nx = self.nx
             # CasADi reshapes column-major: A[:, k] holds A_k flattened by columns
             p = np.concatenate(
                 [
-                    x0,
-                    A.transpose(0, 2, 1).reshape(self.H, 9).T.ravel(order="F"),
-                    B.transpose(0, 2, 1).reshape(self.H, 9).T.ravel(order="F"),
+                    self.predictor.initial(x0),
+                    A.transpose(0, 2, 1).reshape(self.H, nx * nx).T.ravel(order="F"),
+                    B.transpose(0, 2, 1).reshape(self.H, nx * 3).T.ravel(order="F"),
                     c.T.ravel(order="F"),
                     ref.T.ravel(order="F"),
                     self.prev,
@@ -171,9 +154,9 @@ class LinearMPC(ControllerFacts):
             w = np.asarray(sol["x"]).ravel()
             if not stats.get("success", False) or not np.all(np.isfinite(w)):
                 raise SolverFailure(f"QP solver: {stats.get('return_status', 'failed')}")
-            n = 3 * self.H
-            Xs = w[:n].reshape(self.H, 3)
-            plan = w[n : 2 * n].reshape(self.H, 3)
+            n = nx * self.H
+            Xs = w[:n].reshape(self.H, nx)[:, :3]
+            plan = w[n : n + 3 * self.H].reshape(self.H, 3)
             self._w0 = w
         cmd = self.limits.clip(plan[0], self.prev)
         self.prev = cmd
@@ -199,6 +182,14 @@ class LinearMPC(ControllerFacts):
 
 @CONTROLLERS.register("oracle-linear")
 class OracleLinear(LinearMPC):
-    """The linear MPC on the simulator's own model: the best the QP planner can do."""
+    """The linear MPC on the simulator's own model (its one-period map with the thruster lag as three
+    more states, linearised along the plan under the scenario's conditions): the best the QP can do."""
 
     model = "truth"
+
+
+@CONTROLLERS.register("nominal-linear")
+class NominalLinear(LinearMPC):
+    """The linear MPC on the calibrated nominal plant (nominal conditions, its own lag estimate)."""
+
+    model = "nominal"

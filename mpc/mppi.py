@@ -72,6 +72,9 @@ class SamplingMPC(ControllerFacts):
         self.gen.manual_seed(self.seed)
         self.disturbance.reset()
 
+    def observe(self, t: float, state, applied: np.ndarray) -> None:
+        self.predictor.observe(t, state, applied)
+
     @property
     def bias(self):  # torch.Tensor | None
         """The disturbance added to every predicted step (None: offset-free off)."""
@@ -212,6 +215,29 @@ class CEM(SamplingMPC):
 
 @CONTROLLERS.register("oracle")
 class OracleMPPI(MPPI):
-    """MPPI on the simulator's own model: the best the sampling planner can do."""
+    """MPPI on the simulator's own model (its plant, thruster lag, sub-steps and the scenario's
+    conditions): the best the sampling planner can do."""
 
     model = "truth"
+
+
+@CONTROLLERS.register("nominal")
+class NominalMPPI(MPPI):
+    """MPPI on the calibrated nominal plant, never told of a fault, a current, a payload or another
+    vehicle: what a practitioner without online learning would run."""
+
+    model = "nominal"
+
+
+@CONTROLLERS.register("oracle-cem")
+class OracleCEM(CEM):
+    """CEM on the simulator's own model."""
+
+    model = "truth"
+
+
+@CONTROLLERS.register("nominal-cem")
+class NominalCEM(CEM):
+    """CEM on the calibrated nominal plant."""
+
+    model = "nominal"

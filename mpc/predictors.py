@@ -1,8 +1,18 @@
-"""What a planner rolls out: the learned model (every member, or one per sample) or the true plant.
+"""What a planner rolls out: the learned model (every member, or one per sample) or a plant model.
 
 A predictor maps states x [C, K, 3] and commands u [K, 3] to next states [C, K, 3], C copies of
-each of K samples: the ensemble's members (or dropout / flipout passes), or 1 for the plant. Rolled
-out over a horizon in torch, float32, one batched model call per step.
+each of K samples: the ensemble's members (or dropout / flipout passes), or 1 for a plant. Rolled
+out over a horizon in torch, float32, one batched model call per step. For the linear MPC a
+predictor also linearises its one-period map along a plan (``linearise``), with ``nx`` states.
+
+The plant models (``PlantPredictor``) are what the oracle and nominal rows plan on:
+
+- ``truth=True`` (an oracle): the simulator's own plant (its parameters, its thruster lag and RK4
+  sub-steps) under the scenario's conditions at each step of the horizon (faults, current, payload),
+  from the true thruster speeds and heading, which the loop hands over before each plan (``observe``);
+- ``truth=False`` (the nominal-model MPC): the calibrated nominal plant under nominal conditions,
+  never told of a fault, a current, a payload or another vehicle; the thruster speeds it starts from
+  are its own estimate, the commands it applied run through its own lag model.
 """
 
 from __future__ import annotations
@@ -11,12 +21,27 @@ import numpy as np
 import torch
 
 from dynamics.learned.models import DenseParams
-from dynamics.plant.equations import Plant
+from dynamics.plant.equations import NOMINAL, Conditions, Plant
+
+
+def jacobians(predictor, X: torch.Tensor, U: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """F [H, 3], dF/dx [H, 3, 3], dF/du [H, 3, 3] of the predictor's mean at the rows (X [H, 3], U [H, 3])."""
+    xu = torch.cat([X, U], -1).detach()
+
+    def f(row):
+        return predictor.accel_mean(row.unsqueeze(0))[0]
+
+    J = torch.func.vmap(torch.func.jacrev(f))(xu)  # [H, 3, 6]
+    with torch.no_grad():
+        F = predictor.accel_mean(xu)
+    return F, J[:, :, :3], J[:, :, 3:]
 
 
 class LearnedPredictor:
     """nu_{k+1} = nu_k + dt * F(nu_k, n_k) with F the online-learned model, each copy on its own
     trajectory (``copies`` = E for the ensemble)."""
+
+    nx = 3  # the linear MPC's state: (u, v, r)
 
     def __init__(self, model, dt: float) -> None:
         self.model = model
@@ -30,6 +55,9 @@ class LearnedPredictor:
     def ready(self) -> bool:
         return bool(self.model.fitted)
 
+    def observe(self, t: float, state, applied: np.ndarray) -> None:
+        """The loop's hook before each plan: a learned model knows nothing the measurements do not say."""
+
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """x [C, K, 3], u [K, 3] or [C, K, 3] -> [C, K, 3]."""
         if u.dim() == 2:
@@ -41,28 +69,118 @@ class LearnedPredictor:
         c = self.copies
         return self.model.torch_forward(xu.unsqueeze(0).expand(c, -1, -1)).mean(0)
 
+    def initial(self, x0: np.ndarray) -> np.ndarray:
+        return np.asarray(x0, dtype=float)
+
+    def linearise(self, x0: np.ndarray, plan: np.ndarray, bias: np.ndarray):
+        """A [H, 3, 3], B [H, 3, 3], c [H, 3] of the ensemble mean's Euler step along the rollout of
+        ``plan`` [H, 3] from x0: A_k = I + dt dF/dx, B_k = dt dF/du, c_k = dt (F - F_x x - F_u u + bias)
+        (the Jacobians of all H points from one batched torch call)."""
+        U = torch.as_tensor(plan, dtype=torch.float32)
+        with torch.no_grad():  # [H, 3] the states at which each step starts
+            Xbar = rollout(self, x0, U.unsqueeze(0)).mean(0)[0, :-1]
+        Ft, Jxt, Jut = jacobians(self, Xbar, U)
+        F, Jx, Ju = Ft.double().numpy(), Jxt.double().numpy(), Jut.double().numpy()
+        Xb, Ub = Xbar.double().numpy(), plan
+        A = np.eye(3) + self.dt * Jx
+        B = self.dt * Ju
+        c = self.dt * (F - np.einsum("hij,hj->hi", Jx, Xb) - np.einsum("hij,hj->hi", Ju, Ub) + bias)
+        return A, B, c
+
+
+# central-difference steps of the plant's linearisation: velocities, thruster speeds, commands
+_EPS = np.array([1e-6, 1e-6, 1e-6, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4])
+
 
 class PlantPredictor:
-    """The true plant's nominal dynamics (one RK4 step per control period): the oracle's model."""
+    """A plant as the planner's model: the simulator's truth (an oracle) or the nominal plant (see the
+    module docstring). ``scenario`` gives the conditions over the horizon (None: nominal)."""
 
     copies = 1
     ready = True
+    nx = 6  # the linear MPC's state: (u, v, r) and the actual thruster speeds (the lag carries them over)
 
-    def __init__(self, plant: Plant, substeps: int = 1) -> None:
-        self.plant = plant
+    def __init__(self, plant: Plant, scenario=None, truth: bool = False) -> None:
+        self.plant, self.scenario, self.truth = plant, scenario, bool(truth)
         self.dt = plant.dt
-        self.substeps = substeps
+        self.t = 0.0
+        self.n = np.zeros(3)  # the thruster speeds at the start of the coming period
+        self.psi = 0.0  # the heading (a current's direction in the body frame depends on it)
 
-    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        if u.dim() == 2:
-            u = u.unsqueeze(0).expand(x.shape[0], -1, -1)
-        h = self.dt / self.substeps
-        for _ in range(self.substeps):
-            x, _ = self.plant.rk4(x, u, h)
-        return x
+    def observe(self, t: float, state, applied: np.ndarray) -> None:
+        """Before each plan: the oracle reads the true thruster speeds and heading; the nominal model
+        runs the command applied over the last period through its own lag model."""
+        if self.truth:
+            self.n, self.psi = np.asarray(state.n[0], dtype=float).copy(), float(state.pose[0, 2])
+        elif t > 0:
+            h = self.dt / self.plant.substeps
+            n = self.n[None]
+            for _ in range(self.plant.substeps):
+                n = self.plant.thruster_update(n, np.asarray(applied, dtype=float)[None], h)
+            self.n = n[0]
+        self.t = float(t)
 
-    def accel_mean(self, xu: torch.Tensor) -> torch.Tensor:
-        return self.plant.accel(xu[:, :3], xu[:, 3:])
+    def conditions(self, H: int) -> list[Conditions]:
+        """The conditions of the H coming periods (what the model assumes about them)."""
+        if self.scenario is None:
+            return [NOMINAL] * H
+        return [self.scenario.conditions(self.t + k * self.dt) for k in range(H)]
+
+    def initial(self, x0: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.asarray(x0, dtype=float), self.n])
+
+    def rollout(self, x0, U: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+        """States [1, K, H + 1, 3] from x0 [3] under command sequences U [K, H, 3] (torch, U's dtype)."""
+        K, H, _ = U.shape
+        f = lambda a: torch.as_tensor(np.asarray(a, dtype=float), dtype=U.dtype)  # noqa: E731
+        nu = (x0.to(U.dtype) if isinstance(x0, torch.Tensor) else f(x0)).reshape(1, 3).expand(K, 3)
+        n = f(self.n).reshape(1, 3).expand(K, 3)
+        psi = torch.full((K,), self.psi, dtype=U.dtype)
+        out = [nu]
+        for k, cond in enumerate(self.conditions(H)):
+            nu, n, psi = self.plant.period(nu, n, psi, U[:, k], cond)
+            if bias is not None:
+                nu = nu + self.dt * bias
+            out.append(nu)
+        return torch.stack(out, 1).unsqueeze(0)
+
+    def linearise(self, x0: np.ndarray, plan: np.ndarray, bias: np.ndarray):
+        """z_{k+1} = A_k z_k + B_k u_k + c_k with z = (nu, n) [6]: the one-period map (RK4 sub-steps,
+        lag, the conditions of that period) by central differences along the rollout of ``plan`` from
+        (x0, n, psi), in float64: A [H, 6, 6], B [H, 6, 3], c [H, 6]."""
+        plan = np.asarray(plan, dtype=float)
+        H = len(plan)
+        conds = self.conditions(H)
+        Z = np.zeros((H + 1, 6))
+        psi = np.zeros(H + 1)
+        Z[0], psi[0] = self.initial(x0), self.psi
+        drift = self.dt * np.asarray(bias, dtype=float)
+        for k in range(H):
+            nu, n, p = self.plant.period(Z[k, None, :3], Z[k, None, 3:], psi[k : k + 1], plan[k : k + 1], conds[k])
+            Z[k + 1, :3], Z[k + 1, 3:], psi[k + 1] = nu[0] + drift, n[0], p[0]
+        # one batch per distinct condition: +-eps along each of the 9 inputs at every step's point
+        A, B, c = np.zeros((H, 6, 6)), np.zeros((H, 6, 3)), np.zeros((H, 6))
+        delta = np.concatenate([np.diag(_EPS), -np.diag(_EPS)])  # [18, 9]
+        groups: dict[int, list[int]] = {}
+        for k, cond in enumerate(conds):
+            first = next((j for j in groups if _same(conds[j], cond)), k)
+            groups.setdefault(first, []).append(k)
+        for ks in groups.values():
+            base = np.concatenate([Z[ks], plan[ks]], 1)  # [m, 9]
+            pts = (base[:, None, :] + delta[None]).reshape(-1, 9)  # [m * 18, 9]
+            nu, n, _ = self.plant.period(pts[:, :3], pts[:, 3:6], np.repeat(psi[ks], 18), pts[:, 6:], conds[ks[0]])
+            out = np.concatenate([nu, n], 1).reshape(len(ks), 18, 6)
+            J = (out[:, :9] - out[:, 9:]) / (2 * _EPS)[None, :, None]  # [m, 9, 6]: d out / d input
+            for i, k in enumerate(ks):
+                A[k], B[k] = J[i, :6].T, J[i, 6:].T
+                c[k] = Z[k + 1] - A[k] @ Z[k] - B[k] @ plan[k]
+        return A, B, c
+
+
+def _same(a: Conditions, b: Conditions) -> bool:
+    return a is b or all(
+        np.array_equal(getattr(a, f), getattr(b, f)) for f in ("efficiency", "stuck", "dM", "current", "tau_extra")
+    )
 
 
 def fused_rollout(
@@ -106,6 +224,8 @@ def rollout(
 ) -> torch.Tensor:
     """States [C, K, H + 1, 3] from x0 [3] under command sequences U [K, H, 3]; ``bias`` [3] is an
     acceleration added at every step (the offset-free MPC's disturbance estimate)."""
+    if isinstance(predictor, PlantPredictor):
+        return predictor.rollout(x0, U, bias)
     C = predictor.copies if copies is None else copies
     if isinstance(predictor, LearnedPredictor) and copies is None:
         params = predictor.model.dense_params()

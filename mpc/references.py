@@ -127,6 +127,68 @@ def random_smooth(duration: float = 300.0, seed: int = 0) -> Reference:
     return Reference(t, vals, "random-smooth")
 
 
+@REFERENCES.register("zigzag")
+def zigzag(duration: float = 300.0, seed: int = 0, period: float = 30.0) -> Reference:
+    """Surge at 0.15 m/s with the yaw rate switching between +0.15 and -0.15 rad/s every half
+    ``period`` and a 0.04 m/s sway set point that switches with it (a heading zigzag with crabbing),
+    smoothed over 1 s; the first switch at a seeded phase."""
+    rng = np.random.default_rng([seed, 13])
+    t = _grid(duration)
+    phase = rng.uniform(0, period)
+    sign = np.where(((t + phase) // (period / 2)) % 2 == 0, 1.0, -1.0)
+    vals = np.stack([np.full_like(t, 0.15), 0.04 * sign, 0.15 * sign], 1)
+    vals[t < 5.0] *= (t[t < 5.0] / 5.0)[:, None]
+    return Reference(t, _smooth(vals, t, 1.0), "zigzag")
+
+
+@REFERENCES.register("figure-eight")
+def figure_eight(duration: float = 300.0, seed: int = 0, period: float = 60.0) -> Reference:
+    """A figure eight: surge 0.12 + 0.04 cos(4 pi t / T), yaw rate 0.3 sin(2 pi t / T), sway 0.03 cos(2 pi t / T)
+    (the turn direction reverses every half period), a seeded phase."""
+    rng = np.random.default_rng([seed, 14])
+    t = _grid(duration)
+    w = 2 * np.pi / period
+    ph = rng.uniform(0, 2 * np.pi)
+    vals = np.stack([0.12 + 0.04 * np.cos(2 * w * t + 2 * ph), 0.03 * np.cos(w * t + ph), 0.3 * np.sin(w * t + ph)], 1)
+    ramp = np.clip(t / 5.0, 0, 1)[:, None]
+    return Reference(t, vals * ramp, "figure-eight")
+
+
+@REFERENCES.register("sprint")
+def sprint(duration: float = 300.0, seed: int = 0, hold: float = 20.0) -> Reference:
+    """Surge set points drawn from {-0.05, 0.05, 0.15, 0.25, 0.3} m/s, a new one every ``hold`` s, with
+    small sway and yaw-rate set points (|v| <= 0.03 m/s, |r| <= 0.08 rad/s), smoothed over 1.5 s: hard
+    accelerations and stops."""
+    rng = np.random.default_rng([seed, 15])
+    t = _grid(duration)
+    k = (t // hold).astype(int)
+    n = k.max() + 1
+    levels = np.stack(
+        [rng.choice([-0.05, 0.05, 0.15, 0.25, 0.3], n), rng.uniform(-0.03, 0.03, n), rng.uniform(-0.08, 0.08, n)], 1
+    )
+    levels[0] = 0.0
+    return Reference(t, _smooth(levels[k], t, 1.5), "sprint")
+
+
+def from_log(path: str | Path | None, duration: float, seed: int = 0, dt: float = 0.252) -> Reference:
+    """The real log's recorded velocities as set points (the closed loop on replayed data): a window of
+    ``duration`` s starting at a seeded row, smoothed over 1 s (the log's velocities are measured),
+    from rest over the first 5 s."""
+    from dynamics.data import load_csv
+
+    cols = load_csv(path, ("u", "v", "r"))
+    vals = np.stack([cols["u"], cols["v"], cols["r"]], 1)
+    rows = int(np.ceil(duration / dt)) + 1
+    if rows >= len(vals):
+        raise DataError(f"{path}: {len(vals)} rows, a {duration:g} s reference needs {rows}")
+    start = int(np.random.default_rng([seed, 16]).integers(0, len(vals) - rows))
+    t = dt * np.arange(rows)
+    w = vals[start : start + rows].copy()
+    w = _smooth(w, t, 1.0)
+    w[t < 5.0] *= (t[t < 5.0] / 5.0)[:, None]
+    return Reference(t, w, f"dagon[{start}:{start + rows}]")
+
+
 def from_csv(path: str | Path, dt: float = 0.252) -> Reference:
     """Columns u, v, r (others ignored); times from a ``t`` column, else rows ``dt`` apart."""
     cols = load_csv(path, ("u", "v", "r"))
@@ -142,10 +204,15 @@ def from_csv(path: str | Path, dt: float = 0.252) -> Reference:
     return Reference(t - t[0], vals, Path(path).name)
 
 
-def make_reference(spec: str, duration: float = 300.0, seed: int = 0, dt: float = 0.252) -> Reference:
-    """A built-in reference by name, or a CSV file's u, v, r."""
+def make_reference(
+    spec: str, duration: float = 300.0, seed: int = 0, dt: float = 0.252, data: str | Path | None = None
+) -> Reference:
+    """A built-in reference by name, ``dagon`` (the real log's recorded velocities, from ``data`` or
+    $AUV_DAGON_CSV), or a CSV file's u, v, r."""
+    if spec.lower() == "dagon":
+        return from_log(data, duration, seed, dt)
     if spec.lower() in REFERENCES.names():
         return REFERENCES.create(spec.lower(), duration=duration, seed=seed)
     if not Path(spec).is_file():
-        raise DataError(f"unknown reference {spec!r} (known: {', '.join(REFERENCES.names())}; or a CSV file)")
+        raise DataError(f"unknown reference {spec!r} (known: {', '.join(REFERENCES.names())}, dagon; or a CSV file)")
     return from_csv(spec, dt)

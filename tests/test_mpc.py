@@ -67,13 +67,53 @@ def test_sampling_mpc_lowers_the_cost_against_a_zero_plan_and_respects_limits(pl
     assert info.predicted.shape == (11, 3) and info.uncertainty.shape == (10,)
 
 
-def test_oracle_rollout_matches_the_plant(plant):
-    U = torch.full((2, 5, 3), 4.0, dtype=torch.float64)
-    traj = rollout(PlantPredictor(plant), torch.zeros(3, dtype=torch.float64), U)
-    nu = np.zeros((1, 3))
-    for _ in range(5):
-        nu, _ = plant.rk4(nu, np.full((1, 3), 4.0), plant.dt)
-    np.testing.assert_allclose(traj[0, 0, -1].numpy(), nu[0], rtol=1e-10)
+@pytest.mark.parametrize("scenario", ["nominal", "thruster-failure+current", "payload"])
+def test_the_oracle_rolls_out_exactly_what_the_simulator_does(plant, scenario):
+    """The oracle's model is the simulator's: its thruster lag, its sub-steps, the scenario's
+    conditions at each step of the horizon, from the true thruster speeds and heading."""
+    from dynamics.plant import scenarios
+    from dynamics.plant.equations import PlantState
+
+    scen = scenarios.load(scenario)
+    rng = np.random.default_rng(1)
+    U = rng.uniform(-10, 10, (3, 12, 3))
+    state = PlantState(np.array([[0.1, 0.03, -0.1]]), np.array([[2.0, -4.0, 6.0]]), np.array([[0.0, 0.0, 0.7]]))
+    t0 = 148.0  # the faults and the payload come at 150 s, inside the horizon
+    pred = PlantPredictor(plant, scen, truth=True)
+    pred.observe(t0, state, np.zeros(3))
+    traj = rollout(pred, torch.tensor(state.nu[0]), torch.tensor(U))  # float64
+    for i in range(3):
+        s = PlantState(np.repeat(state.nu, 2, 0), np.repeat(state.n, 2, 0), np.repeat(state.pose, 2, 0))
+        for k in range(12):
+            s = plant.step(s, np.repeat(U[i, k][None], 2, 0), scen.conditions(t0 + k * plant.dt))
+            np.testing.assert_allclose(traj[0, i, k + 1].numpy(), s.nu[0], rtol=1e-9, atol=1e-12)
+    # the nominal model is never told: under the fault its prediction differs, before it they agree
+    nominal = PlantPredictor(plant, None, truth=False)
+    nominal.n = state.n[0].copy()
+    traj_n = rollout(nominal, torch.tensor(state.nu[0]), torch.tensor(U))
+    np.testing.assert_allclose(
+        traj_n[0, :, : 12 if scenario == "nominal" else 1], traj[0, :, : 12 if scenario == "nominal" else 1]
+    )
+    if scenario != "nominal":
+        assert (traj_n[0, :, -1] - traj[0, :, -1]).abs().max() > 1e-3
+
+
+def test_the_oracle_linearisation_is_the_simulators_one_period_map(plant):
+    """z' = A z + B u + c (z: velocities and thruster speeds) against the simulator's period map."""
+    from dynamics.plant import scenarios
+    from dynamics.plant.equations import PlantState
+
+    pred = PlantPredictor(plant.__class__(plant.params.with_thrusters(tau=0.4)), scenarios.load("current"), truth=True)
+    state = PlantState(np.array([[0.15, 0.0, 0.05]]), np.array([[3.0, 3.0, -2.0]]), np.array([[0.0, 0.0, 0.3]]))
+    pred.observe(20.0, state, np.zeros(3))
+    plan = np.tile([6.0, 5.0, -3.0], (8, 1))
+    A, B, c = pred.linearise(state.nu[0], plan, np.zeros(3))
+    z = pred.initial(state.nu[0])
+    du = np.array([0.05, -0.03, 0.02])  # a small change of the first command
+    z1 = A[0] @ z + B[0] @ (plan[0] + du) + c[0]
+    nu, n, _ = pred.plant.period(state.nu, state.n, np.array([0.3]), (plan[0] + du)[None], pred.conditions(1)[0])
+    np.testing.assert_allclose(z1, np.concatenate([nu[0], n[0]]), rtol=1e-5, atol=1e-7)
+    assert np.abs(A[0][3:, 3:]).max() > 0.1  # a slow lag carries the thruster speeds into the next period
 
 
 def test_references_are_reachable_and_windowed(plant):
@@ -146,6 +186,9 @@ def test_injected_solver_failure_falls_back_and_is_counted():
         @property
         def bias(self):
             return self.inner.bias
+
+        def observe(self, t, state, applied):
+            self.inner.observe(t, state, applied)
 
         def reset(self):
             self.inner.reset()
@@ -312,9 +355,18 @@ class LinearPredictor:
 
     copies = 1
     ready = True
+    nx = 3
 
     def __init__(self, A, B, dt):
         self.A, self.B, self.dt = torch.tensor(A, dtype=torch.float32), torch.tensor(B, dtype=torch.float32), dt
+
+    def initial(self, x0):
+        return np.asarray(x0, dtype=float)
+
+    def linearise(self, x0, plan, bias):
+        H = len(plan)
+        A, B = np.eye(3) + self.dt * self.A.double().numpy(), self.dt * self.B.double().numpy()
+        return np.repeat(A[None], H, 0), np.repeat(B[None], H, 0), np.repeat(self.dt * np.asarray(bias)[None], H, 0)
 
     def accel_mean(self, xu):
         return xu[:, :3] @ self.A.T + xu[:, 3:] @ self.B.T

@@ -291,7 +291,10 @@ class Plant:
 
     # -- thrusters ----------------------------------------------------------------------------------
     def thruster_update(self, n, cmd, h: float, cond: Conditions = NOMINAL):
-        """Actual speeds [N, 3] after h seconds: lag toward the saturated command, rate limit, stuck."""
+        """Actual speeds [N, 3] after h seconds: lag toward the saturated command, rate limit, stuck
+        (numpy, or torch tensors: the oracle's rollouts)."""
+        if isinstance(n, torch.Tensor):
+            return self._thruster_update_torch(n, cmd, h, cond)
         target = np.clip(cmd, self.n_min, self.n_max)
         with np.errstate(divide="ignore", over="ignore"):
             alpha = np.where(self.tau_lag > 0, -np.expm1(-h / np.where(self.tau_lag > 0, self.tau_lag, 1.0)), 1.0)
@@ -300,6 +303,112 @@ class Plant:
         step = np.clip(step, -lim, lim)
         out = np.clip(n + step, self.n_min, self.n_max)
         return np.where(cond.stuck, 0.0, out)
+
+    def _lag_alpha(self, h: float) -> np.ndarray:
+        """[3] the share of the gap to the command that the lag closes in h seconds."""
+        with np.errstate(divide="ignore", over="ignore"):
+            return np.where(self.tau_lag > 0, -np.expm1(-h / np.where(self.tau_lag > 0, self.tau_lag, 1.0)), 1.0)
+
+    def _thruster_update_torch(self, n, cmd, h: float, cond: Conditions):
+        key = ("thr", float(h), n.dtype, n.device)
+        if key not in self._torch:
+            f = lambda a: torch.as_tensor(np.asarray(a, dtype=float), dtype=n.dtype, device=n.device)  # noqa: E731
+            self._torch[key] = (f(self.n_min), f(self.n_max), f(self._lag_alpha(h)), f(self.rate_limit * h))
+        lo, hi, alpha, lim = self._torch[key]
+        target = torch.maximum(torch.minimum(cmd, hi), lo)
+        step = alpha * (target - n)
+        if torch.isfinite(lim).any():
+            step = torch.maximum(torch.minimum(step, lim), -lim)
+        out = torch.maximum(torch.minimum(n + step, hi), lo)
+        if np.any(cond.stuck):
+            out = torch.where(torch.as_tensor(cond.stuck, device=n.device), torch.zeros_like(out), out)
+        return out
+
+    def _folded(self, cond: Conditions, like):
+        """The equations of ``accel`` folded for fast batched evaluation under ``cond``:
+        nu_dot = T + (nu (x) nu) Q + nu D1 + (|nu| nu) D2, with T = (g(n) B^T + bias + tau_extra) M^-T.
+        Coriolis and lift are bilinear in nu (Q [9, 3] from polarisation of ``forces``), damping is
+        linear plus quadratic. In the caller's array type; cached per mass (payload) and type."""
+        xp = _xp(like)
+        key = ("fold", cond.dM.tobytes(), like.dtype if xp is torch else "np")
+        if key not in self._torch:
+            Mfull = self.params.M + cond.dM
+            Minv = np.linalg.inv(Mfull)
+            zero = {**self._np, "d_lin": np.zeros(3), "d_quad": np.zeros(3)}
+            saved, self._np = self._np, zero
+            try:
+                f = lambda x: self.forces(np.asarray(x, dtype=float)[None], Mfull)[0]  # noqa: E731
+                Q = np.zeros((3, 3, 3))
+                eye = np.eye(3)
+                for a in range(3):
+                    for b in range(3):
+                        Q[a, b] = 0.5 * (f(eye[a] + eye[b]) - f(eye[a]) - f(eye[b])) if a != b else f(eye[a])
+            finally:
+                self._np = saved
+            mats: tuple = (
+                Q.reshape(9, 3) @ Minv.T,
+                -np.diag(self._np["d_lin"]) @ Minv.T,
+                -np.diag(self._np["d_quad"]) @ Minv.T,
+                Minv.T,
+                self._np["B"].T,
+            )
+            if xp is torch:
+                mats = tuple(torch.as_tensor(m, dtype=like.dtype) for m in mats)
+            self._torch[key] = mats
+        return self._torch[key]
+
+    def period(self, nu, n, psi, cmd, cond: Conditions = NOMINAL):
+        """One control period (``substeps`` RK4 steps, the thruster lag inside) for a batch: velocities
+        nu [N, 3], actual speeds n [N, 3], headings psi [N] (a current depends on them), commands cmd
+        [N, 3] -> (nu, n, psi) after the period. numpy (float64) or torch: the planners' plant model.
+        The same equations as :meth:`step`, folded (:meth:`_folded`; tests/test_plant.py checks them
+        equal) so that one evaluation is a few batched operations."""
+        xp = _xp(nu)
+        Q, D1, D2, MinvT, BT = self._folded(cond, nu)
+        k = self._c(nu)["k"]
+        eff = (
+            None
+            if np.all(cond.efficiency == 1)
+            else (cond.efficiency if xp is np else torch.as_tensor(cond.efficiency, dtype=nu.dtype))
+        )
+        extra = self._np["bias"] + cond.tau_extra
+        extra_t = (extra if xp is np else torch.as_tensor(extra, dtype=nu.dtype)) if np.any(extra) else None
+        current = bool(np.any(cond.current != 0))
+        Vx, Vy = float(cond.current[0]), float(cond.current[1])
+        m = self.substeps
+        h = self.dt / m
+        K = nu.shape[0]
+
+        def quad(x):
+            outer = (x[:, :, None] * x[:, None, :]).reshape(K, 9)
+            return outer @ Q + x @ D1 + (xp.abs(x) * x) @ D2
+
+        def deriv(x, p, T):
+            if not current:
+                return T + quad(x), x[:, 2]
+            cp, sp = xp.cos(p), xp.sin(p)
+            uc, vc = Vx * cp + Vy * sp, -Vx * sp + Vy * cp
+            xr = x - xp.stack([uc, vc, xp.zeros_like(uc)], -1)
+            r = xr[:, 2]
+            return T + quad(xr) + xp.stack([r * vc, -r * uc, xp.zeros_like(r)], -1), x[:, 2]
+
+        for _ in range(m):
+            n = self.thruster_update(n, cmd, h, cond)
+            na = xp.abs(n)
+            g = xp.where(n >= 0, k[:, 0] * n + k[:, 1] * n * na, k[:, 2] * n + k[:, 3] * n * na)
+            if eff is not None:
+                g = g * eff
+            tau = g @ BT
+            if extra_t is not None:
+                tau = tau + extra_t
+            T = tau @ MinvT
+            k1, q1 = deriv(nu, psi, T)
+            k2, q2 = deriv(nu + 0.5 * h * k1, psi + 0.5 * h * q1, T)
+            k3, q3 = deriv(nu + 0.5 * h * k2, psi + 0.5 * h * q2, T)
+            k4, q4 = deriv(nu + h * k3, psi + h * q3, T)
+            nu = nu + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            psi = psi + h / 6 * (q1 + 2 * q2 + 2 * q3 + q4)
+        return nu, n, psi
 
     # -- integration ------------------------------------------------------------------------------
     def _deriv(self, nu, pose, n, cond):

@@ -196,10 +196,16 @@ class PlantParams:
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> PlantParams:
-        """Read a parameter file; None gives the calibrated Dagon set shipped with the package."""
-        p = DAGON_PARAMS if path is None else Path(path)
+        """Read a parameter file; None gives the calibrated Dagon set shipped with the package, and a
+        shipped variant's name (``heavy``, ``weak-thruster``, ``slow-lag``) that variant."""
+        if path is None:
+            p = DAGON_PARAMS
+        elif str(path) in variant_names() and not Path(path).is_file():
+            p = VARIANT_DIR / f"{path}.toml"
+        else:
+            p = Path(path)
         if not p.is_file():
-            raise ParamError(f"{p}: no such parameter file")
+            raise ParamError(f"{p}: no such parameter file (or variant: {', '.join(variant_names())})")
         return cls.from_toml(p.read_text(), source=str(p))
 
     def summary(self) -> dict:
@@ -208,8 +214,13 @@ class PlantParams:
 
 
 DAGON_PARAMS = Path(__file__).with_name("dagon_params.toml")
+VARIANT_DIR = Path(__file__).with_name("variants")  # the shipped plant variants (simulated vehicles)
+
+
+def variant_names() -> tuple[str, ...]:
+    return tuple(sorted(p.stem for p in VARIANT_DIR.glob("*.toml")))
 
 
 def dagon() -> PlantParams:
-    """The calibrated Dagon plant (``dynamics/dagon_params.toml``)."""
+    """The calibrated Dagon plant (``dynamics/plant/dagon_params.toml``): the nominal model."""
     return PlantParams.load(None)

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -104,6 +104,12 @@ class Scenario:
             dM = np.diag([self.payload.mass, self.payload.mass, self.payload.inertia])
         cur = np.zeros(2) if self.current is None else self.current.at(t)
         return Conditions(efficiency=eff, stuck=stuck, dM=dM, current=cur)
+
+    def at(self, time: float, name: str | None = None) -> Scenario:
+        """The same scenario with every event (faults, the payload) at ``time`` seconds."""
+        faults = tuple(replace(f, time=float(time)) for f in self.faults)
+        payload = None if self.payload is None else replace(self.payload, time=float(time))
+        return replace(self, faults=faults, payload=payload, name=name or f"{self.name}@{time:g}")
 
     @property
     def fault_times(self) -> list[float]:
@@ -246,10 +252,21 @@ def load_one(name_or_path: str) -> dict:
 
 
 def load(spec: str | Scenario = "nominal") -> Scenario:
-    """A scenario from a preset name, a TOML path, or several joined with '+'."""
+    """A scenario from a preset name, a TOML path, or several joined with '+'; ``NAME@T`` moves every
+    event of the scenario (faults, the payload) to T seconds (``thruster-failure@50``)."""
     if isinstance(spec, Scenario):
         return spec
-    names = [s.strip() for s in str(spec).split("+") if s.strip()]
+    text, at = str(spec), None
+    if "@" in text:
+        text, _, when = text.rpartition("@")
+        try:
+            at = float(when)
+        except ValueError:
+            raise ScenarioError(f"scenario {spec!r}: expected NAME@SECONDS, got {when!r} after '@'") from None
+        if not (math.isfinite(at) and at >= 0):
+            raise ScenarioError(f"scenario {spec!r}: the event time must be a number >= 0")
+    names = [s.strip() for s in text.split("+") if s.strip()]
     if not names:
         raise ScenarioError("empty scenario name")
-    return compose([load_one(n) for n in names])
+    scen = compose([load_one(n) for n in names])
+    return scen if at is None else scen.at(at, str(spec))

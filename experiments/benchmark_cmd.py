@@ -1,0 +1,509 @@
+"""``auv benchmark``: the closed-loop benchmark on a tune split or the held-out test split.
+
+Every run is one ``auv track`` closed loop (a row on a case); runs go through the same executor as
+``auv compare`` and ``auv replay`` (a process pool, inline with ``--workers 0``, or Dask with
+``--scheduler``), each finished run is written atomically to DIR/<split>/<case>/<row>/summary.json and
+reused on the next call. Writes DIR/cases.csv (one line per run), DIR/summary.csv, DIR/summary.md and
+DIR/summary.json (per row: the mean ratio to the case's oracle with its 95% bootstrap interval, the
+share of cases beating PID and beating the nominal-model row, the median solve time; the paired
+differences between rows of one planner; the sanity checks), DIR/ratio.png and DIR/config.toml.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import typing
+from dataclasses import field, fields, make_dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dynamics.io import atomic_write_csv, atomic_write_json, atomic_write_text, read_json
+from dynamics.learned.buffers import online_strategies
+from mpc.base import CONTROLLERS
+
+from . import benchmark as bm
+from .cli import CLIError, check_out_dir, command_settings
+from .closed_loop import SCHEMA, TrackConfig, run_track
+from .config import ConfigError, add_options, check_fields, from_text, ge, gt, hints, opt, to_toml
+from .executors import Reporter, make_pool, run_jobs
+from .progress import Bars
+from .tables import render_table
+
+OWN = ("controller", "strategy", "scenario", "seed", "reference", "params", "duration", "warmup", "data")
+DEFAULT_ROWS = ("mppi", "linear", "oracle", "oracle-linear", "nominal", "nominal-linear", "pid")
+
+
+def _fields() -> list:
+    own = [
+        (
+            "split",
+            str,
+            opt("test", "which cases: tune (where defaults are chosen) or test (held out)", choices=tuple(bm.SPLITS)),
+        ),
+        (
+            "controllers",
+            tuple[str, ...],
+            opt(
+                DEFAULT_ROWS,
+                "rows: controllers, each optionally with settings of its "
+                "own, NAME(key=value, ...); learned ones are crossed with --strategies",
+            ),
+        ),
+        (
+            "strategies",
+            tuple[str, ...],
+            opt(("reservoir",), "buffer strategies of the learned rows", choices=online_strategies),
+        ),
+        ("seeds", tuple[int, ...] | None, opt(None, "seeds (default: the split's)")),
+        ("duration", float, opt(100.0, "simulated seconds per run (events at 50 s)", check=gt(bm.EVENT_TIME))),
+        ("warmup", float, opt(40.0, "seconds left out of the RMSE", check=ge(0))),
+        (
+            "data",
+            str | None,
+            opt(
+                None,
+                "the real log: its recorded velocities are a test reference, and --prior dagon "
+                "reads it (default: $AUV_DAGON_CSV; without one the test split uses sprint)",
+                metavar="CSV",
+            ),
+        ),
+        ("quick", bool, opt(False, "a small subset (two references x two scenarios x one seed), for CI")),
+        ("list", bool, opt(False, "print the cases and rows, run nothing", run=False)),
+    ]
+    th = typing.get_type_hints(TrackConfig)
+    track = [
+        (f.name, th[f.name], field(default=f.default, metadata=dict(f.metadata)))
+        for f in fields(TrackConfig)
+        if f.name not in OWN and f.metadata.get("sweep", True)
+    ]
+    tail = [
+        ("out", str, opt("runs/benchmark", "output folder", run=False)),
+        ("workers", int, opt(2, "local processes (0: inline)", check=ge(0), run=False)),
+        ("scheduler", str | None, opt(None, "a Dask scheduler address (tcp://host:8786)", run=False)),
+        ("force", bool, opt(False, "redo finished runs", run=False)),
+        ("no_progress", bool, opt(False, "no progress bars", run=False)),
+    ]
+    return own + track + tail
+
+
+def _post_init(self) -> None:
+    object.__setattr__(self, "controllers", tuple(bm.split_specs(self.controllers)))
+    object.__setattr__(self, "strategies", tuple(s.lower() for s in self.strategies))
+    check_fields(self)
+    if self.warmup >= self.duration:
+        raise ConfigError("warmup", f"must be below the duration {self.duration:g} s (got {self.warmup:g})")
+    for spec in self.controllers:
+        try:
+            row = bm.parse_row(spec)
+        except ValueError as exc:
+            raise ConfigError("controllers", str(exc)) from None
+        if row.controller not in CONTROLLERS:
+            raise ConfigError(
+                "controllers", f"unknown name {row.controller!r} (known: {', '.join(CONTROLLERS.names())})"
+            )
+
+
+BenchmarkConfig = make_dataclass("BenchmarkConfig", _fields(), frozen=True, namespace={"__post_init__": _post_init})
+BenchmarkConfig.__doc__ = "The settings of ``auv benchmark``: the split, the rows, and every track setting."
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "benchmark",
+        help="the closed-loop benchmark: tune and held-out test cases, ratios to the "
+        "true oracle with confidence intervals (resumable)",
+    )
+    add_options(p, BenchmarkConfig)
+    p.set_defaults(run=run)
+
+
+def data_file(cfg) -> str | None:
+    """The real log, if one is given or in $AUV_DAGON_CSV (a missing given file is an error)."""
+    from dynamics.data import DataError, resolve_path
+
+    if cfg.data is None and not os.environ.get("AUV_DAGON_CSV"):
+        return None
+    try:
+        return str(resolve_path(cfg.data))
+    except DataError as exc:
+        raise CLIError(f"--data: {exc}") from None
+
+
+def plan(cfg) -> tuple[list[bm.Case], list[tuple[bm.Row, str | None]], str | None]:
+    """(cases, rows as (row, strategy or None)) of a benchmark call."""
+    data = data_file(cfg)
+    case_list = bm.cases(cfg.split, data is not None, cfg.quick)
+    if cfg.seeds:
+        case_list = [c for c in {(c.reference, c.scenario): c for c in case_list}.values()]
+        case_list = [bm.Case(c.split, c.reference, c.scenario, s) for c in case_list for s in cfg.seeds]
+    rows = []
+    for spec in cfg.controllers:
+        row = bm.parse_row(spec)
+        if bm.kind(row.controller) == "learned":
+            rows += [(row, s) for s in cfg.strategies]
+        else:
+            rows.append((row, None))
+    return case_list, rows, data
+
+
+def row_label(row: bm.Row, strategy: str | None) -> str:
+    return row.label if strategy is None else f"{row.label} / {strategy}"
+
+
+def track_config(cfg, case: bm.Case, row: bm.Row, strategy: str | None, data: str | None) -> TrackConfig:
+    kinds = hints(TrackConfig)
+    kw = {
+        f.name: getattr(cfg, f.name)
+        for f in fields(TrackConfig)
+        if hasattr(cfg, f.name) and f.name not in OWN and f.metadata.get("sweep", True)
+    }
+    for k, v in row.settings:
+        if k not in kinds or k in ("controller", "scenario", "seed", "reference", "params"):
+            raise ConfigError("controllers", f"{row.spec}: {k!r} is not a setting a row can have")
+        try:
+            kw[k] = v if (kinds[k].base is str and not kinds[k].tuple_) else from_text(v, kinds[k])
+        except ValueError as exc:
+            raise ConfigError("controllers", f"{row.spec}: {k}: {exc}") from None
+    if strategy is not None:
+        kw["strategy"] = strategy
+    try:
+        return TrackConfig(
+            controller=row.controller,
+            scenario=case.scenario.scenario,
+            params=case.scenario.params,
+            reference=case.reference,
+            seed=case.seed,
+            duration=cfg.duration,
+            warmup=cfg.warmup,
+            data=data,
+            **kw,
+        )
+    except ConfigError as exc:
+        raise ConfigError(
+            "controllers" if exc.key in dict(row.settings) else exc.key, f"{row.spec} on {case.key}: {exc.message}"
+        ) from None
+
+
+def run_path(out: Path, case: bm.Case, row: bm.Row, strategy: str | None) -> Path:
+    name = row.path if strategy is None else f"{row.path}--{strategy}"
+    return out / case.split / case.reference / case.scenario.name / f"seed{case.seed}" / name
+
+
+def load_done(path: Path, tc: TrackConfig) -> dict | None:
+    p = path / "summary.json"
+    if not p.is_file():
+        return None
+    try:
+        s = read_json(p)
+    except (OSError, ValueError):
+        return None
+    if s.get("schema") != SCHEMA:
+        raise CLIError(
+            f"{p}: written by another version (summary schema {s.get('schema')}, now {SCHEMA}); "
+            "use --force or another --out"
+        )
+    from .compare_cmd import _jsonable
+
+    if _jsonable(s.get("config")) != _jsonable(tc.to_dict()):
+        raise CLIError(f"{p}: this run was made with another configuration; use --force to redo it or another --out")
+    return s
+
+
+def _task(tc: TrackConfig, reporter: Reporter | None) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    return run_track(tc, reporter)[1]
+
+
+def run(args) -> int:
+    try:
+        cfg = command_settings(BenchmarkConfig, args)
+        case_list, rows, data = plan(cfg)
+        runs = [(c, r, s, track_config(cfg, c, r, s, data)) for c in case_list for r, s in rows]
+    except ConfigError as exc:
+        from .config import flag
+
+        raise CLIError(f"{flag(exc.key) + ': ' if exc.key else ''}{exc.message}") from None
+    labels = [row_label(r, s) for r, s in rows]
+    if cfg.list:
+        print(
+            render_table(
+                ["case", "reference", "scenario", "simulated vehicle", "seed"],
+                [
+                    [c.key, c.reference, c.scenario.scenario, c.scenario.params or "calibrated", c.seed]
+                    for c in case_list
+                ],
+            )
+        )
+        print(
+            f"\n{len(case_list)} cases ({cfg.split} split) x {len(rows)} rows = {len(runs)} runs: {', '.join(labels)}"
+        )
+        return 0
+    out = check_out_dir(Path(cfg.out), "--out")
+    results: dict[tuple[str, str], dict] = {}
+    todo = []
+    for c, r, s, tc in runs:
+        path = run_path(out, c, r, s)
+        done = None if cfg.force else load_done(path, tc)
+        if done is None:
+            todo.append((c, r, s, tc))
+        else:
+            results[(c.key, row_label(r, s))] = done
+    atomic_write_text(out / "config.toml", to_toml(cfg, "auv benchmark settings (auv benchmark --config config.toml)"))
+    failed: dict[str, str] = {}
+    if todo:
+        index = {str(run_path(out, c, r, s).relative_to(out)): (c, r, s) for c, r, s, _ in todo}
+        bars = Bars(total_runs=len(todo), enabled=not cfg.no_progress)
+        try:
+            with make_pool(cfg.workers, cfg.scheduler) as pool:
+
+                def finished(key, tc, summary):
+                    c, r, s = index[key]
+                    atomic_write_json(run_path(out, c, r, s) / "summary.json", summary)
+                    results[(c.key, row_label(r, s))] = summary
+
+                # the slowest rows first: less idle time at the end
+                order = sorted(todo, key=lambda x: -_cost(x[3]))
+                failed = run_jobs(
+                    pool,
+                    [(str(run_path(out, c, r, s).relative_to(out)), tc) for c, r, s, tc in order],
+                    _task,
+                    bars,
+                    finished,
+                )
+        finally:
+            bars.close()
+    for key, msg in failed.items():
+        print(f"auv benchmark: run {key} failed: {msg}", file=sys.stderr)
+    report(out, cfg, case_list, rows, results)
+    return 1 if failed else 0
+
+
+def _cost(tc: TrackConfig) -> float:
+    kind = bm.kind(tc.controller)
+    return {"truth": 3.0, "nominal": 3.0, "learned": 2.0}.get(kind, 1.0) * (
+        2.0 if bm.planner(tc.controller) in ("mppi", "cem") else 1.0
+    )
+
+
+CASE_COLUMNS = (
+    "split",
+    "controller",
+    "strategy",
+    "reference",
+    "scenario",
+    "seed",
+    "rmse_total",
+    "rmse_u",
+    "rmse_v",
+    "rmse_r",
+    "after_fault_rmse_total",
+    "effort",
+    "solve_ms_median",
+    "realtime_factor",
+    "dataset_use",
+)
+
+
+def report(out: Path, cfg, case_list, rows, results) -> None:
+    labels = [row_label(r, s) for r, s in rows]
+    lines = []
+    for c in case_list:
+        for (r, s), label in zip(rows, labels):
+            summ = results.get((c.key, label))
+            if summ is None:
+                continue
+            lines.append(
+                [
+                    c.split,
+                    r.label,
+                    s or "-",
+                    c.reference,
+                    c.scenario.name,
+                    c.seed,
+                    *[summ.get(k) for k in CASE_COLUMNS[6:]],
+                ]
+            )
+    atomic_write_csv(out / "cases.csv", rows=lines, header=list(CASE_COLUMNS))
+    bench_rows = [bm.Row(label, r.controller, r.settings) for (r, _), label in zip(rows, labels)]
+    summary = bm.summarise(results, bench_rows, case_list)
+    summary["split"] = cfg.split
+    summary["cases"] = [c.key for c in case_list]
+    summary["config"] = {f.name: getattr(cfg, f.name) for f in fields(cfg)}
+    atomic_write_json(out / "summary.json", summary)
+    head, body = summary_table(summary)
+    atomic_write_csv(
+        out / "summary.csv", rows=[[r.get(k) for k in SUMMARY_KEYS] for r in summary["rows"]], header=list(SUMMARY_KEYS)
+    )
+    md = render_md(summary, head, body, cfg, len(case_list))
+    atomic_write_text(out / "summary.md", md)
+    print(md)
+    figure(out / "ratio.png", results, bench_rows, case_list)
+    print(f"wrote {out}/cases.csv, summary.csv, summary.md, summary.json, ratio.png, config.toml")
+
+
+SUMMARY_KEYS = (
+    "row",
+    "controller",
+    "kind",
+    "cases",
+    "rmse_mean",
+    "ratio_mean",
+    "ratio_ci",
+    "ratio_best_mean",
+    "ratio_best_ci",
+    "beats_pid",
+    "below_pid_mean",
+    "beats_nominal",
+    "beats_nominal_off_nominal",
+    "solve_ms_median",
+    "realtime_factor_median",
+)
+
+
+def _f(v, digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "—"
+    return f"{v:.{digits}f}"
+
+
+def _ci(r: dict, key: str) -> str:
+    m, (lo, hi) = r.get(f"{key}_mean"), r.get(f"{key}_ci", (math.nan, math.nan))
+    return "—" if m is None or not math.isfinite(m) else f"{m:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def _pct(v) -> str:
+    return "—" if v is None or not math.isfinite(v) else f"{100 * v:.0f}%"
+
+
+def summary_table(summary: dict) -> tuple[list[str], list[list[str]]]:
+    head = [
+        "row",
+        "RMSE (mean)",
+        "÷ own oracle [95% CI]",
+        "÷ best oracle [95% CI]",
+        "beats PID",
+        "vs PID (mean)",
+        "beats nominal",
+        "median solve ms",
+        "real-time x",
+    ]
+    body = []
+    for r in summary["rows"]:
+        body.append(
+            [
+                r["row"],
+                _f(r["rmse_mean"], 4),
+                _ci(r, "ratio"),
+                _ci(r, "ratio_best"),
+                _pct(r.get("beats_pid")),
+                "—"
+                if r.get("below_pid_mean") is None or not math.isfinite(r["below_pid_mean"])
+                else f"{-100 * r['below_pid_mean']:+.0f}%",
+                _pct(r.get("beats_nominal")),
+                _f(r["solve_ms_median"], 1),
+                _f(r["realtime_factor_median"], 1),
+            ]
+        )
+    return head, body
+
+
+def render_md(summary: dict, head, body, cfg, n_cases: int) -> str:
+    out = [
+        f"## auv benchmark, {summary['split']} split: {n_cases} cases",
+        "",
+        render_table(head, body, markdown=True),
+        "",
+        f"RMSE total after the first {cfg.warmup:g} s of {cfg.duration:g} s runs (u, v, r pooled). Ratios: mean over "
+        "cases of the row's RMSE over the case's oracle of the same planner (own) or the best oracle row of the "
+        "case; 95% bootstrap intervals over cases. 'beats': share of cases with a lower RMSE; 'vs PID': the mean "
+        "RMSE against PID's over the same cases.",
+    ]
+    if summary["pairs"]:
+        out += [
+            "",
+            "Paired differences between rows of one planner (per case, log RMSE of the first minus the second):",
+            "",
+        ]
+        body2 = [
+            [
+                p["a"],
+                p["b"],
+                f"{p['ratio']:.3f}",
+                f"[{math.exp(p['ci'][0]):.3f}, {math.exp(p['ci'][1]):.3f}]",
+                _pct(p["a_better_share"]),
+                "yes" if p["significant"] else "no",
+            ]
+            for p in summary["pairs"]
+        ]
+        out.append(
+            render_table(
+                ["row a", "row b", "RMSE a / b (geometric mean)", "95% CI", "a better on", "significant"],
+                body2,
+                markdown=True,
+            )
+        )
+    s = summary["sanity"]
+    out += [
+        "",
+        "Sanity: "
+        + (
+            f"{len(s['oracle_beaten'])} (reference, scenario) groups where a nominal or learned row "
+            "beats its oracle on average over seeds"
+            if s["oracle_beaten"]
+            else "every oracle is at least as good as its nominal and learned rows on every "
+            "(reference, scenario), on average over seeds"
+        )
+        + "; "
+        + (
+            "under every fault the oracle recovers better than the nominal row"
+            if s["fault_recovery_ok"]
+            else "no fault case"
+            if s["fault_recovery_ok"] is None
+            else "under some fault the nominal row recovers better than the oracle: "
+            + ", ".join(f["case"] for f in s["fault_recovery"] if not f["oracle_better"])
+        )
+        + ".",
+    ]
+    for b in s["oracle_beaten"]:
+        out.append(f"- {b['case']}: {b['row']} {b['row_rmse']:.4f} < {b['oracle']} {b['oracle_rmse']:.4f}")
+    return "\n".join(out) + "\n"
+
+
+def figure(path: Path, results, rows, case_list) -> None:
+    from .plots import plt, save_png
+
+    oracles = {bm.planner(r.controller): r.label for r in rows if bm.kind(r.controller) == "truth" and not r.settings}
+    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(rows)), 4.2))
+    for i, r in enumerate(rows):
+        o = oracles.get(bm.planner(r.controller))
+        best = [
+            min(
+                (results.get((c.key, x.label), {}).get("rmse_total") or math.inf)
+                for x in rows
+                if bm.kind(x.controller) == "truth"
+            )
+            for c in case_list
+        ]
+        vals = []
+        for c, b in zip(case_list, best):
+            own = results.get((c.key, r.label), {}).get("rmse_total")
+            ref = results.get((c.key, o), {}).get("rmse_total") if o else (b if math.isfinite(b) else None)
+            if own is not None and ref:
+                vals.append(own / ref)
+        x = i + np.random.default_rng(i).uniform(-0.2, 0.2, len(vals))
+        ax.scatter(x, vals, s=10, alpha=0.6)
+        if vals:
+            ax.hlines(np.mean(vals), i - 0.3, i + 0.3, color="k", lw=1.5)
+    ax.axhline(1.0, color="0.5", ls="--", lw=0.8)
+    ax.set_xticks(range(len(rows)))
+    ax.set_xticklabels([r.label for r in rows], rotation=45, ha="right", fontsize=7)
+    ax.set_yscale("log")
+    ax.set_ylabel("RMSE / the case's oracle (own planner; PID: best oracle)")
+    ax.set_title("per case (dots) and mean (bar)")
+    fig.tight_layout()
+    save_png(fig, path)

@@ -1,0 +1,35 @@
+"""The bench/ scripts still run (tiny sizes; what they time is not checked here: speed is measured by
+running them, never by a timed test)."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_bench_mpc_runs(tmp_path, capsys):
+    out = tmp_path / "mpc.json"
+    load("bench_mpc").main(["--steps", "2", "--samples", "32", "--horizon", "4", "--members", "2", "--out", str(out)])
+    res = json.loads(out.read_text())
+    for row in ("mppi", "linear", "oracle (mppi on the plant)", "oracle-linear"):
+        assert res[row]["median_ms"] > 0
+
+
+def test_bench_training_runs(tmp_path, dagon_csv, capsys):
+    out = tmp_path / "training.json"
+    load("bench_training").main(["--data", str(dagon_csv), "--points", "3", "--out", str(out)])
+    assert json.loads(out.read_text())
+
+
+def test_bench_estimation_runs(tmp_path, capsys):
+    out = tmp_path / "estimation.json"
+    assert load("bench_estimation").main(["--steps", "30", "--members", "2", "--out", str(out)]) == 0
+    assert json.loads(out.read_text())
