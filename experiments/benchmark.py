@@ -31,6 +31,7 @@ from mpc.base import CONTROLLERS
 from .config import split_list
 
 EVENT_TIME = 50.0  # s: when the faults and the payload of a benchmark scenario happen
+TIE = 1e-3  # relative: an oracle "beaten" by less than this is a tie (the same plant, float rounding)
 
 
 @dataclass(frozen=True)
@@ -293,7 +294,7 @@ def sanity(results, rows, case_list, oracles: dict, nominals: dict) -> dict:
                 if r.label == o or planner(r.controller) != p or kind(r.controller) not in ("learned", "nominal"):
                     continue
                 rv = avg(r.label)
-                if np.isfinite(ov) and np.isfinite(rv) and rv < ov:
+                if np.isfinite(ov) and np.isfinite(rv) and rv < ov * (1 - TIE):
                     beaten.append(
                         {"case": f"{ref}/{scen}", "oracle": o, "row": r.label, "oracle_rmse": ov, "row_rmse": rv}
                     )

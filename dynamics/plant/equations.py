@@ -379,9 +379,11 @@ class Plant:
         h = self.dt / m
         K = nu.shape[0]
 
+        W = xp.concatenate([Q, D1, D2], 0)  # [15, 3]: one product for the three terms
+
         def quad(x):
-            outer = (x[:, :, None] * x[:, None, :]).reshape(K, 9)
-            return outer @ Q + x @ D1 + (xp.abs(x) * x) @ D2
+            feats = xp.concatenate([(x[:, :, None] * x[:, None, :]).reshape(K, 9), x, xp.abs(x) * x], 1)
+            return feats @ W
 
         def deriv(x, p, T):
             if not current:

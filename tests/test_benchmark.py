@@ -1,0 +1,177 @@
+"""The closed-loop benchmark: splits that keep tuning and reporting apart, rows that mean what they
+say (a true oracle, a nominal-model MPC, baselines from the nominal plant), the statistics, and the
+command's files."""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from experiments import benchmark as bm
+from experiments.cli import main
+
+
+def test_the_splits_share_nothing_but_nominal_and_meet_their_sizes():
+    tune, test = bm.SPLITS["tune"], bm.SPLITS["test"]
+    refs = lambda s, data: {c.reference for c in bm.cases(s, data)}  # noqa: E731
+    assert not (refs("tune", True) | refs("tune", False)) & (refs("test", True) | refs("test", False))
+    assert not set(tune.seeds) & set(test.seeds)
+    assert {s.name for s in tune.scenarios} & {s.name for s in test.scenarios} == {"nominal"}
+    for data in (True, False):
+        cs = bm.cases("test", data)
+        assert len({c.reference for c in cs}) >= 4 and len({c.seed for c in cs}) >= 3
+        assert len({c.scenario for c in cs}) >= 4 and sum(s.variant for s in {c.scenario for c in cs}) >= 2
+        assert ("dagon" in {c.reference for c in cs}) == data  # the real log's velocities when a file is given
+        assert "random-smooth" in {c.reference for c in cs}
+    # every default so far was chosen on survey, nominal, seeds 0-2: the tune split
+    assert "survey" in tune.references and {0, 1, 2} <= set(tune.seeds)
+
+
+def test_rows_with_settings_of_their_own():
+    r = bm.parse_row("linear(prior=dagon, anchor=30, max_epochs=5)")
+    assert r.controller == "linear" and dict(r.settings) == {"prior": "dagon", "anchor": "30", "max_epochs": "5"}
+    assert bm.split_specs("mppi,linear(anchor=30, rate_weight=20),pid") == [
+        "mppi",
+        "linear(anchor=30, rate_weight=20)",
+        "pid",
+    ]
+    with pytest.raises(ValueError):
+        bm.parse_row("linear(anchor)")
+
+
+def test_bootstrap_interval_of_the_mean():
+    rng = np.random.default_rng(0)
+    x = rng.normal(2.0, 1.0, 400)
+    lo, hi = bm.bootstrap_ci(x)
+    half = 1.96 / math.sqrt(400)
+    assert lo < x.mean() < hi and abs((hi - lo) / 2 - half) < 0.02  # the normal-theory half width
+    assert bm.bootstrap_ci(np.array([1.0, 1.0, 1.0])) == (1.0, 1.0)
+
+
+def test_the_summary_computes_ratios_shares_and_paired_differences():
+    cases = [bm.Case("test", f"ref{i}", bm.Scenario("nominal"), 10) for i in range(20)]
+    rng = np.random.default_rng(1)
+    rows = [
+        bm.Row("oracle-linear", "oracle-linear"),
+        bm.Row("nominal-linear", "nominal-linear"),
+        bm.Row("pid", "pid"),
+        bm.Row("linear / a", "linear"),
+        bm.Row("linear / b", "linear"),
+    ]
+    results = {}
+    for c in cases:
+        o = rng.uniform(0.004, 0.006)
+        vals = {
+            "oracle-linear": o,
+            "nominal-linear": 1.1 * o,
+            "pid": 2.0 * o,
+            "linear / a": 1.2 * o,
+            "linear / b": 1.5 * o,
+        }
+        for k, v in vals.items():
+            results[(c.key, k)] = {"rmse_total": v, "solve_ms_median": 1.0, "realtime_factor": 10.0}
+    s = bm.summarise(results, rows, cases)
+    by = {r["row"]: r for r in s["rows"]}
+    assert by["linear / a"]["ratio_mean"] == pytest.approx(1.2) and by["linear / b"]["ratio_mean"] == pytest.approx(1.5)
+    assert by["linear / a"]["beats_pid"] == 1.0 and by["linear / a"]["beats_nominal"] == 0.0
+    assert by["linear / a"]["below_pid_mean"] == pytest.approx(0.4)
+    assert by["pid"]["ratio_best_mean"] == pytest.approx(2.0)
+    (pair,) = s["pairs"]
+    assert pair["ratio"] == pytest.approx(0.8) and pair["significant"] and pair["a_better_share"] == 1.0
+    assert not s["sanity"]["oracle_beaten"]
+
+
+def test_the_oracle_knows_the_variant_and_the_baselines_do_not():
+    """With --params a variant, the oracle's plan differs from the nominal-model MPC's from the same
+    state, and PID's gains are the nominal plant's."""
+    from dynamics.plant.equations import Plant
+    from dynamics.plant.params import PlantParams, dagon
+    from mpc.base import Limits
+    from mpc.build import make_controller
+
+    nominal, heavy = Plant(dagon()), Plant(PlantParams.load("heavy"))
+    limits = Limits.from_plant(nominal)
+    kw = dict(horizon=8, samples=16, beta=1.0, rate_weight=None, error_scale=None, propagation="all", seed=0)
+    ref = np.tile([0.2, 0.0, 0.1], (8, 1))
+    plans = {}
+    for name in ("oracle-linear", "nominal-linear"):
+        ctrl = make_controller(name, nominal, None, limits, truth=heavy, **kw)
+        plans[name] = ctrl.act(np.array([0.05, 0.0, 0.0]), ref, 0.0)[0]
+    assert np.abs(plans["oracle-linear"] - plans["nominal-linear"]).max() > 0.05
+    pid = make_controller("pid", nominal, None, limits, truth=heavy, **kw)
+    pid_nominal = make_controller("pid", nominal, None, limits, **kw)
+    np.testing.assert_array_equal(pid.kp, pid_nominal.kp)
+    assert not np.allclose(pid.kp, make_controller("pid", heavy, None, limits, **kw).kp)
+
+
+def test_under_a_fault_the_oracle_recovers_better_than_the_nominal_model():
+    from experiments.closed_loop import TrackConfig, run_track
+
+    common = dict(scenario="thruster-failure@25", duration=55.0, warmup=20.0, estimator="raw", reference="zigzag")
+    oracle = run_track(TrackConfig(controller="oracle-linear", **common))[1]
+    nominal = run_track(TrackConfig(controller="nominal-linear", **common))[1]
+    assert oracle["after_fault_rmse_total"] < 0.9 * nominal["after_fault_rmse_total"]
+    # before the fault they plan on the same plant: nearly the same tracking
+    before = TrackConfig(controller="oracle-linear", **{**common, "scenario": "nominal"})
+    a, b = run_track(before)[1], run_track(TrackConfig(**{**before.to_dict(), "controller": "nominal-linear"}))[1]
+    assert a["rmse_total"] == pytest.approx(b["rmse_total"], rel=0.02)
+
+
+def test_benchmark_quick_writes_its_files_and_resumes(tmp_path, capsys, dagon_csv):
+    out = tmp_path / "b"
+    args = [
+        "benchmark",
+        "--quick",
+        "--duration",
+        "54",
+        "--warmup",
+        "30",
+        "--controllers",
+        "linear,oracle-linear,nominal-linear,pid",
+        "--data",
+        str(dagon_csv),
+        "--out",
+        str(out),
+        "--workers",
+        "0",
+        "--no-progress",
+    ]
+    assert main(args) == 0, capsys.readouterr().err
+    with open(out / "cases.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0])[:14] == [
+        "split",
+        "controller",
+        "strategy",
+        "reference",
+        "scenario",
+        "seed",
+        "rmse_total",
+        "rmse_u",
+        "rmse_v",
+        "rmse_r",
+        "after_fault_rmse_total",
+        "effort",
+        "solve_ms_median",
+        "realtime_factor",
+    ]
+    assert len(rows) == 4 * 4 and {r["split"] for r in rows} == {"test"}
+    assert {r["reference"] for r in rows} == {"random-smooth", "zigzag"}
+    s = json.loads((out / "summary.json").read_text())
+    by = {r["row"]: r for r in s["rows"]}
+    assert by["oracle-linear"]["ratio_mean"] == pytest.approx(1.0)
+    lo, hi = by["linear / reservoir"]["ratio_ci"]
+    assert lo <= by["linear / reservoir"]["ratio_mean"] <= hi
+    assert 0 <= by["linear / reservoir"]["beats_pid"] <= 1
+    assert not s["sanity"]["oracle_beaten"]  # the oracle is at least as good as its nominal and learned rows
+    for f in ("summary.csv", "summary.md", "ratio.png", "config.toml"):
+        assert (out / f).is_file()
+    summary = next(out.rglob("summary.json"))
+    run = next(p for p in out.rglob("summary.json") if p != out / "summary.json")
+    before = run.stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(args) == 0  # finished runs are reused
+    assert run.stat().st_mtime_ns == before and summary.exists()
+    assert main([*args, "--list"]) == 0 and "4 cases" in capsys.readouterr().out
