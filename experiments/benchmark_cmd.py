@@ -448,6 +448,8 @@ def render_md(summary: dict, head, body, cfg, n_cases: int) -> str:
             )
         )
     s = summary["sanity"]
+    if not any(r["kind"] == "truth" for r in summary["rows"]):
+        return "\n".join([*out, "", "Sanity: no oracle row in this run."]) + "\n"
     out += [
         "",
         "Sanity: "
@@ -475,35 +477,40 @@ def render_md(summary: dict, head, body, cfg, n_cases: int) -> str:
 
 
 def figure(path: Path, results, rows, case_list) -> None:
+    """Per case (dots) and mean (bar), by row: the RMSE over the case's oracle of the row's planner
+    (rows without one: the case's best oracle); the plain RMSE when no oracle row was run."""
     from .plots import plt, save_png
 
     oracles = {bm.planner(r.controller): r.label for r in rows if bm.kind(r.controller) == "truth" and not r.settings}
+    truth = [x.label for x in rows if bm.kind(x.controller) == "truth"]
+
+    def rmse(c, label):
+        return results.get((c.key, label), {}).get("rmse_total")
+
     fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(rows)), 4.2))
     for i, r in enumerate(rows):
-        o = oracles.get(bm.planner(r.controller))
-        best = [
-            min(
-                (results.get((c.key, x.label), {}).get("rmse_total") or math.inf)
-                for x in rows
-                if bm.kind(x.controller) == "truth"
-            )
-            for c in case_list
-        ]
         vals = []
-        for c, b in zip(case_list, best):
-            own = results.get((c.key, r.label), {}).get("rmse_total")
-            ref = results.get((c.key, o), {}).get("rmse_total") if o else (b if math.isfinite(b) else None)
-            if own is not None and ref:
-                vals.append(own / ref)
+        for c in case_list:
+            own = rmse(c, r.label)
+            if own is None:
+                continue
+            if not truth:
+                vals.append(own)
+                continue
+            o = oracles.get(bm.planner(r.controller))
+            scale = rmse(c, o) if o else min((v for v in (rmse(c, t) for t in truth) if v), default=None)
+            if scale:
+                vals.append(own / scale)
         x = i + np.random.default_rng(i).uniform(-0.2, 0.2, len(vals))
         ax.scatter(x, vals, s=10, alpha=0.6)
         if vals:
             ax.hlines(np.mean(vals), i - 0.3, i + 0.3, color="k", lw=1.5)
-    ax.axhline(1.0, color="0.5", ls="--", lw=0.8)
+    if truth:
+        ax.axhline(1.0, color="0.5", ls="--", lw=0.8)
     ax.set_xticks(range(len(rows)))
     ax.set_xticklabels([r.label for r in rows], rotation=45, ha="right", fontsize=7)
     ax.set_yscale("log")
-    ax.set_ylabel("RMSE / the case's oracle (own planner; PID: best oracle)")
+    ax.set_ylabel("RMSE / the case's oracle (own planner, else the best)" if truth else "RMSE total")
     ax.set_title("per case (dots) and mean (bar)")
     fig.tight_layout()
     save_png(fig, path)

@@ -29,7 +29,7 @@ class PID(ControllerFacts):
 
     planner = "pid"
 
-    default_omega = 0.8  # rad/s; chosen on the benchmark's tune split (docs/tracking.md)
+    default_omega = 1.0  # rad/s: the lowest mean RMSE of a sweep on the benchmark's tune split (docs/benchmark.md)
     default_kd = 0.0
 
     def __init__(self, plant: Plant, limits: Limits, omega: float = default_omega, kd: float = default_kd) -> None:

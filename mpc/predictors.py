@@ -129,9 +129,15 @@ class PlantPredictor:
     def initial(self, x0: np.ndarray) -> np.ndarray:
         return np.concatenate([np.asarray(x0, dtype=float), self.n])
 
+    # below this many sequences the rollout runs in numpy (float64): a few samples cost per-operation
+    # overhead only, which numpy's is a fraction of torch's (the plan's own rollout, K = 1)
+    NUMPY_BELOW = 64
+
     def rollout(self, x0, U: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
         """States [1, K, H + 1, 3] from x0 [3] under command sequences U [K, H, 3] (torch, U's dtype)."""
         K, H, _ = U.shape
+        if K < self.NUMPY_BELOW:
+            return torch.as_tensor(self.rollout_numpy(x0, U.double().numpy(), bias), dtype=U.dtype)
         f = lambda a: torch.as_tensor(np.asarray(a, dtype=float), dtype=U.dtype)  # noqa: E731
         nu = (x0.to(U.dtype) if isinstance(x0, torch.Tensor) else f(x0)).reshape(1, 3).expand(K, 3)
         n = f(self.n).reshape(1, 3).expand(K, 3)
@@ -143,6 +149,22 @@ class PlantPredictor:
                 nu = nu + self.dt * bias
             out.append(nu)
         return torch.stack(out, 1).unsqueeze(0)
+
+    def rollout_numpy(self, x0, U: np.ndarray, bias=None) -> np.ndarray:
+        """The same rollout in numpy float64: [1, K, H + 1, 3]."""
+        K, H, _ = U.shape
+        x = x0.double().numpy() if isinstance(x0, torch.Tensor) else np.asarray(x0, dtype=float)
+        nu = np.broadcast_to(x.reshape(1, 3), (K, 3))
+        n = np.broadcast_to(self.n.reshape(1, 3), (K, 3))
+        psi = np.full(K, self.psi)
+        drift = None if bias is None else self.dt * np.asarray(bias, dtype=float).reshape(3)
+        out = [nu]
+        for k, cond in enumerate(self.conditions(H)):
+            nu, n, psi = self.plant.period(nu, n, psi, U[:, k], cond)
+            if drift is not None:
+                nu = nu + drift
+            out.append(nu)
+        return np.stack(out, 1)[None]
 
     def linearise(self, x0: np.ndarray, plan: np.ndarray, bias: np.ndarray):
         """z_{k+1} = A_k z_k + B_k u_k + c_k with z = (nu, n) [6]: the one-period map (RK4 sub-steps,

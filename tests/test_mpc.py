@@ -143,7 +143,7 @@ def test_transition_recovers_the_acceleration_of_a_line():
 
 
 # RMSE of these 40 s loops when the test was written: a bound of 1.5x catches a 2x regression
-SHORT_LOOP_RMSE = {"pid": 0.0028, "lqr": 0.0078, "mppi": 0.0089}
+SHORT_LOOP_RMSE = {"pid": 0.0026, "lqr": 0.0078, "mppi": 0.0089}
 
 
 @pytest.mark.parametrize("controller", ["pid", "lqr", "mppi"])
@@ -263,7 +263,7 @@ def test_track_command_writes_its_files_and_is_reproducible(tmp_path, capsys):
         (["track", "--strategy", "lifo"], "--strategy: unknown name 'lifo'"),
         (["track", "--strategy", "offline"], "--strategy: unknown name 'offline'"),
         (["track", "--scenario", "storm"], "--scenario: unknown scenario 'storm'"),
-        (["track", "--reference", "zigzag"], "unknown reference 'zigzag'"),
+        (["track", "--reference", "spiral"], "--reference: unknown reference 'spiral'"),
         (["track", "--horizon", "0"], "--horizon: must be a finite number >= 1 (got 0)"),
         (["track", "--horizon", "2.5"], "--horizon: expected an integer, got '2.5'"),
         (["track", "--estimator", "kalman"], "--estimator: unknown name 'kalman'"),

@@ -324,7 +324,7 @@ class Plant:
             out = torch.where(torch.as_tensor(cond.stuck, device=n.device), torch.zeros_like(out), out)
         return out
 
-    def _folded(self, cond: Conditions, like):
+    def folded(self, cond: Conditions, like):
         """The equations of ``accel`` folded for fast batched evaluation under ``cond``:
         nu_dot = T + (nu (x) nu) Q + nu D1 + (|nu| nu) D2, with T = (g(n) B^T + bias + tau_extra) M^-T.
         Coriolis and lift are bilinear in nu (Q [9, 3] from polarisation of ``forces``), damping is
@@ -357,60 +357,104 @@ class Plant:
             self._torch[key] = mats
         return self._torch[key]
 
+    def accel_batch(self, nu, n):
+        """nu_dot [N, 3] under nominal conditions for batches nu [N, 3], n [N, 3] (numpy or torch): the
+        equations of :meth:`accel` in their folded form (:meth:`folded`), a few batched operations."""
+        xp = _xp(nu)
+        Q, D1, D2, MinvT, BT = self.folded(NOMINAL, nu)
+        c = self._c(nu)
+        k = c["k"]
+        feats = xp.concatenate([(nu[:, :, None] * nu[:, None, :]).reshape(-1, 9), nu, xp.abs(nu) * nu], 1)
+        na = xp.abs(n)
+        g = xp.where(n >= 0, k[:, 0] * n + k[:, 1] * n * na, k[:, 2] * n + k[:, 3] * n * na)
+        return feats @ xp.concatenate([Q, D1, D2], 0) + (g @ BT + c["bias"]) @ MinvT
+
+    def _lag_speeds(self, n, cmd, h: float, m: int, cond: Conditions):
+        """The actual speeds after each of the m sub-steps of a period [m, N, 3]. Without a rate limit
+        the lag toward the (saturated) command is linear: n_j = target + (1 - alpha)^j (n_0 - target),
+        computed at once; otherwise ``thruster_update`` step by step."""
+        xp = _xp(n)
+        if np.all(np.isinf(self.rate_limit)):
+            key = ("lagpow", float(h), m, n.dtype if xp is torch else "np")
+            if key not in self._torch:
+                powers = (1.0 - self._lag_alpha(h))[None, :] ** np.arange(1, m + 1)[:, None]  # [m, 3]
+                lo, hi = self.n_min, self.n_max
+                self._torch[key] = tuple(
+                    a if xp is np else torch.as_tensor(a, dtype=n.dtype) for a in (powers[:, None, :], lo, hi)
+                )
+            powers, lo, hi = self._torch[key]
+            target = xp.minimum(xp.maximum(cmd, lo), hi)
+            out = target[None] + powers * (n - target)[None]
+        else:
+            steps = []
+            for _ in range(m):
+                n = self.thruster_update(n, cmd, h, cond)
+                steps.append(n)
+            out = xp.stack(steps, 0)
+        if np.any(cond.stuck):
+            stuck = cond.stuck if xp is np else torch.as_tensor(cond.stuck)
+            out = xp.where(stuck, 0.0 * out, out)
+        return out
+
     def period(self, nu, n, psi, cmd, cond: Conditions = NOMINAL):
         """One control period (``substeps`` RK4 steps, the thruster lag inside) for a batch: velocities
         nu [N, 3], actual speeds n [N, 3], headings psi [N] (a current depends on them), commands cmd
         [N, 3] -> (nu, n, psi) after the period. numpy (float64) or torch: the planners' plant model.
-        The same equations as :meth:`step`, folded (:meth:`_folded`; tests/test_plant.py checks them
-        equal) so that one evaluation is a few batched operations."""
+        The same equations as :meth:`step`, folded (:meth:`folded`; tests/test_plant.py checks them
+        equal), with the thrust of all sub-steps in one batch, so that a period is a few dozen
+        batched operations."""
         xp = _xp(nu)
-        Q, D1, D2, MinvT, BT = self._folded(cond, nu)
+        Q, D1, D2, MinvT, BT = self.folded(cond, nu)
         k = self._c(nu)["k"]
-        eff = (
-            None
-            if np.all(cond.efficiency == 1)
-            else (cond.efficiency if xp is np else torch.as_tensor(cond.efficiency, dtype=nu.dtype))
-        )
-        extra = self._np["bias"] + cond.tau_extra
-        extra_t = (extra if xp is np else torch.as_tensor(extra, dtype=nu.dtype)) if np.any(extra) else None
         current = bool(np.any(cond.current != 0))
         Vx, Vy = float(cond.current[0]), float(cond.current[1])
         m = self.substeps
         h = self.dt / m
         K = nu.shape[0]
+        # the thrust of every sub-step at once: n_j [m, K, 3] -> T_j = (g(n_j) e B^T + bias) M^-T
+        ns = self._lag_speeds(n, cmd, h, m, cond)
+        na = xp.abs(ns)
+        g = xp.where(ns >= 0, k[:, 0] * ns + k[:, 1] * ns * na, k[:, 2] * ns + k[:, 3] * ns * na)
+        if not np.all(cond.efficiency == 1):
+            g = g * (cond.efficiency if xp is np else torch.as_tensor(cond.efficiency, dtype=nu.dtype))
+        extra = self._np["bias"] + cond.tau_extra
+        tau = g @ BT
+        if np.any(extra):
+            tau = tau + (extra if xp is np else torch.as_tensor(extra, dtype=nu.dtype))
+        Ts = tau @ MinvT  # [m, K, 3]
+        W = xp.concatenate([Q, D1, D2], 0)  # [15, 3]: one product for the bilinear, linear and |nu| nu terms
 
-        W = xp.concatenate([Q, D1, D2], 0)  # [15, 3]: one product for the three terms
+        def f(x, T, p):
+            if current:
+                cp, sp = xp.cos(p), xp.sin(p)
+                uc, vc = Vx * cp + Vy * sp, -Vx * sp + Vy * cp
+                xr = x - xp.stack([uc, vc, xp.zeros_like(uc)], -1)
+            else:
+                xr = x
+            feats = xp.concatenate([(xr[:, :, None] * xr[:, None, :]).reshape(K, 9), xr, xp.abs(xr) * xr], 1)
+            out = T + feats @ W
+            if current:
+                r = xr[:, 2]
+                out = out + xp.stack([r * vc, -r * uc, xp.zeros_like(r)], -1)
+            return out
 
-        def quad(x):
-            feats = xp.concatenate([(x[:, :, None] * x[:, None, :]).reshape(K, 9), x, xp.abs(x) * x], 1)
-            return feats @ W
-
-        def deriv(x, p, T):
-            if not current:
-                return T + quad(x), x[:, 2]
-            cp, sp = xp.cos(p), xp.sin(p)
-            uc, vc = Vx * cp + Vy * sp, -Vx * sp + Vy * cp
-            xr = x - xp.stack([uc, vc, xp.zeros_like(uc)], -1)
-            r = xr[:, 2]
-            return T + quad(xr) + xp.stack([r * vc, -r * uc, xp.zeros_like(r)], -1), x[:, 2]
-
-        for _ in range(m):
-            n = self.thruster_update(n, cmd, h, cond)
-            na = xp.abs(n)
-            g = xp.where(n >= 0, k[:, 0] * n + k[:, 1] * n * na, k[:, 2] * n + k[:, 3] * n * na)
-            if eff is not None:
-                g = g * eff
-            tau = g @ BT
-            if extra_t is not None:
-                tau = tau + extra_t
-            T = tau @ MinvT
-            k1, q1 = deriv(nu, psi, T)
-            k2, q2 = deriv(nu + 0.5 * h * k1, psi + 0.5 * h * q1, T)
-            k3, q3 = deriv(nu + 0.5 * h * k2, psi + 0.5 * h * q2, T)
-            k4, q4 = deriv(nu + h * k3, psi + h * q3, T)
-            nu = nu + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            psi = psi + h / 6 * (q1 + 2 * q2 + 2 * q3 + q4)
-        return nu, n, psi
+        if xp is torch:  # x + a y in one operation, without a scalar tensor made for a
+            axpy = lambda x, a, y: torch.add(x, y, alpha=a)  # noqa: E731
+        else:
+            axpy = lambda x, a, y: x + a * y  # noqa: E731
+        for j in range(m):
+            T = Ts[j]
+            k1 = f(nu, T, psi)
+            s2 = axpy(nu, 0.5 * h, k1)
+            k2 = f(s2, T, axpy(psi, 0.5 * h, nu[:, 2]))
+            s3 = axpy(nu, 0.5 * h, k2)
+            k3 = f(s3, T, axpy(psi, 0.5 * h, s2[:, 2]))
+            s4 = axpy(nu, h, k3)
+            k4 = f(s4, T, axpy(psi, h, s3[:, 2]))
+            r_sum = axpy(axpy(axpy(nu[:, 2], 2.0, s2[:, 2]), 2.0, s3[:, 2]), 1.0, s4[:, 2])
+            psi = axpy(psi, h / 6, r_sum)
+            nu = axpy(nu, h / 6, axpy(axpy(axpy(k1, 2.0, k2), 2.0, k3), 1.0, k4))
+        return nu, ns[-1], psi
 
     # -- integration ------------------------------------------------------------------------------
     def _deriv(self, nu, pose, n, cond):

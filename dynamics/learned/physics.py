@@ -1,0 +1,126 @@
+"""The physics-informed learned model: the calibrated plant plus a residual learned online.
+
+    F(nu, n) = F_nominal(nu, n) + R(nu, n)
+
+F_nominal is the shipped calibrated plant's acceleration (nominal conditions, the command taken as
+the thruster speed: what the learner's points hold), R any registered uncertainty model (ensemble,
+dropout, flipout) fitted online on the residual targets y - F_nominal(x). The uncertainty is R's
+spread, so the selection strategies, the MPC's uncertainty term and the UKF's process noise work
+unchanged; before R's first fit the model is the nominal plant with no spread (the controller can act
+on it from the first step: no open-loop excitation is needed). The linear MPC's Jacobians are the
+nominal's plus the residual's (both through ``torch_forward``, differentiable); the sampling MPC calls
+it once per horizon step for every sample and member.
+
+This is the cautious-GP-MPC / neural-residual-MPC pattern (Hewing et al.): the physics that is known
+carries the structure (thrust gains, damping), the data corrects what it gets wrong.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from ..plant.equations import Plant
+from .models import MODELS, DenseParams, ModelConfig, UncertaintyModel, make_model
+from .training import FitReport
+
+
+class NominalAccel:
+    """F_nominal(nu, n) of a plant for inputs X [..., 6] = (nu, n), numpy (float64) or torch."""
+
+    def __init__(self, plant: Plant) -> None:
+        self.plant = plant
+
+    def __call__(self, X):
+        lead = X.shape[:-1]
+        flat = X.reshape(-1, 6)
+        return self.plant.accel_batch(flat[:, :3], flat[:, 3:]).reshape(*lead, 3)
+
+
+@MODELS.register("physics")
+class PhysicsResidual:
+    """F_nominal + R with R a ``base`` model (``ensemble``, ``dropout``, ``flipout``) of ``config``."""
+
+    def __init__(
+        self,
+        d_in: int,
+        d_out: int,
+        config: ModelConfig | None = None,
+        seed: int = 0,
+        base: str = "ensemble",
+        plant: Plant | None = None,
+    ) -> None:
+        if (d_in, d_out) != (6, 3):
+            raise ValueError(f"the physics model maps (u, v, r, n1, n2, n3) to accelerations, not {d_in} -> {d_out}")
+        if base == "physics":
+            raise ValueError("the residual of the physics model must be a plain uncertainty model")
+        from ..plant.params import dagon
+
+        self.base: UncertaintyModel = make_model(base, d_in, d_out, config, seed)
+        self.plant = Plant(dagon()) if plant is None else plant
+        self.nominal = NominalAccel(self.plant)
+        self.config = self.base.config
+
+    # -- what the learner, the planners and the filter use ----------------------------------------------
+    @property
+    def fitted(self) -> bool:
+        return True  # the nominal plant predicts from the start; R is zero until its first fit
+
+    @property
+    def copies(self) -> int:
+        return self.base.copies
+
+    @property
+    def rollbacks(self) -> int:
+        return self.base.rollbacks
+
+    def fit(
+        self,
+        X: np.ndarray,
+        Y: np.ndarray,
+        max_epochs: int | None = None,
+        patience: int | None = None,
+        batch_size: int | None = None,
+        on_epoch: Callable[[int], None] | None = None,
+    ) -> FitReport:
+        X = np.asarray(X, dtype=float)
+        return self.base.fit(
+            X,
+            np.asarray(Y, dtype=float) - self.nominal(X),
+            max_epochs=max_epochs,
+            patience=patience,
+            batch_size=batch_size,
+            on_epoch=on_epoch,
+        )
+
+    def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        X = np.asarray(X, dtype=float)
+        f = self.nominal(X)
+        if not self.base.fitted:
+            return f, np.zeros_like(f)
+        m, s = self.base.predict(X)
+        return f + m, s
+
+    def sample(self, X: np.ndarray) -> np.ndarray:
+        X = np.asarray(X, dtype=float)
+        f = self.nominal(X)
+        if not self.base.fitted:
+            return np.broadcast_to(f, (self.copies, *f.shape)).copy()
+        return f[None] + self.base.sample(X)
+
+    def uncertainty(self, X: np.ndarray) -> np.ndarray:
+        if not self.base.fitted:
+            return np.zeros(len(X))
+        return self.base.uncertainty(X)
+
+    def torch_forward(self, X: torch.Tensor) -> torch.Tensor:
+        f = self.nominal(X)
+        return f if not self.base.fitted else f + self.base.torch_forward(X)
+
+    def dense_params(self) -> DenseParams | None:
+        return None  # the planners roll it out through torch_forward
+
+    def set_anchor(self, decay: float, bias_decay: float = 0.0) -> None:
+        self.base.set_anchor(decay, bias_decay)
