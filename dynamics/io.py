@@ -52,6 +52,37 @@ def _jsonable(x):
     return x
 
 
+def as_json(obj):
+    """``obj`` as it reads back from a JSON file (tuples as lists, NaN as null): for comparing a
+    stored config with a live one."""
+    return json.loads(json.dumps(_jsonable(obj)))
+
+
+class RunMismatch(ValueError):
+    """A finished run in the output folder was made by another version or with another configuration."""
+
+
+def load_finished(path: str | os.PathLike, config: dict, schema: int) -> dict | None:
+    """The summary at ``path`` of a finished run with this ``config`` and ``schema``; None when there is
+    none (or it cannot be read: the run is redone). Another schema or another config raises
+    RunMismatch: a run is reused only when nothing about it differs, never patched."""
+    p = Path(path)
+    if not p.is_file():
+        return None
+    try:
+        s = read_json(p)
+    except (OSError, ValueError):
+        return None
+    if s.get("schema") != schema:
+        raise RunMismatch(
+            f"{p}: this run was written by another version (summary schema {s.get('schema')}, "
+            f"now {schema}); use --force to redo it or another --out"
+        )
+    if as_json(s.get("config")) != as_json(config):
+        raise RunMismatch(f"{p}: this run was made with another configuration; use --force to redo it or another --out")
+    return s
+
+
 def atomic_write_json(path: str | os.PathLike, obj) -> None:
     atomic_write_text(path, json.dumps(_jsonable(obj), indent=2, sort_keys=False) + "\n")
 

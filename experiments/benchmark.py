@@ -158,6 +158,32 @@ def planner(controller: str) -> str:
     return CONTROLLERS.get(controller).planner
 
 
+def planner_fields() -> frozenset[str]:
+    """The settings of the planner itself (``planner`` in TrackConfig's fields): an oracle or a
+    nominal row is a row's reference only with the same values of these."""
+    from dataclasses import fields
+
+    from .closed_loop import TrackConfig
+
+    return frozenset(f.name for f in fields(TrackConfig) if f.metadata.get("planner"))
+
+
+def planner_key(row: Row) -> tuple:
+    """(planner, its settings among the row's): what a row's oracle and nominal row must share."""
+    pf = planner_fields()
+    return (planner(row.controller), tuple(sorted((k, v) for k, v in row.settings if k in pf)))
+
+
+def reference_row(row: Row, kind_: str) -> Row | None:
+    """The oracle (``truth``) or nominal row of ``row``'s planner with its planner settings."""
+    names = CONTROLLERS.select(model=kind_, planner=planner(row.controller))
+    if not names:
+        return None
+    settings = planner_key(row)[1]
+    spec = names[0] if not settings else f"{names[0]}({', '.join(f'{k}={v}' for k, v in settings)})"
+    return parse_row(spec)
+
+
 def kind(controller: str) -> str:
     m = CONTROLLERS.get(controller).model
     return "baseline" if m is None else m
@@ -199,21 +225,24 @@ def summarise(results: dict[tuple[str, str], dict], rows: Sequence[Row], case_li
         v = None if s is None else s.get("after_fault_rmse_total")
         return math.nan if v is None else float(v)
 
-    oracles = {planner(r.controller): r.label for r in rows if kind(r.controller) == "truth" and not r.settings}
-    nominals = {planner(r.controller): r.label for r in rows if kind(r.controller) == "nominal" and not r.settings}
+    # a row's oracle and nominal row: of its planner, with its planner settings
+    oracles = {planner_key(r): r.label for r in rows if kind(r.controller) == "truth"}
+    nominals = {planner_key(r): r.label for r in rows if kind(r.controller) == "nominal"}
     pid = next((r.label for r in rows if r.controller == "pid" and not r.settings), None)
     all_oracles = [r.label for r in rows if kind(r.controller) == "truth"]
     table = []
     for label in labels:
         row = by_row[label]
         p = planner(row.controller)
+        pk = planner_key(row)
         own = np.array([rmse(k, label) for k in keys])
-        orc = np.array([rmse(k, oracles[p]) if p in oracles else math.nan for k in keys])
+        orc = np.array([rmse(k, oracles[pk]) if pk in oracles else math.nan for k in keys])
         best = np.array([np.nanmin([rmse(k, o) for o in all_oracles]) if all_oracles else math.nan for k in keys])
         ratio = own / orc
         ratio_best = own / best
         entry: dict = {
             "row": label,
+            "oracle_row": oracles.get(pk),
             "controller": row.controller,
             "planner": p,
             "kind": kind(row.controller),
@@ -229,8 +258,9 @@ def summarise(results: dict[tuple[str, str], dict], rows: Sequence[Row], case_li
             ok = np.isfinite(own) & np.isfinite(pv)
             entry["beats_pid"] = float(np.mean(own[ok] < pv[ok])) if ok.any() else math.nan
             entry["below_pid_mean"] = 1 - _mean(own[ok]) / _mean(pv[ok]) if ok.any() else math.nan
-        if p in nominals and nominals[p] != label:
-            nv = np.array([rmse(k, nominals[p]) for k in keys])
+        if pk in nominals and nominals[pk] != label:
+            entry["nominal_row"] = nominals[pk]
+            nv = np.array([rmse(k, nominals[pk]) for k in keys])
             ok = np.isfinite(own) & np.isfinite(nv)
             entry["beats_nominal"] = float(np.mean(own[ok] < nv[ok])) if ok.any() else math.nan
             hard = [i for i, c in enumerate(case_list) if c.scenario.name != "nominal" and ok[i]]
@@ -291,7 +321,7 @@ def sanity(results, rows, case_list, oracles: dict, nominals: dict) -> dict:
         for p, o in oracles.items():
             ov = avg(o)
             for r in rows:
-                if r.label == o or planner(r.controller) != p or kind(r.controller) not in ("learned", "nominal"):
+                if r.label == o or planner_key(r) != p or kind(r.controller) not in ("learned", "nominal"):
                     continue
                 rv = avg(r.label)
                 if np.isfinite(ov) and np.isfinite(rv) and rv < ov * (1 - TIE):

@@ -20,14 +20,14 @@ from pathlib import Path
 
 import numpy as np
 
-from dynamics.io import atomic_write_csv, atomic_write_json, atomic_write_text, read_json
+from dynamics.io import RunMismatch, atomic_write_csv, atomic_write_json, atomic_write_text, load_finished
 from dynamics.learned.buffers import online_strategies
 from mpc.base import CONTROLLERS
 
 from . import benchmark as bm
 from .cli import CLIError, check_out_dir, command_settings
 from .closed_loop import SCHEMA, TrackConfig, run_track
-from .config import ConfigError, add_options, check_fields, from_text, ge, gt, hints, opt, to_toml
+from .config import ConfigError, add_options, check_fields, from_text, ge, gt, hints, opt, run_options, to_toml
 from .executors import Reporter, make_pool, run_jobs
 from .progress import Bars
 from .tables import render_table
@@ -58,6 +58,8 @@ def _fields() -> list:
             opt(("reservoir",), "buffer strategies of the learned rows", choices=online_strategies),
         ),
         ("seeds", tuple[int, ...] | None, opt(None, "seeds (default: the split's)")),
+        ("references", tuple[str, ...] | None, opt(None, "only these of the split's references (default: all)")),
+        ("scenarios", tuple[str, ...] | None, opt(None, "only these of the split's scenarios (default: all)")),
         ("duration", float, opt(100.0, "simulated seconds per run (events at 50 s)", check=gt(bm.EVENT_TIME))),
         ("warmup", float, opt(40.0, "seconds left out of the RMSE", check=ge(0))),
         (
@@ -79,13 +81,7 @@ def _fields() -> list:
         for f in fields(TrackConfig)
         if f.name not in OWN and f.metadata.get("sweep", True)
     ]
-    tail = [
-        ("out", str, opt("runs/benchmark", "output folder", run=False)),
-        ("workers", int, opt(2, "local processes (0: inline)", check=ge(0), run=False)),
-        ("scheduler", str | None, opt(None, "a Dask scheduler address (tcp://host:8786)", run=False)),
-        ("force", bool, opt(False, "redo finished runs", run=False)),
-        ("no_progress", bool, opt(False, "no progress bars", run=False)),
-    ]
+    tail = run_options("runs/benchmark")
     return own + track + tail
 
 
@@ -139,13 +135,38 @@ def plan(cfg) -> tuple[list[bm.Case], list[tuple[bm.Row, str | None]], str | Non
     if cfg.seeds:
         case_list = [c for c in {(c.reference, c.scenario): c for c in case_list}.values()]
         case_list = [bm.Case(c.split, c.reference, c.scenario, s) for c in case_list for s in cfg.seeds]
-    rows = []
+    for name, wanted, have in (
+        ("references", cfg.references, {c.reference for c in case_list}),
+        ("scenarios", cfg.scenarios, {c.scenario.name for c in case_list}),
+    ):
+        unknown = sorted(set(wanted or ()) - have)
+        if unknown:
+            raise ConfigError(
+                name, f"not in the {cfg.split} split: {', '.join(unknown)} (it has: {', '.join(sorted(have))})"
+            )
+    if cfg.references:
+        case_list = [c for c in case_list if c.reference in cfg.references]
+    if cfg.scenarios:
+        case_list = [c for c in case_list if c.scenario.name in cfg.scenarios]
+    rows: list[tuple[bm.Row, str | None]] = []
     for spec in cfg.controllers:
         row = bm.parse_row(spec)
-        if bm.kind(row.controller) == "learned":
+        if bm.kind(row.controller) == "learned" and "strategy" not in dict(row.settings):
             rows += [(row, s) for s in cfg.strategies]
         else:
             rows.append((row, None))
+    # a row with planner settings of its own gets the oracle and nominal rows with the same settings,
+    # when the plain ones are asked for (a ratio to an oracle that plans differently would mislead)
+    labels = {r.label for r, _ in rows}
+    for row, _ in list(rows):
+        if not bm.planner_key(row)[1]:
+            continue
+        for kind_ in ("truth", "nominal"):
+            ref = bm.reference_row(row, kind_)
+            plain = bm.reference_row(bm.Row(row.controller, row.controller), kind_)
+            if ref is not None and plain is not None and plain.label in labels and ref.label not in labels:
+                rows.append((ref, None))
+                labels.add(ref.label)
     return case_list, rows, data
 
 
@@ -193,23 +214,10 @@ def run_path(out: Path, case: bm.Case, row: bm.Row, strategy: str | None) -> Pat
 
 
 def load_done(path: Path, tc: TrackConfig) -> dict | None:
-    p = path / "summary.json"
-    if not p.is_file():
-        return None
     try:
-        s = read_json(p)
-    except (OSError, ValueError):
-        return None
-    if s.get("schema") != SCHEMA:
-        raise CLIError(
-            f"{p}: written by another version (summary schema {s.get('schema')}, now {SCHEMA}); "
-            "use --force or another --out"
-        )
-    from .compare_cmd import _jsonable
-
-    if _jsonable(s.get("config")) != _jsonable(tc.to_dict()):
-        raise CLIError(f"{p}: this run was made with another configuration; use --force to redo it or another --out")
-    return s
+        return load_finished(path / "summary.json", tc.to_dict(), SCHEMA)
+    except RunMismatch as exc:
+        raise CLIError(str(exc)) from None
 
 
 def _task(tc: TrackConfig, reporter: Reporter | None) -> dict:
@@ -481,7 +489,7 @@ def figure(path: Path, results, rows, case_list) -> None:
     (rows without one: the case's best oracle); the plain RMSE when no oracle row was run."""
     from .plots import plt, save_png
 
-    oracles = {bm.planner(r.controller): r.label for r in rows if bm.kind(r.controller) == "truth" and not r.settings}
+    oracles = {bm.planner_key(r): r.label for r in rows if bm.kind(r.controller) == "truth"}
     truth = [x.label for x in rows if bm.kind(x.controller) == "truth"]
 
     def rmse(c, label):
@@ -497,7 +505,7 @@ def figure(path: Path, results, rows, case_list) -> None:
             if not truth:
                 vals.append(own)
                 continue
-            o = oracles.get(bm.planner(r.controller))
+            o = oracles.get(bm.planner_key(r))
             scale = rmse(c, o) if o else min((v for v in (rmse(c, t) for t in truth) if v), default=None)
             if scale:
                 vals.append(own / scale)

@@ -23,7 +23,6 @@ comparison acts on the same kind of estimate.
 from __future__ import annotations
 
 import math
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -76,13 +75,14 @@ class TrackConfig:
     )
     duration: float = opt(300.0, "simulated seconds", check=gt(0))
     seed: int = opt(0, "seed of every random draw of the run")
-    horizon: int = opt(20, "MPC horizon H (steps)", check=ge(1))
-    samples: int = opt(1024, "MPPI/CEM samples K", check=ge(2))
-    beta: float = opt(1.0, "weight of the predicted uncertainty in the sampling MPC's cost", check=ge(0))
+    horizon: int = opt(20, "MPC horizon H (steps)", check=ge(1), planner=True)
+    samples: int = opt(1024, "MPPI/CEM samples K", check=ge(2), planner=True)
+    beta: float = opt(1.0, "weight of the predicted uncertainty in the sampling MPC's cost", check=ge(0), planner=True)
     rate_weight: float | None = opt(
         None,
         "weight of the command's rate of change (default: the controller's own: linear 50, mppi/cem 0.5)",
         check=ge(0),
+        planner=True,
     )
     error_scale: tuple[float, float, float] | None = opt(
         None,
@@ -90,8 +90,11 @@ class TrackConfig:
         "linear 0.02,0.02,0.02, mppi/cem 0.02,0.02,0.05)",
         metavar="U,V,R",
         check=each(within(1e-6, 1e6)),
+        planner=True,
     )
-    propagation: str = opt("all", "sampling MPC: every member per sample, or one (TS1)", choices=("all", "ts1"))
+    propagation: str = opt(
+        "all", "sampling MPC: every member per sample, or one (TS1)", choices=("all", "ts1"), planner=True
+    )
     prior: str = opt(
         "none",
         "the learned model's start: none (random weights and an excitation phase) or dagon "
@@ -166,6 +169,15 @@ class TrackConfig:
     def to_dict(self) -> dict:
         """The run's identity (what determines its numbers), as stored in its summary."""
         return identity(self)
+
+
+def unreachable_share(cfg: TrackConfig) -> float:
+    """The share of the reference's steps that ask for more than the simulated vehicle's thrusters can
+    hold in steady state (``auv track`` warns about it)."""
+    plant = Plant(PlantParams.load(cfg.params))
+    T = int(round(cfg.duration / plant.dt))
+    ref = make_reference(cfg.reference, cfg.duration, seed=cfg.seed, dt=plant.dt, data=cfg.data)
+    return float(1 - plant.reachable(ref(plant.dt * np.arange(T))).mean())
 
 
 def safe_command(controller, prev: np.ndarray, limits: Limits) -> tuple[np.ndarray, str]:
@@ -274,13 +286,6 @@ class ClosedLoop:
         dt = plant.dt
         T = int(round(cfg.duration / dt))
         ref = make_reference(cfg.reference, cfg.duration + (cfg.horizon + 2) * dt, seed=cfg.seed, dt=dt, data=cfg.data)
-        reach = plant.reachable(ref(dt * np.arange(T)))
-        if not reach.all():
-            print(
-                f"warning: reference {cfg.reference!r} asks for more than the thrusters can hold in steady state "
-                f"on {100 * (1 - reach.mean()):.1f}% of its steps",
-                file=sys.stderr,
-            )
         limits = Limits.from_plant(nominal)
         sensors = Sensors(scen.sensors, dt, seed=cfg.seed)
         learner: OnlineLearner | None = None

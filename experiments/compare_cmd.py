@@ -20,14 +20,14 @@ from pathlib import Path
 
 import numpy as np
 
-from dynamics.io import atomic_write_csv, atomic_write_json, atomic_write_text, read_json
+from dynamics.io import RunMismatch, atomic_write_csv, atomic_write_json, atomic_write_text, load_finished
 from dynamics.learned.buffers import online_strategies
 from dynamics.plant import scenarios
 from mpc.base import CONTROLLERS, learned_controllers
 
 from .cli import CLIError, check_out_dir, command_settings
 from .closed_loop import SCHEMA, TrackConfig, run_track
-from .config import ConfigError, add_options, check_fields, ge, hints, nonempty, opt, to_toml
+from .config import ConfigError, add_options, check_fields, hints, nonempty, opt, run_options, to_toml
 from .executors import Reporter, make_pool, run_jobs
 from .progress import Bars
 from .tables import fmt_mean_std, mean_std, render_table
@@ -87,13 +87,7 @@ def _compare_fields() -> list:
         meta["help"] = meta["help"] + " (a comma list sweeps it)"
         meta["check"] = None  # each value is checked by the TrackConfig it builds
         sweep.append((f.name, tp, field(default=None if f.default is None else (f.default,), metadata=meta)))
-    tail = [
-        ("out", str, opt("runs/compare", "output folder", run=False)),
-        ("workers", int, opt(2, "local processes (0: inline)", check=ge(0), run=False)),
-        ("scheduler", str | None, opt(None, "a Dask scheduler address (tcp://host:8786)", run=False)),
-        ("force", bool, opt(False, "redo finished runs", run=False)),
-        ("no_progress", bool, opt(False, "no progress bars", run=False)),
-    ]
+    tail = run_options("runs/compare")
     return own + sweep + tail
 
 
@@ -177,29 +171,10 @@ def track_configs(cfg) -> list[TrackConfig]:
 
 
 def load_done(path: Path, tc: TrackConfig) -> dict | None:
-    p = path / "summary.json"
-    if not p.is_file():
-        return None
     try:
-        s = read_json(p)
-    except (OSError, ValueError):
-        return None  # unreadable: redo it
-    if s.get("schema") != SCHEMA:
-        raise CLIError(
-            f"{p}: this run was written by another version (summary schema {s.get('schema')}, now {SCHEMA}); "
-            "use --force to redo it or another --out"
-        )
-    if _jsonable(s.get("config")) != _jsonable(tc.to_dict()):
-        raise CLIError(f"{p}: this run was made with another configuration; use --force to redo it or another --out")
-    return s
-
-
-def _jsonable(x):
-    import json
-
-    from dynamics.io import _jsonable as j
-
-    return json.loads(json.dumps(j(x)))
+        return load_finished(path / "summary.json", tc.to_dict(), SCHEMA)
+    except RunMismatch as exc:
+        raise CLIError(str(exc)) from None
 
 
 def _task(tc: TrackConfig, reporter: Reporter | None) -> tuple[dict, dict]:

@@ -47,12 +47,14 @@ def opt(
     cli: bool = True,
     run: bool = True,
     sweep: bool = True,
+    planner: bool = False,
 ) -> Any:
     """A settings field. ``choices`` may be a callable (a registry's names, looked up late); ``check``
     refuses a value with a message; ``cli`` False keeps it out of the command line (the file only);
     ``run`` False marks a field that does not change a run's numbers (output folder, progress bars,
     workers): it is left out of the run's identity; ``sweep`` False keeps it out of the lists a sweep
-    command (``auv compare``) can vary."""
+    command (``auv compare``) can vary; ``planner`` marks a setting of the planner itself (horizon,
+    weights, samples): an oracle is the bound of a row only with the same planner settings."""
     return field(
         default=default,
         metadata={
@@ -63,6 +65,7 @@ def opt(
             "cli": cli,
             "run": run,
             "sweep": sweep,
+            "planner": planner,
         },
     )
 
@@ -396,3 +399,15 @@ def to_toml(obj, header: str = "") -> str:
             continue
         lines.append(f"{f.name} = {_toml_value(v)}")
     return "\n".join(lines) + "\n"
+
+
+def run_options(out: str) -> list[tuple]:
+    """The fields every sweep command ends with (none of them changes a run's numbers): the output
+    folder, the executor (local workers or a Dask scheduler), --force and --no-progress."""
+    return [
+        ("out", str, opt(out, "output folder", run=False)),
+        ("workers", int, opt(2, "local processes (0: inline)", check=ge(0), run=False)),
+        ("scheduler", str | None, opt(None, "a Dask scheduler address (tcp://host:8786)", run=False)),
+        ("force", bool, opt(False, "redo finished runs", run=False)),
+        ("no_progress", bool, opt(False, "no progress bars", run=False)),
+    ]

@@ -7,13 +7,12 @@ DIR/table.csv give mean ± std over the seeds. Prints the table.
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from dynamics.io import _jsonable, atomic_write_csv, atomic_write_json, atomic_write_text, read_json
+from dynamics.io import as_json, atomic_write_csv, atomic_write_json, atomic_write_text, read_json
 
 from .cli import check_out_dir, command_settings
 from .config import add_options, to_toml
@@ -40,7 +39,7 @@ def run(args) -> int:
         d = out / f"seed{rc.seed}" if len(runs) > 1 else out
         if (d / "summary.json").exists() and not cfg.force:
             s = read_json(d / "summary.json")
-            if s.get("schema") == SCHEMA and s.get("config", {}) == json.loads(json.dumps(_jsonable(rc.to_dict()))):
+            if s.get("schema") == SCHEMA and as_json(s.get("config", {})) == as_json(rc.to_dict()):
                 print(f"seed {rc.seed}: finished earlier, kept ({d}/summary.json; --force to redo)", file=sys.stderr)
                 summaries.append(s)
                 continue

@@ -8,7 +8,6 @@ skipped, so a killed sweep resumes where it stopped; ``force`` redoes it.
 from __future__ import annotations
 
 import hashlib
-import json
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -17,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from dynamics.data import load_dagon
-from dynamics.io import atomic_write_csv, atomic_write_json, read_json
+from dynamics.io import RunMismatch, atomic_write_csv, atomic_write_json, load_finished
 from dynamics.learned.buffers import make_strategy
 from dynamics.learned.models import ModelConfig, make_model
 from dynamics.learned.online import METRIC_COLUMNS, OnlineLearner, RunResult, make_stream, run_offline, run_stream
@@ -134,27 +133,10 @@ class ConfigMismatch(ValueError):
 
 def load_done(out: Path, spec: RunSpec) -> dict | None:
     """The stored summary of a finished run with the same config, None if not finished."""
-    path = run_dir(out, spec) / "summary.json"
-    if not path.is_file():
-        return None
     try:
-        summary = read_json(path)
-    except (OSError, ValueError):
-        return None  # unreadable: redo it
-    if summary.get("schema") != SCHEMA:
-        raise ConfigMismatch(
-            f"{path}: this run was written by another version (summary schema {summary.get('schema')}, now {SCHEMA}); "
-            "use --force to redo it or another --out"
-        )
-    if _normalise(summary.get("config")) != _normalise(spec.config()):
-        raise ConfigMismatch(
-            f"{path}: this run was made with another configuration; use --force to redo it or another --out"
-        )
-    return summary
-
-
-def _normalise(x):
-    return json.loads(json.dumps(x, default=str))
+        return load_finished(run_dir(out, spec) / "summary.json", spec.config(), SCHEMA)
+    except RunMismatch as exc:
+        raise ConfigMismatch(str(exc)) from None
 
 
 @dataclass

@@ -12,7 +12,7 @@ from pathlib import Path
 from dynamics.io import atomic_write_csv, atomic_write_json, atomic_write_text
 
 from .cli import check_out_dir, command_settings
-from .closed_loop import TrackConfig, run_track
+from .closed_loop import TrackConfig, run_track, unreachable_share
 from .config import add_options, to_toml
 from .tables import render_table
 
@@ -47,6 +47,13 @@ def run(args) -> int:
         if done % 20 == 0 or done == total:
             bar.refresh()
 
+    share = unreachable_share(cfg)
+    if share > 0:
+        print(
+            f"warning: reference {cfg.reference!r} asks for more than the thrusters can hold in steady state "
+            f"on {100 * share:.1f}% of its steps",
+            file=sys.stderr,
+        )
     cols, summary = run_track(cfg, progress)
     if bar is not None:
         bar.close()

@@ -159,6 +159,7 @@ class LinearMPC(ControllerFacts):
             plan = w[n : n + 3 * self.H].reshape(self.H, 3)
             self._w0 = w
         cmd = self.limits.clip(plan[0], self.prev)
+        self.last_plan = plan  # the solved plan, before the shift (a sampling planner's guide reads it)
         self.prev = cmd
         self.disturbance.expect(Xs[0])
         self.plan = np.vstack([plan[1:], plan[-1:]])

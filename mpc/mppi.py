@@ -14,6 +14,7 @@ The averaged plan stays feasible: the box and rate constraints are convex.
 
 from __future__ import annotations
 
+import math
 import time
 from typing import ClassVar
 
@@ -45,9 +46,15 @@ class SamplingMPC(ControllerFacts):
         seed: int = 0,
         offset_free: float = 0.05,
         error_scale=DEFAULT_ERROR_SCALE,
+        noise_beta: float = 0.0,
+        qp_seed: bool = False,
     ) -> None:
         """``error_scale`` [3]: the u, v, r scales the predicted spread is divided by in the beta
-        term (the scales the tracking weights q = 1 / scale^2 were made from)."""
+        term (the scales the tracking weights q = 1 / scale^2 were made from). ``noise_beta``: the
+        colour of the sampling noise along the horizon, power spectrum 1 / f^beta (iCEM, Pinneri et al.
+        2020): 0 is white noise (independent per step), 2 smooth (Brownian-like) sequences.
+        ``qp_seed``: each step the linear MPC on the same model (its own weights) plans first; the
+        samples are drawn around its plan, and the shifted previous plan stays one of them."""
         if propagation not in ("all", "ts1"):
             raise ValueError(f"propagation must be 'all' or 'ts1', got {propagation!r}")
         if horizon < 1 or samples < 2:
@@ -63,7 +70,21 @@ class SamplingMPC(ControllerFacts):
         self.err_scale = f(error_scale)
         self.gen = torch.Generator().manual_seed(int(seed))
         self.seed = int(seed)
+        if not (noise_beta >= 0 and math.isfinite(noise_beta)):
+            raise ValueError(f"noise_beta must be >= 0, got {noise_beta}")
+        self.noise_beta = float(noise_beta)
+        if self.noise_beta > 0:  # the amplitude of each frequency of the horizon's noise
+            f = torch.fft.rfftfreq(self.H)
+            f[0] = f[1] if self.H > 1 else 1.0
+            amp = f ** (-self.noise_beta / 2)
+            self._amp = amp / torch.sqrt((amp**2).sum() * 2 / self.H)
         self.disturbance = OffsetFree(offset_free, predictor.dt, torch_state=True)
+        self.guide = None
+        if qp_seed:
+            from .linear import LinearMPC
+
+            w = Weights.from_scales(LinearMPC.default_error_scale, rd=LinearMPC.default_rate_weight, r=weights.r)
+            self.guide = LinearMPC(predictor, limits, horizon=self.H, weights=w, offset_free=0.0)
         self.reset()
 
     def reset(self) -> None:
@@ -71,6 +92,22 @@ class SamplingMPC(ControllerFacts):
         self.prev = torch.zeros(3)
         self.gen.manual_seed(self.seed)
         self.disturbance.reset()
+        if self.guide is not None:
+            self.guide.reset()
+
+    def centre(self, state, ref: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The mean to sample around, and an extra sequence to keep among the samples: the shifted
+        previous plan alone, or (``qp_seed``) the linear MPC's plan with the shifted plan kept."""
+        if self.guide is None:
+            return self.plan, None
+        g = self.guide
+        g.prev = self.prev.double().numpy()
+        g.disturbance.bias = self.disturbance.numpy()  # the same disturbance as this planner's
+        try:
+            g.act(np.asarray(state, dtype=float), ref.double().numpy(), 0.0)
+        except Exception:  # noqa: BLE001 - a failed guide leaves the shifted plan as the centre
+            return self.plan, None
+        return torch.as_tensor(g.last_plan, dtype=torch.float32), self.plan
 
     def observe(self, t: float, state, applied: np.ndarray) -> None:
         self.predictor.observe(t, state, applied)
@@ -130,11 +167,23 @@ class SamplingMPC(ControllerFacts):
             return traj.unsqueeze(0)
         return rollout(self.predictor, x0, U, bias=self.bias)
 
-    def sample(self, mean: torch.Tensor, std: torch.Tensor, K: int) -> torch.Tensor:
-        """K sequences around ``mean`` (Gaussian noise of std ``std``), projected onto the limits."""
-        U = mean + torch.randn(K, self.H, 3, generator=self.gen) * std
+    def noise(self, K: int) -> torch.Tensor:
+        """[K, H, 3] zero-mean noise of unit variance per step: white, or coloured along the horizon."""
+        if self.noise_beta == 0:
+            return torch.randn(K, self.H, 3, generator=self.gen)
+        nf = self.H // 2 + 1
+        spec = torch.complex(torch.randn(K, 3, nf, generator=self.gen), torch.randn(K, 3, nf, generator=self.gen))
+        x = torch.fft.irfft(spec * self._amp, n=self.H)  # [K, 3, H]
+        return (x / x.std()).transpose(1, 2)
+
+    def sample(self, mean: torch.Tensor, std: torch.Tensor, K: int, keep: torch.Tensor | None = None) -> torch.Tensor:
+        """K sequences around ``mean`` (noise of std ``std``), projected onto the limits; the first is
+        ``mean`` itself, the second doing nothing, the third ``keep`` (if given)."""
+        U = mean + self.noise(K) * std
         U[0] = mean  # the warm-started plan itself
         U[1] = 0.0  # and doing nothing
+        if keep is not None and K > 2:
+            U[2] = keep
         return self.project(U)
 
     def finish(
@@ -161,25 +210,39 @@ class SamplingMPC(ControllerFacts):
 
 @CONTROLLERS.register("mppi")
 class MPPI(SamplingMPC):
-    """Model predictive path integral control; ``temperature`` lambda in cost units."""
+    """Model predictive path integral control; ``temperature`` lambda in cost units. ``iterations`` > 1
+    refines: each round draws K / iterations samples around the last round's weighted mean, with a
+    std shrunk by ``decay`` per round."""
 
     planner = "mppi"
 
-    def __init__(self, predictor, limits: Limits, temperature: float = 3.0, **kw) -> None:
+    def __init__(
+        self, predictor, limits: Limits, temperature: float = 3.0, iterations: int = 1, decay: float = 0.5, **kw
+    ) -> None:
         super().__init__(predictor, limits, **kw)
+        if iterations < 1 or not 0 < decay <= 1:
+            raise ValueError(f"need iterations >= 1 and decay in (0, 1] (got {iterations}, {decay})")
         self.lam = float(temperature)
+        self.iterations, self.decay = int(iterations), float(decay)
 
     def act(self, state: np.ndarray, reference: np.ndarray, t: float = 0.0) -> tuple[np.ndarray, ControlInfo]:
         t0 = time.perf_counter()
         with torch.inference_mode():
             ref = torch.as_tensor(np.asarray(reference, dtype=np.float32))
             self.disturbance.update(torch.as_tensor(np.asarray(state, dtype=np.float32)))
-            U = self.sample(self.plan, self.sigma, self.K)
-            c = self.cost(self.simulate(state, U), U, ref)
-            w = torch.softmax(-(c - c.min()) / self.lam, 0)
-            plan = (w[:, None, None] * U).sum(0)
+            plan, keep = self.centre(state, ref)
+            std = self.sigma
+            k = self.K if self.iterations == 1 else max(2, self.K // self.iterations)
+            best = float("inf")
+            for i in range(self.iterations):
+                U = self.sample(plan, std, k, keep if i == 0 else None)
+                c = self.cost(self.simulate(state, U), U, ref)
+                w = torch.softmax(-(c - c.min()) / self.lam, 0)
+                plan = (w[:, None, None] * U).sum(0)
+                best = min(best, float(c.min()))
+                std = std * self.decay
             ess = float(1.0 / (w**2).sum())
-            return self.finish(state, ref, plan, t0, {"ess": ess, "best_cost": float(c.min())})
+            return self.finish(state, ref, plan, t0, {"ess": ess, "best_cost": best})
 
 
 @CONTROLLERS.register("cem")
@@ -198,12 +261,13 @@ class CEM(SamplingMPC):
         with torch.inference_mode():
             ref = torch.as_tensor(np.asarray(reference, dtype=np.float32))
             self.disturbance.update(torch.as_tensor(np.asarray(state, dtype=np.float32)))
-            mean, std = self.plan.clone(), self.sigma.expand(self.H, 3).clone()
+            centre, keep = self.centre(state, ref)
+            mean, std = centre.clone(), self.sigma.expand(self.H, 3).clone()
             k = max(2, self.K // self.iterations)
             n_elite = max(2, int(self.elite * k))
             best_c = float("inf")
-            for _ in range(self.iterations):
-                U = self.sample(mean, std, k)
+            for i in range(self.iterations):
+                U = self.sample(mean, std, k, keep if i == 0 else None)
                 c = self.cost(self.simulate(state, U), U, ref)
                 idx = torch.topk(-c, n_elite).indices
                 el = U[idx]

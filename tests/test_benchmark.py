@@ -175,3 +175,24 @@ def test_benchmark_quick_writes_its_files_and_resumes(tmp_path, capsys, dagon_cs
     assert main(args) == 0  # finished runs are reused
     assert run.stat().st_mtime_ns == before and summary.exists()
     assert main([*args, "--list"]) == 0 and "4 cases" in capsys.readouterr().out
+
+
+def test_a_row_with_planner_settings_gets_the_oracle_with_the_same_settings():
+    """An oracle is a row's bound only when it plans with the same planner settings."""
+    from experiments.benchmark_cmd import BenchmarkConfig, plan
+    from experiments.cli import build_parser, command_settings
+
+    args = build_parser().parse_args(
+        [
+            "benchmark",
+            "--quick",
+            "--controllers",
+            "linear(prior=physics, rate_weight=20),oracle-linear,nominal-linear,pid",
+        ]
+    )
+    _, rows, _ = plan(command_settings(BenchmarkConfig, args))
+    labels = [r.label for r, _ in rows]
+    assert "oracle-linear(rate_weight=20)" in labels and "nominal-linear(rate_weight=20)" in labels
+    row = bm.parse_row("linear(prior=physics, rate_weight=20)")
+    assert bm.planner_key(row) == ("linear", (("rate_weight", "20"),))  # prior is not a planner setting
+    assert bm.reference_row(row, "truth").label == "oracle-linear(rate_weight=20)"

@@ -327,6 +327,11 @@ class FlipoutModel(_SingleNet):
         return stack_from(self.d_in, self.d_out, self.config.hidden, flipout=True)
 
 
-def make_model(name: str, d_in: int, d_out: int, config: ModelConfig | None = None, seed: int = 0) -> UncertaintyModel:
-    """Build a registered model by name (``ensemble``, ``dropout``, ``flipout``)."""
-    return MODELS.create(name, d_in, d_out, config, seed)
+def make_model(
+    name: str, d_in: int, d_out: int, config: ModelConfig | None = None, seed: int = 0, **kw
+) -> UncertaintyModel:
+    """Build a registered model by name (``ensemble``, ``dropout``, ``flipout``, ``physics`` with
+    ``base=`` one of the others); ``kw`` goes to the model's constructor."""
+    if name == "physics":
+        from . import physics  # noqa: F401  (registers it)
+    return MODELS.create(name, d_in, d_out, config, seed, **kw)

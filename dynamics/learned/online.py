@@ -252,7 +252,7 @@ def run_offline(
 
 
 # -- building a learner --------------------------------------------------------------------------------
-PRIORS = ("none", "dagon")
+PRIORS = ("none", "dagon", "physics")
 
 
 def build_learner(
@@ -267,15 +267,21 @@ def build_learner(
     anchor: float = 0.0,
 ) -> OnlineLearner:
     """An :class:`OnlineLearner` on a fresh ``uq`` model with the presets of ``strategy``
-    (``dynamics.learned.presets``); ``prior="dagon"`` fits it first (30 epochs) on the real log's rows
-    ``train_rows`` (default: the paper's train split) and, with ``anchor`` > 0, anchors later fits there."""
+    (``dynamics.learned.presets``). ``prior``: ``none`` (random weights), ``dagon`` (fitted first, 30
+    epochs, on the real log's rows ``train_rows``, default the paper's train split; with ``anchor`` > 0
+    later fits are anchored there), ``physics`` (the calibrated plant plus a ``uq`` residual learned
+    online: ``dynamics.learned.physics``)."""
     from .buffers import make_strategy
     from .models import ModelConfig, make_model
     from .presets import default_params, model_preset
 
     if prior not in PRIORS:
         raise ValueError(f"prior must be one of {', '.join(PRIORS)}, got {prior!r}")
-    model = make_model(uq, 6, 3, ModelConfig(**model_preset(uq, strategy)), seed=seed)
+    config = ModelConfig(**model_preset(uq, strategy))
+    if prior == "physics":
+        model = make_model("physics", 6, 3, config, seed=seed, base=uq)
+    else:
+        model = make_model(uq, 6, 3, config, seed=seed)
     strat = make_strategy(strategy, np.random.default_rng([seed, 6]), **default_params(uq, strategy))
     learner = OnlineLearner(model, strat, buffer, 6, 3, max_epochs=max_epochs)
     if prior == "dagon":

@@ -113,7 +113,6 @@ class Trainer:
         log.warning("member %d: non-finite training loss (%s); rolled back to the last good weights", i, why)
         return 1
 
-    @torch.inference_mode()
     def fit(
         self,
         x: torch.Tensor,
@@ -125,10 +124,26 @@ class Trainer:
     ) -> FitReport:
         """Train on x [N, in], y [N, out] (standardised); ``on_epoch(k)`` runs after epoch k.
 
-        Denormal floats are flushed to zero (as TensorFlow does by default): Adam's first moment of
-        a dead ReLU unit decays into the denormal range, where CPU arithmetic is ~20x slower.
-        """
+        Denormal floats are flushed to zero during the fit (as TensorFlow does by default): Adam's
+        first moment of a dead ReLU unit decays into the denormal range, where CPU arithmetic is ~20x
+        slower. The process's setting is restored afterwards (torch's default, off), so nothing else
+        in the process sees it."""
         torch.set_flush_denormal(True)
+        try:
+            return self._fit(x, y, batch_size, max_epochs, patience, on_epoch)
+        finally:
+            torch.set_flush_denormal(False)
+
+    @torch.inference_mode()
+    def _fit(
+        self,
+        x: torch.Tensor,
+        y: torch.Tensor,
+        batch_size: int,
+        max_epochs: int,
+        patience: int,
+        on_epoch: Callable[[int], None] | None = None,
+    ) -> FitReport:
         e, n = self.members, x.shape[0]
         d_in, d_out = x.shape[1], y.shape[1]
         stack, params, grads = self.stack, self.params, self._grads
