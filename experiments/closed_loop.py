@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from dynamics.learned.buffers import online_strategies
-from dynamics.learned.models import MODELS
+from dynamics.learned.models import base_models
 from dynamics.learned.online import PRIORS, OnlineLearner, build_learner
 from dynamics.learned.targets import MeasuredLearning
 from dynamics.plant import scenarios
@@ -60,7 +60,7 @@ class TrackConfig:
         "buffer selection strategy of the online-learned model (reservoir: the lowest cumulative MSE of the replay)",
         choices=online_strategies,
     )
-    uq: str = opt("ensemble", "uncertainty model", choices=MODELS.names)
+    uq: str = opt("ensemble", "uncertainty model (of the residual, with --prior physics)", choices=base_models)
     scenario: str = opt("nominal", f"scenario preset ({', '.join(scenarios.preset_names())}), a TOML file, or a+b")
     params: str | None = opt(
         None,
@@ -94,6 +94,29 @@ class TrackConfig:
     )
     propagation: str = opt(
         "all", "sampling MPC: every member per sample, or one (TS1)", choices=("all", "ts1"), planner=True
+    )
+    sigma: float = opt(
+        0.3, "sampling MPC: std of the sampling noise, per unit of each thruster's range", check=gt(0), planner=True
+    )
+    temperature: float = opt(3.0, "MPPI: the softmax temperature lambda, in cost units", check=gt(0), planner=True)
+    noise_beta: float = opt(
+        0.0,
+        "sampling MPC: colour of the sampling noise along the horizon, spectrum 1/f^beta "
+        "(0: white; 2: smooth sequences, as iCEM)",
+        check=ge(0),
+        planner=True,
+    )
+    iterations: int | None = opt(
+        None,
+        "sampling MPC: refinement rounds within the step's K samples (default: MPPI 1, CEM 4)",
+        check=ge(1),
+        planner=True,
+    )
+    qp_seed: bool = opt(
+        False,
+        "sampling MPC: sample around the linear MPC's plan on the same model (the shifted "
+        "previous plan kept among the samples)",
+        planner=True,
     )
     prior: str = opt(
         "none",
@@ -305,6 +328,13 @@ class ClosedLoop:
             scenario=scen,
             pid_omega=cfg.pid_omega,
             pid_kd=cfg.pid_kd,
+            sampling=dict(
+                sigma=cfg.sigma,
+                temperature=cfg.temperature,
+                noise_beta=cfg.noise_beta,
+                iterations=cfg.iterations,
+                qp_seed=cfg.qp_seed,
+            ),
             horizon=cfg.horizon,
             samples=cfg.samples,
             beta=cfg.beta,

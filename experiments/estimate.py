@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from dynamics.learned.buffers import online_strategies
-from dynamics.learned.models import MODELS
+from dynamics.learned.models import base_models
 from dynamics.learned.online import build_learner
 from dynamics.learned.targets import MeasuredLearning
 from dynamics.plant import scenarios
@@ -33,7 +33,7 @@ from .config import ConfigError, check_fields, each, ge, gt, opt
 
 SCHEMA = 2  # of a seed's summary.json; a summary of another schema is not reused
 SOURCES = ("sim", "dagon")
-MODES = ("online", "pretrained")
+MODES = ("online", "pretrained", "physics")
 
 
 def parse_dropouts(text: str | None) -> tuple[tuple[float, float], ...] | None:
@@ -68,10 +68,11 @@ class EstimateConfig:
         choices=ESTIMATORS.names,
     )
     strategy: str = opt("reservoir", "buffer strategy of the online-learned model", choices=online_strategies)
-    uq: str = opt("ensemble", "uncertainty model", choices=MODELS.names)
+    uq: str = opt("ensemble", "uncertainty model (of the residual, with --prior physics)", choices=base_models)
     model: str = opt(
         "online",
-        "online: learned along the record; pretrained: on the real log's first 60% (dagon: tested on the rest)",
+        "online: learned along the record from random weights; physics: the calibrated plant plus a residual "
+        "learned along the record; pretrained: on the real log's first 60% (dagon: tested on the rest)",
         choices=MODES,
     )
     dvl_dropout: str | None = opt(
@@ -228,7 +229,7 @@ def make_record(cfg: RunConfig, plant: Plant, seed: int, duration: float | None 
         from dynamics.data import load_dagon, sequential
 
         d = load_dagon(cfg.data)
-        rows = np.arange(len(d)) if cfg.model == "online" else sequential(len(d), (0.6, 0.0)).test
+        rows = np.arange(len(d)) if cfg.model != "pretrained" else sequential(len(d), (0.6, 0.0)).test
         span = duration or cfg.duration
         if span:
             rows = rows[: int(round(span / dt)) + 1]
@@ -249,7 +250,7 @@ def make_record(cfg: RunConfig, plant: Plant, seed: int, duration: float | None 
 
 def make_stream(cfg: RunConfig, seed: int) -> MeasuredLearning:
     train_rows = None
-    prior = "none"
+    prior = "physics" if cfg.model == "physics" else "none"
     if cfg.model == "pretrained":
         from dynamics.data import load_dagon, sequential
 

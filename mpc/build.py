@@ -52,6 +52,7 @@ def make_controller(
     scenario=None,
     pid_omega: float | None = None,
     pid_kd: float | None = None,
+    sampling: dict | None = None,
 ) -> Controller:
     """Controller ``name``, given what its class says it may know: an oracle plans on ``truth`` (the
     simulated vehicle) under ``scenario``; a nominal-model MPC on ``nominal``, the calibrated plant; a
@@ -77,4 +78,10 @@ def make_controller(
     kw: dict[str, Any] = dict(horizon=horizon, weights=w, seed=seed)
     if issubclass(cls, SamplingMPC):
         kw.update(samples=samples, propagation=propagation, error_scale=np.asarray(scale, dtype=np.float32))
+        # the sampling planner's own settings (sigma, temperature, noise_beta, iterations, qp_seed): the
+        # ones its class takes, None meaning its default
+        import inspect
+
+        takes = {p for c in cls.__mro__ for p in inspect.signature(c.__init__).parameters if c is not object}
+        kw.update({k: v for k, v in (sampling or {}).items() if v is not None and k in takes})
     return cls(pred, limits, **kw)

@@ -226,13 +226,26 @@ def fused_rollout(
     K, H, _ = U.shape
     Ut = U.permute(1, 2, 0).unsqueeze(1).expand(H, E, 3, K)  # [H, E, 3, K]
     x = torch.as_tensor(np.asarray(x0, dtype=np.float32)).reshape(1, 3, 1).expand(E, 3, K)
+    nominal = params.nominal
+    if nominal is not None:  # physics-informed: + dt * F_nominal(x, u), in the same layout
+        from dynamics.plant.equations import NOMINAL
+
+        Q, D1, D2, _, _ = nominal.folded(NOMINAL, U)
+        WqT = (torch.cat([Q, D1, D2], 0) * dt).T.contiguous()  # [3, 15]
+        # the thrust part depends on the commands only: every step's at once, F_nominal(0, u)
+        Tn = nominal.accel_batch(torch.zeros(K * H, 3, dtype=U.dtype), U.reshape(K * H, 3)) * dt
+        Tn = Tn.reshape(K, H, 3).permute(1, 2, 0).contiguous()  # [H, 3, K]
     out = torch.empty(E, H + 1, 3, K)
     out[:, 0] = x
     for k in range(H):
         h = torch.baddbmm(b1t, W1t, torch.cat([x, Ut[k]], 1)).relu_()
         for W, b in midt:
             h = torch.baddbmm(b, W, h).relu_()
-        x = torch.baddbmm(x + bLt, WLt, h)
+        if nominal is not None:
+            feats = torch.cat([(x.unsqueeze(2) * x.unsqueeze(1)).reshape(E, 9, K), x, x.abs() * x], 1)
+            x = torch.baddbmm(x + bLt + Tn[k], WLt, h) + torch.matmul(WqT, feats)
+        else:
+            x = torch.baddbmm(x + bLt, WLt, h)
         out[:, k + 1] = x
     return out.permute(0, 3, 1, 2)
 

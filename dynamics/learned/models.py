@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -69,6 +69,8 @@ class DenseParams:
     x_std: np.ndarray
     y_mean: np.ndarray
     y_std: np.ndarray
+    # a physics-informed model: the plant whose nominal accelerations are added to the ensemble's
+    nominal: Any = None
 
 
 @runtime_checkable
@@ -325,6 +327,11 @@ class FlipoutModel(_SingleNet):
 
     def _make_stack(self) -> MLPStack:
         return stack_from(self.d_in, self.d_out, self.config.hidden, flipout=True)
+
+
+def base_models() -> tuple[str, ...]:
+    """The plain uncertainty models (the physics model wraps one of them as its residual)."""
+    return tuple(n for n in MODELS.names() if n != "physics")
 
 
 def make_model(

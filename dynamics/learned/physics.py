@@ -18,6 +18,7 @@ carries the structure (thrust gains, damping), the data corrects what it gets wr
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -120,7 +121,10 @@ class PhysicsResidual:
         return f if not self.base.fitted else f + self.base.torch_forward(X)
 
     def dense_params(self) -> DenseParams | None:
-        return None  # the planners roll it out through torch_forward
+        """The residual's weights with the nominal plant beside them (the planners' fused rollout adds
+        its accelerations); None before the residual's first fit (then ``torch_forward``)."""
+        p = self.base.dense_params()
+        return None if p is None else replace(p, nominal=self.plant)
 
     def set_anchor(self, decay: float, bias_decay: float = 0.0) -> None:
         self.base.set_anchor(decay, bias_decay)
