@@ -150,6 +150,7 @@ def parse_row(spec: str) -> Row:
             raise ValueError(f"{spec!r}: expected key=value, got {item!r}")
         k, v = (x.strip() for x in item.split("=", 1))
         settings.append((k.replace("-", "_"), v))
+    settings.sort()  # one spelling per row, whatever order the settings were given in
     canon = name if not settings else f"{name}({', '.join(f'{k}={v}' for k, v in settings)})"
     return Row(canon, name, tuple(settings))
 

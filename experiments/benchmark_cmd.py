@@ -48,8 +48,8 @@ def _fields() -> list:
             tuple[str, ...],
             opt(
                 DEFAULT_ROWS,
-                "rows: controllers, each optionally with settings of its "
-                "own, NAME(key=value, ...); learned ones are crossed with --strategies",
+                "rows: controllers, each optionally with settings of its own, NAME(key=value, ...; a list "
+                "value with ';': error_scale=0.02;0.02;0.02); learned ones are crossed with --strategies",
             ),
         ),
         (
@@ -185,7 +185,9 @@ def track_config(cfg, case: bm.Case, row: bm.Row, strategy: str | None, data: st
         if k not in kinds or k in ("controller", "scenario", "seed", "reference", "params"):
             raise ConfigError("controllers", f"{row.spec}: {k!r} is not a setting a row can have")
         try:
-            kw[k] = v if (kinds[k].base is str and not kinds[k].tuple_) else from_text(v, kinds[k])
+            # a list inside a row's settings separates its items with ';' (',' separates the settings)
+            text = v.replace(";", ",") if kinds[k].tuple_ else v
+            kw[k] = v if (kinds[k].base is str and not kinds[k].tuple_) else from_text(text, kinds[k])
         except ValueError as exc:
             raise ConfigError("controllers", f"{row.spec}: {k}: {exc}") from None
     if strategy is not None:

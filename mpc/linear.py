@@ -173,8 +173,10 @@ class LinearMPC(ControllerFacts):
             extra={"qp_status": stats.get("return_status", "")},
         )
 
+    report_uncertainty = True  # False: the plan's spread is not computed (a guide's plan needs none)
+
     def uncertainty(self, x0: np.ndarray, plan: np.ndarray) -> np.ndarray:
-        if self.predictor.copies == 1:
+        if self.predictor.copies == 1 or not self.report_uncertainty:
             return np.zeros(self.H)
         with torch.no_grad():
             traj = rollout(self.predictor, x0, torch.as_tensor(plan, dtype=torch.float32).unsqueeze(0))[:, 0]

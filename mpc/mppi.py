@@ -85,6 +85,7 @@ class SamplingMPC(ControllerFacts):
 
             w = Weights.from_scales(LinearMPC.default_error_scale, rd=LinearMPC.default_rate_weight, r=weights.r)
             self.guide = LinearMPC(predictor, limits, horizon=self.H, weights=w, offset_free=0.0)
+            self.guide.report_uncertainty = False
         self.reset()
 
     def reset(self) -> None:
@@ -135,8 +136,15 @@ class SamplingMPC(ControllerFacts):
         if x.shape[0] == 1:
             total = (((x[0] - ref) ** 2) * self.q).sum((-1, -2))
         else:  # mean_e ||x_e - r||^2 = ||mean - r||^2 + sum of the variances over members
-            m = x.mean(0)
-            var = ((x * x).mean(0) - m * m).clamp_min_(0.0)
+            native = traj.permute(0, 2, 3, 1)  # the fused rollout's memory layout [C, H + 1, 3, K]
+            if native.is_contiguous():  # reduce over the members there: 10x faster than strided
+                xn = native[:, 1:]
+                mn = xn.mean(0)
+                m = mn.permute(2, 0, 1)
+                var = ((xn * xn).mean(0) - mn * mn).clamp_min_(0.0).permute(2, 0, 1)
+            else:
+                m = x.mean(0)
+                var = ((x * x).mean(0) - m * m).clamp_min_(0.0)
             total = ((((m - ref) ** 2) + var) * self.q).sum((-1, -2))
             if self.weights.beta > 0:
                 total = total + self.weights.beta * (var / self.err_scale**2).sum((-1, -2))

@@ -37,6 +37,52 @@ def jacobians(predictor, X: torch.Tensor, U: torch.Tensor) -> tuple[torch.Tensor
     return F, J[:, :, :3], J[:, :, 3:]
 
 
+def dense_jacobians(params: DenseParams, X: torch.Tensor, U: torch.Tensor):
+    """F [N, 3], dF/dx [N, 3, 3], dF/du [N, 3, 3] of a dense ReLU ensemble's mean (and, for a
+    physics-informed model, the nominal plant's) at rows (X [N, 3], U [N, 3]), written out:
+    J = diag(y_std) W_L^T D_{L-1} ... D_1 W_1^T diag(1 / x_std) per member, D_l the ReLU masks of the
+    forward pass, averaged over the members: a few batched products instead of autograd's graph
+    (tests/test_mpc.py checks it against autograd)."""
+    xm, xs, ym, ys = (
+        torch.as_tensor(a, dtype=torch.float32) for a in (params.x_mean, params.x_std, params.y_mean, params.y_std)
+    )
+    with torch.no_grad():
+        xu = torch.cat([X, U], -1)
+        E = params.layers[0][0].shape[0]
+        h = ((xu - xm) / xs).unsqueeze(0).expand(E, -1, -1)  # [E, N, 6]
+        masks = []
+        for W, b in params.layers[:-1]:
+            h = torch.baddbmm(b, h, W).relu_()
+            masks.append((h > 0).to(h.dtype))
+        WL, bL = params.layers[-1]
+        y = torch.baddbmm(bL, h, WL) * ys + ym  # [E, N, 3]
+        # J^T, per member and row: [E, N, 6, 3] = diag(1/xs) W1 D1 W2 ... D W_L diag(ys)
+        J = (params.layers[0][0] / xs[:, None]).unsqueeze(1)  # [E, 1, 6, h1]
+        for (W, _), m in zip(params.layers[1:], masks):
+            J = (J * m.unsqueeze(2)) @ W.unsqueeze(1)  # [E, N, 6, h_next]
+        J = (J * ys).mean(0).transpose(1, 2)  # [N, 3, 6]
+        F = y.mean(0)
+        if params.nominal is not None:
+            Fn, Jn = _nominal_jacobians(params.nominal, xu)
+            F, J = F + Fn, J + Jn
+    return F, J[:, :, :3], J[:, :, 3:]
+
+
+_NOMINAL_EPS = np.array([1e-6, 1e-6, 1e-6, 1e-4, 1e-4, 1e-4])
+
+
+def _nominal_jacobians(plant: Plant, xu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """F_nominal [N, 3] and its Jacobian [N, 3, 6] by central differences in float64."""
+    z = xu.double().numpy()
+    N = len(z)
+    pts = np.concatenate(
+        [z[:, None, :] + np.diag(_NOMINAL_EPS)[None], z[:, None, :] - np.diag(_NOMINAL_EPS)[None], z[:, None, :]], 1
+    ).reshape(-1, 6)  # [N * 13, 6]
+    f = plant.accel_batch(pts[:, :3], pts[:, 3:]).reshape(N, 13, 3)
+    J = ((f[:, :6] - f[:, 6:12]) / (2 * _NOMINAL_EPS)[None, :, None]).transpose(0, 2, 1)  # [N, 3, 6]
+    return torch.as_tensor(f[:, 12], dtype=torch.float32), torch.as_tensor(J, dtype=torch.float32)
+
+
 class LearnedPredictor:
     """nu_{k+1} = nu_k + dt * F(nu_k, n_k) with F the online-learned model, each copy on its own
     trajectory (``copies`` = E for the ensemble)."""
@@ -79,7 +125,11 @@ class LearnedPredictor:
         U = torch.as_tensor(plan, dtype=torch.float32)
         with torch.no_grad():  # [H, 3] the states at which each step starts
             Xbar = rollout(self, x0, U.unsqueeze(0)).mean(0)[0, :-1]
-        Ft, Jxt, Jut = jacobians(self, Xbar, U)
+        params = self.model.dense_params()
+        if params is not None:
+            Ft, Jxt, Jut = dense_jacobians(params, Xbar, U)
+        else:
+            Ft, Jxt, Jut = jacobians(self, Xbar, U)
         F, Jx, Ju = Ft.double().numpy(), Jxt.double().numpy(), Jut.double().numpy()
         Xb, Ub = Xbar.double().numpy(), plan
         A = np.eye(3) + self.dt * Jx

@@ -32,6 +32,11 @@ def test_the_splits_share_nothing_but_nominal_and_meet_their_sizes():
 def test_rows_with_settings_of_their_own():
     r = bm.parse_row("linear(prior=dagon, anchor=30, max_epochs=5)")
     assert r.controller == "linear" and dict(r.settings) == {"prior": "dagon", "anchor": "30", "max_epochs": "5"}
+    assert (
+        r.label
+        == "linear(anchor=30, max_epochs=5, prior=dagon)"
+        == bm.parse_row("linear(max_epochs=5,anchor=30,prior=dagon)").label
+    )
     assert bm.split_specs("mppi,linear(anchor=30, rate_weight=20),pid") == [
         "mppi",
         "linear(anchor=30, rate_weight=20)",

@@ -73,3 +73,20 @@ def test_the_prior_physics_loop_acts_from_the_first_step():
     cols, s = run_track(TrackConfig(controller="linear", prior="physics", duration=45.0, warmup=20.0, buffer=40))
     assert not np.any(cols["status"] == "open-loop") and s["retrains"] > 0 and s["fallbacks"] == 0
     assert s["rmse_total"] < 0.02
+
+
+@pytest.mark.parametrize("name", ["ensemble", "physics"])
+def test_the_written_out_jacobians_equal_autograd(name):
+    from mpc.predictors import dense_jacobians
+
+    plant = Plant(dagon())
+    X, Y = data(plant, seed=2)
+    m = make_model(name, 6, 3, CFG, seed=1)
+    m.fit(X, 1.1 * Y, max_epochs=15)
+    pred = LearnedPredictor(m, plant.dt)
+    Xs, Us = torch.rand(9, 3) * 0.4 - 0.2, torch.rand(9, 3) * 16 - 8
+    F, Jx, Ju = jacobians(pred, Xs, Us)  # autograd through torch_forward
+    F2, Jx2, Ju2 = dense_jacobians(m.dense_params(), Xs, Us)
+    np.testing.assert_allclose(F2.numpy(), F.numpy(), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(Jx2.numpy(), Jx.numpy(), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(Ju2.numpy(), Ju.numpy(), rtol=1e-4, atol=1e-7)
