@@ -38,12 +38,15 @@ from mpc.predictors import LearnedPredictor, PlantPredictor  # noqa: E402
 from mpc.references import make_reference, window  # noqa: E402
 
 
-def trained_ensemble(plant: Plant, members: int):
+def trained_ensemble(plant: Plant, members: int, kind: str = "ensemble"):
+    """An ensemble (``kind`` ensemble) or the physics model's residual ensemble (``physics``) trained
+    on a simulated log; returns (model, log)."""
     t = plant.dt * np.arange(2400)
     log = simulate(plant, scenarios.load("nominal"), make_inputs("sinusoid", t, plant, 0).cmd, 600.0, seed=0)
     X = np.concatenate([log.nu, log.cmd], 1)[:-1]
     Y = log.accel[:-1]
-    model = make_model("ensemble", 6, 3, ModelConfig(hidden=(32, 32), members=members), seed=0)
+    cfg = ModelConfig(hidden=(32, 32), members=members)
+    model = make_model(kind, 6, 3, cfg, seed=0, **({"base": "ensemble"} if kind == "physics" else {}))
     model.fit(X, Y, max_epochs=20)
     return model, log
 
@@ -126,12 +129,22 @@ def main(argv=None) -> None:
         res["pytorch-mppi"] = time_steps(theirs, states, const_refs)
     except ImportError:
         print("pytorch-mppi is not installed (pip install pytorch-mppi): skipped", file=sys.stderr)
-    lin = LinearMPC(LearnedPredictor(model, plant.dt), limits, horizon=H, weights=Weights(rd=50.0))
+    seeded = MPPI(LearnedPredictor(model, plant.dt), limits, horizon=H, samples=K, qp_seed=True)
+    res["mppi, qp seed"] = time_steps(seeded.act, states, refs)
+    lin = LinearMPC(LearnedPredictor(model, plant.dt), limits, horizon=H, weights=Weights(rd=20.0))
     res["linear"] = time_steps(lin.act, states, refs)
+    # the physics-informed model (the calibrated plant plus the residual ensemble): the default
+    phys, _ = trained_ensemble(plant, args.members, "physics")
+    ph = MPPI(LearnedPredictor(phys, plant.dt), limits, horizon=H, samples=K, qp_seed=True)
+    res["mppi, qp seed, physics"] = time_steps(ph.act, states, refs)
+    ph256 = MPPI(LearnedPredictor(phys, plant.dt), limits, horizon=H, samples=256, qp_seed=True)
+    res["  the same, K = 256"] = time_steps(ph256.act, states, refs)
+    phl = LinearMPC(LearnedPredictor(phys, plant.dt), limits, horizon=H, weights=Weights(rd=20.0))
+    res["linear, physics"] = time_steps(phl.act, states, refs)
     # the oracles: the same planners on the simulator's model (thruster lag, RK4 sub-steps)
     oracle = MPPI(PlantPredictor(plant, None, truth=True), limits, horizon=H, samples=K)
     res["oracle (mppi on the plant)"] = time_steps(oracle.act, states, refs)
-    oracle_lin = LinearMPC(PlantPredictor(plant, None, truth=True), limits, horizon=H, weights=Weights(rd=50.0))
+    oracle_lin = LinearMPC(PlantPredictor(plant, None, truth=True), limits, horizon=H, weights=Weights(rd=20.0))
     res["oracle-linear"] = time_steps(oracle_lin.act, states, refs)
     out = {name: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))} for name, v in res.items()}
     out["config"] = {

@@ -55,7 +55,7 @@ def _fields() -> list:
         (
             "strategies",
             tuple[str, ...],
-            opt(("reservoir",), "buffer strategies of the learned rows", choices=online_strategies),
+            opt(("fifo",), "buffer strategies of the learned rows", choices=online_strategies),
         ),
         ("seeds", tuple[int, ...] | None, opt(None, "seeds (default: the split's)")),
         ("references", tuple[str, ...] | None, opt(None, "only these of the split's references (default: all)")),

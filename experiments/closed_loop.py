@@ -33,7 +33,7 @@ import torch
 
 from dynamics.learned.buffers import online_strategies
 from dynamics.learned.models import base_models
-from dynamics.learned.online import PRIORS, OnlineLearner, build_learner
+from dynamics.learned.online import PRIORS, OnlineLearner, build_learner, default_anchor
 from dynamics.learned.targets import MeasuredLearning
 from dynamics.plant import scenarios
 from dynamics.plant.equations import Plant, PlantState
@@ -54,10 +54,11 @@ SCHEMA = 2  # of a run's summary.json; a summary of another schema is not reused
 class TrackConfig:
     """The settings of one ``auv track`` run (its identity: every field with ``run`` True)."""
 
-    controller: str = opt("mppi", "the controller", choices=CONTROLLERS.names)
+    controller: str = opt("linear", "the controller", choices=CONTROLLERS.names)
     strategy: str = opt(
-        "reservoir",
-        "buffer selection strategy of the online-learned model (reservoir: the lowest cumulative MSE of the replay)",
+        "fifo",
+        "buffer selection strategy of the online-learned model (fifo: the lowest tracking error on the "
+        "benchmark's tune split)",
         choices=online_strategies,
     )
     uq: str = opt("ensemble", "uncertainty model (of the residual, with --prior physics)", choices=base_models)
@@ -76,11 +77,11 @@ class TrackConfig:
     duration: float = opt(300.0, "simulated seconds", check=gt(0))
     seed: int = opt(0, "seed of every random draw of the run")
     horizon: int = opt(20, "MPC horizon H (steps)", check=ge(1), planner=True)
-    samples: int = opt(1024, "MPPI/CEM samples K", check=ge(2), planner=True)
+    samples: int = opt(256, "MPPI/CEM samples K", check=ge(2), planner=True)
     beta: float = opt(1.0, "weight of the predicted uncertainty in the sampling MPC's cost", check=ge(0), planner=True)
     rate_weight: float | None = opt(
         None,
-        "weight of the command's rate of change (default: the controller's own: linear 50, mppi/cem 0.5)",
+        "weight of the command's rate of change (default: the controller's own: linear 20, mppi/cem 0.5)",
         check=ge(0),
         planner=True,
     )
@@ -98,7 +99,7 @@ class TrackConfig:
     sigma: float = opt(
         0.3, "sampling MPC: std of the sampling noise, per unit of each thruster's range", check=gt(0), planner=True
     )
-    temperature: float = opt(3.0, "MPPI: the softmax temperature lambda, in cost units", check=gt(0), planner=True)
+    temperature: float = opt(1.0, "MPPI: the softmax temperature lambda, in cost units", check=gt(0), planner=True)
     noise_beta: float = opt(
         0.0,
         "sampling MPC: colour of the sampling noise along the horizon, spectrum 1/f^beta "
@@ -113,15 +114,15 @@ class TrackConfig:
         planner=True,
     )
     qp_seed: bool = opt(
-        False,
+        True,
         "sampling MPC: sample around the linear MPC's plan on the same model (the shifted "
         "previous plan kept among the samples)",
         planner=True,
     )
     prior: str = opt(
-        "none",
-        "the learned model's start: none (random weights and an excitation phase) or dagon "
-        "(pretrained on the real log)",
+        "physics",
+        "the learned model's start: physics (the calibrated plant plus a residual learned online), none "
+        "(random weights and an excitation phase) or dagon (pretrained on the real log)",
         choices=PRIORS,
     )
     data: str | None = opt(
@@ -136,9 +137,10 @@ class TrackConfig:
         "seconds of open-loop random thruster levels first (always until the first fit with --prior none)",
         check=ge(0),
     )
-    anchor: float = opt(
-        0.0,
-        "pull of each online fit's weight matrices back toward the first model's (L2-SP, biases free; 0: none)",
+    anchor: float | None = opt(
+        None,
+        "pull of each online fit's weight matrices back toward the first model's (L2-SP, biases free; 0: "
+        "none; with --prior physics toward a zero residual) (default: the prior's own: physics 10, none and dagon 0)",
         check=ge(0),
     )
     pid_omega: float = opt(
@@ -314,10 +316,11 @@ class ClosedLoop:
         learner: OnlineLearner | None = None
         learning = None
         if cfg.learned or ESTIMATORS.get(cfg.estimator).needs_model:
+            anchor = default_anchor(cfg.prior) if cfg.anchor is None else cfg.anchor
             learner = build_learner(
-                cfg.uq, cfg.strategy, cfg.buffer, cfg.seed, cfg.max_epochs, cfg.prior, cfg.data, anchor=cfg.anchor
+                cfg.uq, cfg.strategy, cfg.buffer, cfg.seed, cfg.max_epochs, cfg.prior, cfg.data, anchor=anchor
             )
-            learning = MeasuredLearning(learner, dt, warm=not learner.fitted, anchor=cfg.anchor)
+            learning = MeasuredLearning(learner, dt, warm=not learner.fitted, anchor=anchor)
         model = learner.model if learner is not None else None
         controller = make_controller(
             cfg.controller,

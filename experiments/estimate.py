@@ -256,6 +256,9 @@ def make_stream(cfg: RunConfig, seed: int) -> MeasuredLearning:
 
         prior = "dagon"
         train_rows = sequential(len(load_dagon(cfg.data)), (0.6, 0.0)).train
+    # no anchor, with the physics prior too: in the filter the residual's own spread is the process noise, and
+    # an anchored residual (the closed loop's default) covered the truth in the log's DVL dropouts on 86-89%
+    # of the steps instead of 97-98% (docs/estimation.md)
     learner = build_learner(cfg.uq, cfg.strategy, cfg.buffer, seed, cfg.max_epochs, prior, cfg.data, train_rows)
     return MeasuredLearning(learner, PlantParams.load(cfg.params).dt, warm=not learner.fitted)
 

@@ -80,7 +80,7 @@ def print_summary(s: dict) -> None:
     learned = CONTROLLERS.get(c["controller"]).model == "learned"
     print(
         f"\n{c['controller']} on {c['scenario']}, reference {c['reference']}, {c['duration']:g} s, seed {c['seed']}"
-        + (f", strategy {c['strategy']} ({c['uq']})" if learned else "")
+        + (f", prior {c['prior']}, strategy {c['strategy']} ({c['uq']})" if learned else "")
     )
     rows = [
         ("RMSE u [m/s]", s["rmse_u"]),

@@ -39,7 +39,7 @@ class LinearMPC(ControllerFacts):
     # oracle-linear 0.0038 against 0.0048 with 0.05 on r); and it wants a large rate weight (smooth
     # commands: 0.0098 against 0.0226 RMSE at 0.5 on survey)
     default_error_scale = (0.02, 0.02, 0.02)
-    default_rate_weight = 50.0
+    default_rate_weight = 20.0  # chosen on the benchmark's tune split (docs/benchmark.md)
 
     def __init__(
         self,
@@ -147,12 +147,16 @@ class LinearMPC(ControllerFacts):
                     self.prev,
                 ]
             )
+            if not np.all(np.isfinite(p)):  # a model's rollout that diverged along the plan
+                self._w0 = None
+                raise SolverFailure("QP: non-finite linearisation")
             sol = self.solver(
                 x0=self._w0 if self._w0 is not None else 0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg
             )
             stats = self.solver.stats()
             w = np.asarray(sol["x"]).ravel()
             if not stats.get("success", False) or not np.all(np.isfinite(w)):
+                self._w0 = None  # a failed solve's iterate must not seed the next one
                 raise SolverFailure(f"QP solver: {stats.get('return_status', 'failed')}")
             n = nx * self.H
             Xs = w[:n].reshape(self.H, nx)[:, :3]

@@ -167,9 +167,10 @@ def test_benchmark_quick_writes_its_files_and_resumes(tmp_path, capsys, dagon_cs
     s = json.loads((out / "summary.json").read_text())
     by = {r["row"]: r for r in s["rows"]}
     assert by["oracle-linear"]["ratio_mean"] == pytest.approx(1.0)
-    lo, hi = by["linear / reservoir"]["ratio_ci"]
-    assert lo <= by["linear / reservoir"]["ratio_mean"] <= hi
-    assert 0 <= by["linear / reservoir"]["beats_pid"] <= 1
+    lo, hi = by["linear / fifo"]["ratio_ci"]
+    assert lo <= by["linear / fifo"]["ratio_mean"] <= hi
+    assert 0 <= by["linear / fifo"]["beats_pid"] <= 1
+    assert by["linear / fifo"]["ratio_mean"] < 1.6  # the physics-informed default near its oracle (1.18 here)
     assert not s["sanity"]["oracle_beaten"]  # the oracle is at least as good as its nominal and learned rows
     for f in ("summary.csv", "summary.md", "ratio.png", "config.toml"):
         assert (out / f).is_file()

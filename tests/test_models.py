@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from dynamics.learned.models import MODELS, ModelConfig, make_model
+from dynamics.learned.models import MODELS, ModelConfig, base_models, make_model
 
 SMALL = ModelConfig(hidden=(16, 16), lr=1e-2, batch_size=8, patience=3, max_epochs=60, members=5, samples=6)
 
@@ -35,8 +35,9 @@ def test_shapes_and_units(uq, rng):
         np.testing.assert_allclose(m.uncertainty(X[:7]), std.mean(axis=1), rtol=1e-12)
 
 
-def test_registry_lists_the_three_models():
-    assert set(MODELS.names()) == {"ensemble", "dropout", "flipout"}
+def test_registry_lists_the_models_whatever_was_imported_first():
+    assert set(MODELS.names()) == {"ensemble", "dropout", "flipout", "physics"}
+    assert set(base_models()) == {"ensemble", "dropout", "flipout"}  # what a physics residual can be
 
 
 def test_predict_before_fit_and_bad_shapes_are_refused():

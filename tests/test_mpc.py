@@ -404,7 +404,14 @@ def test_linear_mpc_solver_failure_raises_for_the_loop_to_catch(plant, model):
     ctrl = LinearMPC(LearnedPredictor(model, plant.dt), Limits.from_plant(plant), horizon=5)
     ctrl.solver = lambda **kw: {"x": np.full(ctrl.lbx.shape, np.nan), "f": np.nan}
     ctrl.solver.stats = lambda: {"success": False, "return_status": "injected"}
+    ctrl._w0 = np.full(ctrl.lbx.shape, 1e20)  # a diverged iterate of an earlier solve
     with pytest.raises(SolverFailure, match="injected"):
+        ctrl.act(np.zeros(3), np.zeros((5, 3)))
+    assert ctrl._w0 is None  # a failed solve never seeds the next one
+    # a linearisation that diverged along the plan is refused before the solver sees it
+    ctrl.linearise = lambda x0, plan: tuple(np.full(s, np.inf) for s in ((5, 3, 3), (5, 3, 3), (5, 3)))
+    ctrl.solver = lambda **kw: pytest.fail("the solver was called on a non-finite problem")
+    with pytest.raises(SolverFailure, match="non-finite"):
         ctrl.act(np.zeros(3), np.zeros((5, 3)))
 
 

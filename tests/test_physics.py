@@ -90,3 +90,47 @@ def test_the_written_out_jacobians_equal_autograd(name):
     np.testing.assert_allclose(F2.numpy(), F.numpy(), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(Jx2.numpy(), Jx.numpy(), rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(Ju2.numpy(), Ju.numpy(), rtol=1e-4, atol=1e-7)
+
+
+def narrow_noise(plant, seed=0):
+    """A buffer of a vehicle near rest (the closed loop's first points): pure sensor noise to fit."""
+    rng = np.random.default_rng(seed)
+    X = np.concatenate([rng.normal(0, 0.003, (100, 3)), rng.normal(0, 0.5, (100, 3))], 1)
+    return X, plant.accel(X[:, :3], X[:, 3:]) + rng.normal(0, 0.005, (100, 3))
+
+
+@pytest.mark.parametrize("base", ["ensemble", "dropout", "flipout"])
+def test_a_first_fit_near_rest_does_not_make_the_residual_swamp_the_physics_elsewhere(base):
+    plant = Plant(dagon())
+    X, Y = narrow_noise(plant)
+    rng = np.random.default_rng(1)
+    wide = np.concatenate([rng.uniform(-0.3, 0.3, (200, 3)), rng.uniform(-10, 10, (200, 3))], 1)
+    rms = {}
+    for floor in (True, False):
+        m = make_model("physics", 6, 3, CFG, seed=0, base=base)
+        if not floor:
+            m.base.scale_floor = None  # what the scaler did before: the buffer's own spread
+        m.fit(X, Y, max_epochs=20)
+        r = m.predict(wide)[0] - plant.accel(wide[:, :3], wide[:, 3:])
+        rms[floor] = np.sqrt(np.mean(r**2))
+        if floor:  # the inputs are scaled at least by the vehicle's velocity and thrust scales
+            assert np.all(m.base.x_scaler.std[:3] >= [0.1, 0.05, 0.15])
+            assert np.all(m.base.x_scaler.std[3:] >= (np.asarray(plant.params.n_max) - plant.params.n_min) / 6 - 1e-12)
+    assert rms[True] < 0.004  # below the noise it was fitted on (0.005), over the whole range
+    assert rms[True] < 0.6 * rms[False]
+
+
+def test_the_residual_starts_at_zero_and_its_anchor_pulls_back_to_zero():
+    plant = Plant(dagon())
+    X, Y = narrow_noise(plant, seed=2)
+    m = make_model("physics", 6, 3, CFG, seed=0)
+    w, b = m.base.trainer.params[-1]
+    assert torch.all(w == 0) and torch.all(b == 0)  # the output layer: R = 0 until trained
+    spread = {}
+    for anchor in (0.0, 300.0):
+        m = make_model("physics", 6, 3, CFG, seed=0)
+        m.set_anchor(anchor)
+        m.fit(X, Y, max_epochs=50)
+        r = m.predict(X)[0] - plant.accel(X[:, :3], X[:, 3:])
+        spread[anchor] = np.sqrt(np.mean((r - r.mean(0)) ** 2))  # how much of the noise it fitted
+    assert spread[300.0] < 0.3 * spread[0.0]

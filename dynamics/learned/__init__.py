@@ -2,3 +2,5 @@
 protocol (models), the rehearsal buffer and its selection strategies (buffers), the online learner and
 the paper's replay protocol (online), learning points from measurements (targets), and the presets
 that build a learner (presets)."""
+
+from . import physics as _physics  # noqa: E402, F401  (registers the physics model beside the plain three)

@@ -129,8 +129,11 @@ class Scaler:
     std: np.ndarray
 
     @classmethod
-    def fit(cls, a: np.ndarray) -> Scaler:
+    def fit(cls, a: np.ndarray, floor: np.ndarray | None = None) -> Scaler:
+        """Mean and std of the columns of ``a``; a std below ``floor`` (per column) is raised to it."""
         std = a.std(axis=0)
+        if floor is not None:
+            std = np.maximum(std, floor)
         return cls(mean=a.mean(axis=0), std=np.where(std > 1e-12, std, 1.0))
 
 
@@ -145,6 +148,9 @@ class _NetModel:
     """Shared machinery: scaling, the trainer, and prediction through the stack."""
 
     train_copies: int  # parameter copies trained together (E for the ensemble, 1 otherwise)
+    # lower bounds on the scalers' std (inputs, targets), set before the first fit by a caller that knows
+    # the physical scales: a first fit on a narrow buffer (a vehicle at rest) must not blow up the inputs
+    scale_floor: tuple[np.ndarray, np.ndarray] | None = None
 
     def __init__(self, d_in: int, d_out: int, config: ModelConfig | None = None, seed: int = 0) -> None:
         self.config = config or ModelConfig()
@@ -179,7 +185,8 @@ class _NetModel:
             finite = np.isfinite(X).all(1) & np.isfinite(Y).all(1)
             if not finite.any():
                 raise ValueError("fit: the first fit needs at least one finite row to set the scaling")
-            self.x_scaler, self.y_scaler = Scaler.fit(X[finite]), Scaler.fit(Y[finite])
+            xf, yf = self.scale_floor if self.scale_floor is not None else (None, None)
+            self.x_scaler, self.y_scaler = Scaler.fit(X[finite], xf), Scaler.fit(Y[finite], yf)
         cfg = self.config
         report = self.trainer.fit(
             self._xt(X),

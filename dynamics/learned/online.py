@@ -253,6 +253,13 @@ def run_offline(
 
 # -- building a learner --------------------------------------------------------------------------------
 PRIORS = ("none", "dagon", "physics")
+# The anchor of each prior by default (chosen on the benchmark's tune split, docs/benchmark.md): the
+# physics residual is pulled toward zero (the calibrated plant), the others are free
+DEFAULT_ANCHOR = {"none": 0.0, "dagon": 0.0, "physics": 10.0}
+
+
+def default_anchor(prior: str) -> float:
+    return DEFAULT_ANCHOR[prior]
 
 
 def build_learner(
@@ -280,6 +287,7 @@ def build_learner(
     config = ModelConfig(**model_preset(uq, strategy))
     if prior == "physics":
         model = make_model("physics", 6, 3, config, seed=seed, base=uq)
+        model.set_anchor(anchor)  # toward R = 0 (the residual's output starts at zero)
     else:
         model = make_model(uq, 6, 3, config, seed=seed)
     strat = make_strategy(strategy, np.random.default_rng([seed, 6]), **default_params(uq, strategy))

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from ..plant.equations import Plant
-from .models import MODELS, DenseParams, ModelConfig, UncertaintyModel, make_model
+from .models import MODELS, DenseParams, ModelConfig, UncertaintyModel, _NetModel, make_model
 from .training import FitReport
 
 
@@ -38,6 +38,22 @@ class NominalAccel:
         lead = X.shape[:-1]
         flat = X.reshape(-1, 6)
         return self.plant.accel_batch(flat[:, :3], flat[:, 3:]).reshape(*lead, 3)
+
+
+# Velocity scales [m/s, m/s, rad/s] and residual-acceleration scales [m/s^2, m/s^2, rad/s^2]: about half
+# the real log's spread of the velocities and of what the calibrated plant gets wrong (docs/estimation.md)
+VELOCITY_SCALE = np.array([0.1, 0.05, 0.15])
+RESIDUAL_SCALE = np.array([0.005, 0.005, 0.015])
+
+
+def physical_scales(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
+    """Floors of the residual's input and target scalers: the vehicle's velocity scales and a sixth of
+    each thruster's range. The first online fit often sees a vehicle near rest (the controller acts from
+    the first step): standardised by that narrow buffer alone, the next manoeuvre would be tens of
+    standard deviations out and the residual's extrapolation would swamp the physics."""
+    p = plant.params
+    n_scale = (np.asarray(p.n_max, dtype=float) - np.asarray(p.n_min, dtype=float)) / 6.0
+    return np.concatenate([VELOCITY_SCALE, n_scale]), RESIDUAL_SCALE.copy()
 
 
 @MODELS.register("physics")
@@ -63,6 +79,9 @@ class PhysicsResidual:
         self.plant = Plant(dagon()) if plant is None else plant
         self.nominal = NominalAccel(self.plant)
         self.config = self.base.config
+        if isinstance(self.base, _NetModel):
+            self.base.scale_floor = physical_scales(self.plant)
+            self.base.trainer.zero_output()  # R = 0 until the data says otherwise; an anchor pulls back to it
 
     # -- what the learner, the planners and the filter use ----------------------------------------------
     @property

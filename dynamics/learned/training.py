@@ -53,6 +53,13 @@ class Trainer:
         self.anchor: torch.Tensor | None = None  # [E * P] weights the fits are pulled back toward
         self.anchor_rate: torch.Tensor | None = None  # [E * P] its decay per element
 
+    def zero_output(self) -> None:
+        """Zero the output layer's mean weights and bias: the network then predicts exactly zero (in
+        standardised units) until it is trained, and an anchor set now pulls toward that."""
+        for t, is_bias in zip(self.params[-1], self.stack.is_bias[-len(self.params[-1]) :]):
+            if is_bias or t is self.params[-1][0]:
+                t.zero_()
+
     def set_anchor(self, decay: float, bias_decay: float = 0.0) -> None:
         """Pull every later fit toward the present weights (L2-SP, decoupled like AdamW's weight
         decay): after each Adam step theta -= min(1, lr_t * decay) * (theta - anchor) for the
