@@ -2,7 +2,8 @@
 
     python examples/compose.py [seconds]
 
-The same pieces ``auv track`` builds from its settings, put together in a script: an ensemble learned
+Pieces of the kind ``auv track`` builds from its settings, put together in a script (its defaults
+differ: see ``auv track --help``): an ensemble learned
 online under a 100-point buffer (reservoir selection), the linear MPC planning on it, and the UKF
 whose process noise is the ensemble's spread, on the calibrated Dagon plant.
 """

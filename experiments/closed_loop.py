@@ -140,7 +140,8 @@ class TrackConfig:
     anchor: float | None = opt(
         None,
         "pull of each online fit's weight matrices back toward the first model's (L2-SP, biases free; 0: "
-        "none; with --prior physics toward a zero residual) (default: the prior's own: physics 10, none and dagon 0)",
+        "none; with --prior physics the first fit is pulled toward a zero output layer, later ones toward it) "
+        "(default: the prior's own: physics 10, none and dagon 0)",
         check=ge(0),
     )
     pid_omega: float = opt(

@@ -68,7 +68,7 @@ class EstimateConfig:
         choices=ESTIMATORS.names,
     )
     strategy: str = opt("reservoir", "buffer strategy of the online-learned model", choices=online_strategies)
-    uq: str = opt("ensemble", "uncertainty model (of the residual, with --prior physics)", choices=base_models)
+    uq: str = opt("ensemble", "uncertainty model (of the residual, with --model physics)", choices=base_models)
     model: str = opt(
         "online",
         "online: learned along the record from random weights; physics: the calibrated plant plus a residual "

@@ -134,3 +134,15 @@ def test_the_residual_starts_at_zero_and_its_anchor_pulls_back_to_zero():
         r = m.predict(X)[0] - plant.accel(X[:, :3], X[:, 3:])
         spread[anchor] = np.sqrt(np.mean((r - r.mean(0)) ** 2))  # how much of the noise it fitted
     assert spread[300.0] < 0.3 * spread[0.0]
+
+
+def test_the_physics_prior_anchors_its_first_fit_at_the_zero_output_layer():
+    from dynamics.learned.online import build_learner, default_anchor
+
+    learner = build_learner("ensemble", "fifo", 100, 0, 20, "physics", anchor=default_anchor("physics"))
+    tr = learner.model.base.trainer
+    assert default_anchor("physics") == 10.0 and default_anchor("none") == 0.0 == default_anchor("dagon")
+    assert tr.anchor is not None and torch.equal(tr.anchor, tr.theta)  # set before any fit
+    w, b = tr.params[-1]
+    assert torch.all(w == 0) and torch.all(b == 0)  # so the pull is toward a zero output layer
+    assert build_learner("ensemble", "fifo", 100, 0, 20, "physics").model.base.trainer.anchor is None

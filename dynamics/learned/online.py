@@ -287,7 +287,9 @@ def build_learner(
     config = ModelConfig(**model_preset(uq, strategy))
     if prior == "physics":
         model = make_model("physics", 6, 3, config, seed=seed, base=uq)
-        model.set_anchor(anchor)  # toward R = 0 (the residual's output starts at zero)
+        # the first fit is pulled toward a zero output layer (the closed loop's MeasuredLearning then
+        # re-anchors at that first fit: later fits are pulled toward it)
+        model.set_anchor(anchor)
     else:
         model = make_model(uq, 6, 3, config, seed=seed)
     strat = make_strategy(strategy, np.random.default_rng([seed, 6]), **default_params(uq, strategy))

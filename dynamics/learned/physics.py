@@ -81,7 +81,7 @@ class PhysicsResidual:
         self.config = self.base.config
         if isinstance(self.base, _NetModel):
             self.base.scale_floor = physical_scales(self.plant)
-            self.base.trainer.zero_output()  # R = 0 until the data says otherwise; an anchor pulls back to it
+            self.base.trainer.zero_output()  # a zero output layer; an anchor set now pulls the first fit toward it
 
     # -- what the learner, the planners and the filter use ----------------------------------------------
     @property

@@ -54,8 +54,9 @@ class Trainer:
         self.anchor_rate: torch.Tensor | None = None  # [E * P] its decay per element
 
     def zero_output(self) -> None:
-        """Zero the output layer's mean weights and bias: the network then predicts exactly zero (in
-        standardised units) until it is trained, and an anchor set now pulls toward that."""
+        """Zero the output layer's mean weights and bias: the network's mean output is then zero (in
+        standardised units; flipout's passes still scatter around it) until it is trained, and an
+        anchor set now pulls the weight matrices toward that."""
         for t, is_bias in zip(self.params[-1], self.stack.is_bias[-len(self.params[-1]) :]):
             if is_bias or t is self.params[-1][0]:
                 t.zero_()
