@@ -33,3 +33,10 @@ def test_bench_estimation_runs(tmp_path, capsys):
     out = tmp_path / "estimation.json"
     assert load("bench_estimation").main(["--steps", "30", "--members", "2", "--out", str(out)]) == 0
     assert json.loads(out.read_text())
+
+
+def test_bench_batched_training_runs(tmp_path, capsys):
+    out = tmp_path / "batched.json"
+    args = ["--runs", "1,2", "--epochs", "2", "--fits", "1", "--out", str(out)]
+    assert load("bench_batched_training").main(args) == 0
+    assert [r["runs"] for r in json.loads(out.read_text())["rows"]] == [1, 2]

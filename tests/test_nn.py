@@ -131,3 +131,31 @@ def test_unrolled_dense_step_equals_the_layer_path(hidden):
     stack.backward(params, caches, (out - y) * 0.5, stack.bind(g_ref, E))
     torch.testing.assert_close(d, out - y)
     torch.testing.assert_close(g_fast, g_ref, rtol=1e-12, atol=1e-14)
+
+
+def test_trainer_with_every_member_its_own_data():
+    """Per-member data x [E, N, in]: the same data for all is the shared-data fit bit for bit, and with
+    different data each member trains as it would alone (full batch: the order does not matter)."""
+    stack = stack_from(3, 2, (8,))
+    x, y = torch.randn(12, 3), torch.randn(12, 2)
+    a = Trainer(stack, 4, torch.Generator().manual_seed(1), lr=1e-2)
+    b = Trainer(stack, 4, torch.Generator().manual_seed(1), lr=1e-2)
+    a.fit(x, y, batch_size=5, max_epochs=4, patience=100)
+    b.fit(x.expand(4, -1, -1).contiguous(), y.expand(4, -1, -1).contiguous(), batch_size=5, max_epochs=4, patience=100)
+    assert torch.equal(a.theta, b.theta)
+    xs, ys = torch.randn(4, 12, 3), torch.randn(4, 12, 2)
+    batch = Trainer(stack, 4, torch.Generator().manual_seed(2), lr=1e-2)
+    init = [[t.clone() for t in layer] for layer in batch.params]
+    rep = batch.fit(xs, ys, batch_size=12, max_epochs=6, patience=100)
+    assert rep.epochs.tolist() == [6] * 4
+    for i in range(4):
+        alone = Trainer(stack, 1, torch.Generator().manual_seed(3), lr=1e-2)
+        for layer, layer0 in zip(alone.params, init):
+            for t, t0 in zip(layer, layer0):
+                t.copy_(t0[i : i + 1])
+        alone.fit(xs[i], ys[i], batch_size=12, max_epochs=6, patience=100)
+        for layer, layer_b in zip(alone.params, batch.params):
+            for t, tb in zip(layer, layer_b):
+                torch.testing.assert_close(t[0], tb[i], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="per-member data"):
+        batch.fit(torch.randn(3, 12, 3), torch.randn(3, 12, 2), batch_size=4, max_epochs=1, patience=1)

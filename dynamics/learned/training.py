@@ -130,7 +130,9 @@ class Trainer:
         patience: int,
         on_epoch: Callable[[int], None] | None = None,
     ) -> FitReport:
-        """Train on x [N, in], y [N, out] (standardised); ``on_epoch(k)`` runs after epoch k.
+        """Train on x [N, in], y [N, out] (standardised), or on per-member data x [E, N, in], y [E, N,
+        out] (each member its own points: runs of a sweep trained as one tensor program);
+        ``on_epoch(k)`` runs after epoch k.
 
         Denormal floats are flushed to zero during the fit (as TensorFlow does by default): Adam's
         first moment of a dead ReLU unit decays into the denormal range, where CPU arithmetic is ~20x
@@ -152,8 +154,11 @@ class Trainer:
         patience: int,
         on_epoch: Callable[[int], None] | None = None,
     ) -> FitReport:
-        e, n = self.members, x.shape[0]
-        d_in, d_out = x.shape[1], y.shape[1]
+        e, n = self.members, x.shape[-2]
+        d_in, d_out = x.shape[-1], y.shape[-1]
+        own = x.ndim == 3  # every member its own data, x [E, N, in] (runs of a sweep batched together)
+        if own and (x.shape[0] != e or y.shape[:2] != x.shape[:2]):
+            raise ValueError(f"per-member data must be [{e}, N, .], got x {tuple(x.shape)}, y {tuple(y.shape)}")
         stack, params, grads = self.stack, self.params, self._grads
         theta, m, v, grad = self.theta, self.m, self.v, self.grad
         bs = max(1, min(int(batch_size), n))
@@ -185,7 +190,11 @@ class Trainer:
                 changed = False
             lr_rows = self._schedule(n_batches, active).unbind(0)
             perm = torch.argsort(torch.rand(e, n, generator=self.gen), dim=1)  # each member its own order
-            xp, yp = x[perm], y[perm]  # [E, N, .]
+            if own:
+                xp = torch.gather(x, 1, perm.unsqueeze(-1).expand(-1, -1, d_in))
+                yp = torch.gather(y, 1, perm.unsqueeze(-1).expand(-1, -1, d_out))
+            else:
+                xp, yp = x[perm], y[perm]  # [E, N, .]
             xs = list(xp[:, : full * bs].reshape(e, full, bs, d_in).transpose(0, 1).contiguous().unbind(0))
             ys = list(yp[:, : full * bs].reshape(e, full, bs, d_out).transpose(0, 1).contiguous().unbind(0))
             if rest:
