@@ -109,32 +109,18 @@ def test_replay_golden(tmp_path, dagon_csv):
     check("replay", got, rtol=1e-3)
 
 
+def track(out, *args: str) -> dict:
+    """``auv track`` for 75 s (RMSE after 30 s) with ``args``; its summary."""
+    argv = ["track", *args, "--duration", "75", "--warmup", "30", "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    return json.loads((out / "summary.json").read_text())
+
+
 @pytest.mark.parametrize("controller", ["pid", "oracle-linear"])
 def test_track_golden_deterministic(tmp_path, controller):
     """No learning in the loop: the same numbers to the last bits, the time series too."""
     out = tmp_path / "t"
-    assert (
-        main(
-            [
-                "track",
-                "--controller",
-                controller,
-                "--estimator",
-                "raw",
-                "--scenario",
-                "thruster-failure@40",
-                "--duration",
-                "75",
-                "--warmup",
-                "30",
-                "--out",
-                str(out),
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
-    s = json.loads((out / "summary.json").read_text())
+    s = track(out, "--controller", controller, "--estimator", "raw", "--scenario", "thruster-failure@40")
     got = {k: s[k] for k in ("rmse_u", "rmse_v", "rmse_r", "rmse_total", "effort", "after_fault_rmse_total")}
     for c in ("u", "v", "r", "n1", "est_u"):
         got[c] = column(out / "timeseries.csv", c, 25)
@@ -144,29 +130,8 @@ def test_track_golden_deterministic(tmp_path, controller):
 @pytest.mark.parametrize("controller, prior", [("linear", "none"), ("linear", "physics"), ("mppi", "none")])
 def test_track_golden_learning(tmp_path, controller, prior):
     """Learning in the loop: chaotic in detail, so the summary figures only, to 30%."""
-    out = tmp_path / "t"
     extra = ["--samples", "256", "--horizon", "10"] if controller == "mppi" else []
-    assert (
-        main(
-            [
-                "track",
-                "--controller",
-                controller,
-                "--prior",
-                prior,
-                "--duration",
-                "75",
-                "--warmup",
-                "30",
-                "--out",
-                str(out),
-                "--no-progress",
-                *extra,
-            ]
-        )
-        == 0
-    )
-    s = json.loads((out / "summary.json").read_text())
+    s = track(tmp_path / "t", "--controller", controller, "--prior", prior, *extra)
     got = {k: s[k] for k in ("rmse_total", "effort", "dataset_use", "estimate_rmse_total")}
     check(f"track-{controller}-{prior}", got, rtol=0.3)
 
