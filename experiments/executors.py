@@ -127,10 +127,11 @@ def make_pool(workers: int = 2, scheduler: str | None = None, threads_per_worker
             ex.shutdown(wait=True, cancel_futures=True)
 
 
-def run_jobs(pool: Pool, jobs, task, bars, on_result) -> dict[str, str]:
+def run_jobs(pool: Pool, jobs, task, bars, on_result, runs=lambda item: 1) -> dict[str, str]:
     """Submit ``task(item, reporter)`` for each (key, item) in ``jobs``; as each finishes, call
-    ``on_result(key, item, result)`` (the caller writes it atomically) and advance ``bars``. One failed
-    job never loses the others: returns {key: one-line error} for those that raised."""
+    ``on_result(key, item, result)`` (the caller writes it atomically) and advance ``bars`` by
+    ``runs(item)`` (the runs a job holds). One failed job never loses the others: returns {key:
+    one-line error} for those that raised."""
     from concurrent.futures import FIRST_COMPLETED, wait
 
     futures = {}
@@ -149,8 +150,8 @@ def run_jobs(pool: Pool, jobs, task, bars, on_result) -> dict[str, str]:
                 result = f.result()
             except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others
                 failed[key] = f"{type(exc).__name__}: {exc}".splitlines()[0]
-                bars.finish(key, ok=False)
+                bars.finish(key, ok=False, runs=runs(item))
                 continue
             on_result(key, item, result)
-            bars.finish(key, ok=True)
+            bars.finish(key, ok=True, runs=runs(item))
     return failed

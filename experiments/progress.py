@@ -44,11 +44,11 @@ class Bars:
             bar.n = done
             bar.refresh()
 
-    def finish(self, key: str, ok: bool) -> None:
+    def finish(self, key: str, ok: bool, runs: int = 1) -> None:
         bar = self.runs.pop(key, None)
         if bar is not None:
             bar.close()
-        self.overall.update(1)
+        self.overall.update(runs)
         if not ok:
             self.overall.set_postfix_str("some runs failed")
 

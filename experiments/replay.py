@@ -19,6 +19,7 @@ from dynamics.data import load_dagon
 from dynamics.io import RunMismatch, atomic_write_csv, atomic_write_json, load_finished
 from dynamics.learned.buffers import make_strategy
 from dynamics.learned.models import ModelConfig, make_model
+from dynamics.learned.lockstep import groups, run_streams
 from dynamics.learned.online import METRIC_COLUMNS, OnlineLearner, RunResult, make_stream, run_offline, run_stream
 
 from .executors import Pool, Reporter, make_pool, run_jobs
@@ -78,29 +79,66 @@ def run_dir(out: Path, spec: RunSpec) -> Path:
     return out / spec.uq / spec.strategy / f"seed{spec.seed}"
 
 
-def execute(spec: RunSpec, report: Callable[[int, int], None] | None = None) -> RunResult:
-    """Run one replay in this process (the worker side). Deterministic given the spec."""
+def _stream_and_model(spec: RunSpec):
     data = load_dagon(spec.data)
     stream = make_stream(
         data, buffer=spec.buffer, split=spec.split, limit=spec.limit, evaluate_on=spec.eval_split, scaling=spec.scaling
     )
     cfg = ModelConfig(**{**spec.model, "hidden": tuple(spec.model["hidden"])})
     model = make_model(spec.uq, data.X.shape[1], data.Y.shape[1], cfg, seed=spec.seed)
-    if spec.strategy == "offline":
-        off = OfflineConfig(**spec.offline)
-        result = run_offline(model, stream, off.max_epochs, off.patience, off.batch_size, off.eval_every, report)
-    else:
-        rng = np.random.default_rng([spec.seed, 7919])
-        strategy = make_strategy(spec.strategy, rng, **spec.params)
-        learner = OnlineLearner(model, strategy, spec.buffer, data.X.shape[1], data.Y.shape[1])
-        result = run_stream(learner, stream, report)
+    return data, stream, model
+
+
+def _learner(spec: RunSpec, model, data) -> OnlineLearner:
+    rng = np.random.default_rng([spec.seed, 7919])
+    strategy = make_strategy(spec.strategy, rng, **spec.params)
+    return OnlineLearner(model, strategy, spec.buffer, data.X.shape[1], data.Y.shape[1])
+
+
+def _finish(spec: RunSpec, result: RunResult) -> RunResult:
     result.summary["schema"] = SCHEMA
     result.summary["config"] = spec.config()
     return result
 
 
-def _run_task(spec: RunSpec, reporter: Reporter | None) -> RunResult:
-    return execute(spec, reporter)
+def execute(spec: RunSpec, report: Callable[[int, int], None] | None = None) -> RunResult:
+    """Run one replay in this process (the worker side). Deterministic given the spec."""
+    data, stream, model = _stream_and_model(spec)
+    if spec.strategy == "offline":
+        off = OfflineConfig(**spec.offline)
+        result = run_offline(model, stream, off.max_epochs, off.patience, off.batch_size, off.eval_every, report)
+    else:
+        result = run_stream(_learner(spec, model, data), stream, report)
+    return _finish(spec, result)
+
+
+def batch_key(spec: RunSpec) -> tuple | None:
+    """What runs must share to be stepped together over one stream (None: it runs alone): the
+    ensemble's streaming runs of one model configuration on one stream."""
+    if spec.uq != "ensemble" or spec.strategy == "offline":
+        return None
+    model = tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in sorted(spec.model.items()))
+    return (model, spec.buffer, spec.data, spec.data_sha256, spec.split, spec.eval_split, spec.limit, spec.scaling)
+
+
+def execute_batch(specs: Sequence[RunSpec], report: Callable[[int, int], None] | None = None) -> list[RunResult]:
+    """Several runs sharing a :func:`batch_key`, stepped together (``dynamics.learned.lockstep``):
+    each gives the numbers it gives alone (tests/test_lockstep.py), in less time."""
+    if len(specs) == 1:
+        return [execute(specs[0], report)]
+    if len({batch_key(s) for s in specs}) != 1 or batch_key(specs[0]) is None:
+        raise ValueError("execute_batch: the runs must share a batch key")
+    learners, stream = [], None
+    for spec in specs:
+        data, stream, model = _stream_and_model(spec)
+        learners.append(_learner(spec, model, data))
+    assert stream is not None
+    results = run_streams(learners, stream, report)
+    return [_finish(spec, r) for spec, r in zip(specs, results)]
+
+
+def _run_task(specs: list[RunSpec], reporter: Reporter | None) -> list[RunResult]:
+    return execute_batch(specs, reporter)
 
 
 def write_result(out: Path, spec: RunSpec, result: RunResult) -> Path:
@@ -154,8 +192,14 @@ def sweep(
     force: bool = False,
     show_progress: bool = True,
     pool: Pool | None = None,
+    batch: int | None = None,
 ) -> SweepResult:
-    """Run every spec (skipping finished ones), writing each result as it completes."""
+    """Run every spec (skipping finished ones), writing each result as it completes.
+
+    Runs that share a :func:`batch_key` are stepped together in batches of at most ``batch`` runs
+    (default: enough batches of each key to keep every worker busy; 1: every run alone, the per-run
+    path); one batch is one job for the pool or the Dask cluster, and its runs are written when it
+    ends."""
     summaries: dict[str, dict] = {}
     skipped: list[str] = []
     todo: list[RunSpec] = []
@@ -169,25 +213,49 @@ def sweep(
     failed: dict[str, str] = {}
     if not todo:
         return SweepResult(summaries, failed, skipped)
-    todo.sort(key=lambda sp: EXPECTED_COST.get(sp.strategy, 0.5), reverse=True)  # longest first: less idle tail
+    jobs = plan_batches(todo, workers, batch)
     bars = Bars(total_runs=len(todo), enabled=show_progress)
     try:
         if pool is None:
             with make_pool(workers, scheduler) as p:
-                _drive(p, todo, out, bars, summaries, failed)
+                _drive(p, jobs, out, bars, summaries, failed)
         else:
-            _drive(pool, todo, out, bars, summaries, failed)
+            _drive(pool, jobs, out, bars, summaries, failed)
     finally:
         bars.close()
     return SweepResult(summaries, failed, skipped)
 
 
-def _drive(pool: Pool, todo, out, bars, summaries, failed) -> None:
-    def done(key, spec, result):
-        write_result(out, spec, result)
-        summaries[key] = result.summary
+def plan_batches(todo: Sequence[RunSpec], workers: int, batch: int | None) -> list[list[RunSpec]]:
+    """The jobs: batches of runs that share a key (at most ``batch`` runs; by default each key's runs
+    are spread over ``workers`` batches), longest expected first (less idle tail)."""
+    per_key: dict = {}
+    for s in todo:
+        per_key.setdefault(batch_key(s), []).append(s)
+    jobs: list[list[RunSpec]] = []
+    for key, runs in per_key.items():
+        size = max(1, int(batch)) if batch is not None else -(-len(runs) // max(1, workers))
+        jobs += groups(runs, lambda s, key=key: key, size)
+    # a batch's work is about its runs' work over the batch's speed-up; the order only needs to be rough
+    jobs.sort(key=lambda g: sum(EXPECTED_COST.get(s.strategy, 0.5) for s in g) / len(g) ** 0.5, reverse=True)
+    return jobs
 
-    failed.update(run_jobs(pool, [(spec.key, spec) for spec in todo], _run_task, bars, done))
+
+def _job_key(specs: list[RunSpec]) -> str:
+    return specs[0].key if len(specs) == 1 else f"{specs[0].key} +{len(specs) - 1}"
+
+
+def _drive(pool: Pool, jobs, out, bars, summaries, failed) -> None:
+    def done(key, specs, results):
+        for spec, result in zip(specs, results):
+            write_result(out, spec, result)
+            summaries[spec.key] = result.summary
+
+    errors = run_jobs(pool, [(_job_key(g), g) for g in jobs], _run_task, bars, done, runs=len)
+    by_key = {_job_key(g): g for g in jobs}
+    for key, msg in errors.items():
+        for spec in by_key[key]:
+            failed[spec.key] = msg
     if failed:
         for key, msg in failed.items():
             print(f"auv replay: run {key} failed: {msg}", file=sys.stderr)

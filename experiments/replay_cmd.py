@@ -78,6 +78,14 @@ class ReplayConfig:
     workers: int | None = opt(None, "parallel runs (default: CPU cores; 0 = in this process)", check=ge(0), run=False)
     scheduler: str | None = opt(None, "Dask scheduler address (tcp://host:8786): run on that cluster", run=False)
     force: bool = opt(False, "redo runs that already have a summary", run=False)
+    batch: int | None = opt(
+        None,
+        "runs of one model configuration stepped together as one tensor program, at most (default: "
+        "each configuration's runs spread over the workers; 1: every run alone, the per-run path; the "
+        "numbers are the same)",
+        check=ge(1),
+        run=False,
+    )
     no_progress: bool = opt(False, "no progress bars", run=False)
 
     def __post_init__(self) -> None:
@@ -164,7 +172,13 @@ def run(args) -> int:
     atomic_write_text(out / "config.toml", to_toml(cfg, "auv replay settings (auv replay --config config.toml)"))
     try:
         result = sweep(
-            specs, out, workers=workers, scheduler=cfg.scheduler, force=cfg.force, show_progress=not cfg.no_progress
+            specs,
+            out,
+            workers=workers,
+            scheduler=cfg.scheduler,
+            force=cfg.force,
+            show_progress=not cfg.no_progress,
+            batch=cfg.batch,
         )
     except ConfigMismatch as exc:
         raise CLIError(str(exc)) from None

@@ -20,7 +20,7 @@ import torch
 
 from ..registry import Registry
 from .nn import MLPStack, stack_from
-from .training import FitReport, Trainer
+from .training import FitReport, Trainer, fit_many
 
 
 @dataclass(frozen=True)
@@ -178,6 +178,21 @@ class _NetModel:
     ) -> FitReport:
         """Continue training on X [N, d_in], Y [N, d_out] (warm start). The keyword arguments
         override the config for this call; ``on_epoch(k)`` runs after epoch k."""
+        xt, yt = self._training_data(X, Y)
+        cfg = self.config
+        report = self.trainer.fit(
+            xt,
+            yt,
+            batch_size=cfg.batch_size if batch_size is None else int(batch_size),
+            max_epochs=cfg.max_epochs if max_epochs is None else int(max_epochs),
+            patience=cfg.patience if patience is None else int(patience),
+            on_epoch=on_epoch,
+        )
+        self._count(report)
+        return report
+
+    def _training_data(self, X: np.ndarray, Y: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """X [N, d_in], Y [N, d_out] checked and standardised (the first fit sets the scaling)."""
         X, Y = self._check(X, "X", self.d_in), self._check(Y, "Y", self.d_out)
         if len(X) != len(Y):
             raise ValueError(f"fit: X has {len(X)} rows but Y has {len(Y)}")
@@ -187,19 +202,12 @@ class _NetModel:
                 raise ValueError("fit: the first fit needs at least one finite row to set the scaling")
             xf, yf = self.scale_floor if self.scale_floor is not None else (None, None)
             self.x_scaler, self.y_scaler = Scaler.fit(X[finite], xf), Scaler.fit(Y[finite], yf)
-        cfg = self.config
-        report = self.trainer.fit(
-            self._xt(X),
-            torch.as_tensor((Y - self._y.mean) / self._y.std, dtype=torch.float32),
-            batch_size=cfg.batch_size if batch_size is None else int(batch_size),
-            max_epochs=cfg.max_epochs if max_epochs is None else int(max_epochs),
-            patience=cfg.patience if patience is None else int(patience),
-            on_epoch=on_epoch,
-        )
+        return self._xt(X), torch.as_tensor((Y - self._y.mean) / self._y.std, dtype=torch.float32)
+
+    def _count(self, report: FitReport) -> None:
         self.stats.fits += 1
         self.stats.epochs += int(report.epochs.max())
         self.stats.rollbacks += report.rollbacks
-        return report
 
     # -- prediction -----------------------------------------------------------------------------
     def _check(self, a: np.ndarray, name: str, width: int) -> np.ndarray:
@@ -349,3 +357,38 @@ def make_model(
     if name == "physics":
         from . import physics  # noqa: F401  (registers it)
     return MODELS.create(name, d_in, d_out, config, seed, **kw)
+
+
+def batch_key(model: UncertaintyModel, max_epochs: int | None = None) -> tuple | None:
+    """What models must share to be fitted together by :func:`fit_together` (None: this one cannot
+    be: only plain dense ensembles, the paper's main model, are batched)."""
+    if type(model) is not EnsembleModel or not model.stack.dense:
+        return None
+    cfg = model.config
+    return (cfg, model.d_in, model.d_out, cfg.max_epochs if max_epochs is None else int(max_epochs), model.trainer.anchor is None)
+
+
+def fit_together(
+    models: list[EnsembleModel], Xs: list[np.ndarray], Ys: list[np.ndarray], max_epochs: int | None = None
+) -> list[FitReport]:
+    """``models[k].fit(Xs[k], Ys[k], max_epochs)`` for every k, as one tensor program
+    (:func:`dynamics.learned.training.fit_many`): the same numbers, in less time. The models must
+    share a :func:`batch_key` and the number of rows."""
+    if not models:
+        return []
+    keys = {batch_key(m, max_epochs) for m in models}
+    if None in keys or len(keys) != 1:
+        raise ValueError("fit_together: the models must be dense ensembles of one configuration")
+    data = [m._training_data(X, Y) for m, X, Y in zip(models, Xs, Ys, strict=True)]
+    cfg = models[0].config
+    reports = fit_many(
+        [m.trainer for m in models],
+        [x for x, _ in data],
+        [y for _, y in data],
+        batch_size=cfg.batch_size,
+        max_epochs=cfg.max_epochs if max_epochs is None else int(max_epochs),
+        patience=cfg.patience,
+    )
+    for m, r in zip(models, reports):
+        m._count(r)
+    return reports

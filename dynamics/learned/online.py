@@ -53,21 +53,37 @@ class OnlineLearner:
 
     def _retrain(self) -> None:
         self.model.fit(self.buffer.X, self.buffer.Y, max_epochs=self.max_epochs)
+        self.retrained()
+
+    def retrained(self) -> None:
+        """Bookkeeping after the model was fitted on the buffer (here, or by a batched engine that
+        fits many learners' models together: ``dynamics.learned.lockstep``)."""
         self.fitted = True
         self.retrains += 1
         if self.strategy.needs_uncertainty:  # one batched prediction for the whole buffer
             self.buffer.set_uncertainty(self.model.uncertainty(self.buffer.X))
 
-    def warm_start(self, X: np.ndarray, Y: np.ndarray) -> None:
-        """Store the initial points X [B, d_in], Y [B, d_out] and train on them (not a stream step)."""
+    def warm_start(self, X: np.ndarray, Y: np.ndarray, fit: bool = True) -> None:
+        """Store the initial points X [B, d_in], Y [B, d_out] and train on them (not a stream step;
+        ``fit=False``: the caller fits, then calls :meth:`retrained` and takes one off ``retrains``)."""
         for x, y in zip(X, Y):
             self.buffer.seen += 1
             self.buffer.put(self.buffer.size, x, y, arrival=self.buffer.seen - 1)
-        self._retrain()
-        self.retrains -= 1  # the initial fit is not a stream retrain
+        if fit:
+            self._retrain()
+            self.retrains -= 1  # the initial fit is not a stream retrain
 
     def observe(self, x: np.ndarray, y: np.ndarray) -> Decision:
         """Offer one point x [d_in], y [d_out]: measure its uncertainty, ask the strategy, retrain if stored."""
+        d = self.offer(x, y)
+        if d.stored:
+            self._retrain()
+            return Decision(d.uncertainty, True, d.slot, True)
+        return d
+
+    def offer(self, x: np.ndarray, y: np.ndarray) -> Decision:
+        """:meth:`observe` without the retrain: the caller fits the model on the buffer when the point
+        was stored, then calls :meth:`retrained`."""
         buf = self.buffer
         buf.seen += 1
         u = float(self.model.uncertainty(x[None, :])[0]) if self.fitted else float("nan")
@@ -78,8 +94,7 @@ class OnlineLearner:
         if slot is None:
             return Decision(u, False, None, False)
         buf.put(slot, x, y, arrival=buf.seen - 1, uncertainty=u)
-        self._retrain()
-        return Decision(u, True, slot, True)
+        return Decision(u, True, slot, False)
 
 
 # -- the paper's replay -----------------------------------------------------------------------------
@@ -162,40 +177,56 @@ def evaluate(model: UncertaintyModel, stream: Stream) -> tuple[float, float]:
     return metrics.mse(pred, stream.test_Y), metrics.r2(pred, stream.test_Y)
 
 
+class Record:
+    """One run's metrics as the stream goes: the test MSE and R² carried forward between retrains."""
+
+    def __init__(self, learner: OnlineLearner, stream: Stream) -> None:
+        self.learner, self.stream = learner, stream
+        self.mse, self.r2 = evaluate(learner.model, stream)
+        self.initial_mse = self.mse
+        self.T = len(stream.X)
+        self.out = {c: np.zeros(self.T) for c in METRIC_COLUMNS}
+        self.cum = 0.0
+
+    def add(self, i: int, d: Decision) -> None:
+        """Point i was offered with decision ``d`` (and the model retrained when ``d.retrained``)."""
+        if d.retrained:
+            new_mse, new_r2 = evaluate(self.learner.model, self.stream)
+            if np.isfinite(new_mse):  # a non-finite prediction keeps the last good metrics
+                self.mse, self.r2 = new_mse, new_r2
+        self.cum += self.mse
+        out = self.out
+        out["iteration"][i] = i + 1
+        out["mse"][i], out["r2"][i], out["cumulative_mse"][i] = self.mse, self.r2, self.cum
+        out["uncertainty"][i], out["stored"][i] = d.uncertainty, d.stored
+
+    def result(self, wall_s: float) -> RunResult:
+        out, T = self.out, self.T
+        summary = {
+            "min_mse": float(out["mse"].min()) if T else self.initial_mse,
+            "mean_r2": float(out["r2"].mean()) if T else float("nan"),
+            "cumulative_mse": self.cum,
+            "dataset_use": float(out["stored"].mean()) if T else 0.0,
+            "final_mse": self.mse,
+            "retrains": self.learner.retrains,
+            "wall_s": wall_s,
+            "initial_mse": self.initial_mse,
+            "iterations": T,
+            "nan_rollbacks": self.learner.model.rollbacks,
+        }
+        return RunResult(metrics=out, summary=summary)
+
+
 def run_stream(learner: OnlineLearner, stream: Stream, progress: Progress | None = None) -> RunResult:
     """Protocol steps 1-2: warm start, then one point at a time; metrics carried forward on skips."""
     t0 = time.perf_counter()
     learner.warm_start(stream.init_X, stream.init_Y)
-    mse, r2 = evaluate(learner.model, stream)
-    initial_mse = mse
-    T = len(stream.X)
-    out = {c: np.zeros(T) for c in METRIC_COLUMNS}
-    cum = 0.0
-    for i in range(T):
-        d = learner.observe(stream.X[i], stream.Y[i])
-        if d.retrained:
-            new_mse, new_r2 = evaluate(learner.model, stream)
-            if np.isfinite(new_mse):  # a non-finite prediction keeps the last good metrics
-                mse, r2 = new_mse, new_r2
-        cum += mse
-        out["iteration"][i] = i + 1
-        out["mse"][i], out["r2"][i], out["cumulative_mse"][i] = mse, r2, cum
-        out["uncertainty"][i], out["stored"][i] = d.uncertainty, d.stored
+    rec = Record(learner, stream)
+    for i in range(rec.T):
+        rec.add(i, learner.observe(stream.X[i], stream.Y[i]))
         if progress is not None:
-            progress(i + 1, T)
-    summary = {
-        "min_mse": float(out["mse"].min()) if T else initial_mse,
-        "mean_r2": float(out["r2"].mean()) if T else float("nan"),
-        "cumulative_mse": cum,
-        "dataset_use": float(out["stored"].mean()) if T else 0.0,
-        "final_mse": mse,
-        "retrains": learner.retrains,
-        "wall_s": time.perf_counter() - t0,
-        "initial_mse": initial_mse,
-        "iterations": T,
-        "nan_rollbacks": learner.model.rollbacks,
-    }
-    return RunResult(metrics=out, summary=summary)
+            progress(i + 1, rec.T)
+    return rec.result(time.perf_counter() - t0)
 
 
 def run_offline(

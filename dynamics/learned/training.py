@@ -32,6 +32,59 @@ class FitReport:
     rollbacks: int
 
 
+def _adam_step(theta, m, v, grad, a1, a2, lr_j, eps, anchor, anchor_rate) -> None:
+    """One Adam update of the flat parameters in place (``grad`` is squared in place), then the pull
+    toward the anchor: at most all the way back (a larger step would overshoot and diverge)."""
+    m.lerp_(grad, a1)
+    v.lerp_(grad.square_(), a2)
+    theta.sub_(m * lr_j / v.sqrt().add_(eps))
+    if anchor is not None:
+        theta.sub_((theta - anchor).mul_((lr_j * anchor_rate).clamp_(max=1.0)))
+
+
+def _batches(a: torch.Tensor, full: int, bs: int) -> list[torch.Tensor]:
+    """An epoch's shuffled data a [E, N, .] cut into contiguous mini-batches [E, bs, .] (the last
+    one [E, N mod bs, .] when bs does not divide N)."""
+    e, _, d = a.shape
+    out = list(a[:, : full * bs].reshape(e, full, bs, d).transpose(0, 1).contiguous().unbind(0))
+    if a.shape[1] > full * bs:
+        out.append(a[:, full * bs :].contiguous())
+    return out
+
+
+def _epoch_loss(d_full: torch.Tensor, d_rest: torch.Tensor, count: int) -> torch.Tensor:
+    """Each member's mean squared residual over the epoch, [E], from the residuals of its full
+    batches d_full [batches, E, bs, out] and of the last one d_rest [E, rest, out]. Each member's
+    residuals are summed as one contiguous row, so its loss does not depend on how many members are
+    trained beside it (a batched sweep gives the per-run numbers to the last bit)."""
+    e = d_rest.shape[0]
+    full = d_full.square().transpose(0, 1).reshape(e, -1).sum(dim=1)
+    return (full + d_rest.square().reshape(e, -1).sum(dim=1)) / count
+
+
+def _early_stop(i: int, loss: float, best: list, wait: list, epochs, last_loss, patience: int) -> str:
+    """Keras's early stopping for member i after an epoch of loss ``loss``: "go on", "stop" (no
+    improvement for ``patience`` epochs) or "diverged" (non-finite loss: roll back and freeze)."""
+    epochs[i] += 1
+    if not math.isfinite(loss):
+        return "diverged"
+    if loss < best[i]:
+        best[i], wait[i], last_loss[i] = loss, 0, loss
+        return "go on"
+    wait[i], last_loss[i] = wait[i] + 1, loss
+    return "go on" if wait[i] < patience else "stop"
+
+
+def _lr_rows(lr: float, steps: torch.Tensor, active: torch.Tensor, n_batches: int, flat: torch.Tensor) -> torch.Tensor:
+    """Adam step sizes lr * sqrt(1 - b2^t) / (1 - b1^t) per member of the coming epoch's batches,
+    [n_batches, E] float32, zero for frozen members; members where ``flat`` (their trainer's active
+    members have all saturated the bias corrections) get lr itself."""
+    k = torch.arange(1, n_batches + 1, dtype=torch.float64).view(-1, 1)
+    t = (steps + k * active).clamp_min(1.0)
+    lr_t = lr * torch.sqrt(1 - Trainer.beta2**t) / (1 - Trainer.beta1**t) * active
+    return torch.where(flat, lr * active, lr_t).float()
+
+
 class Trainer:
     """Flat parameters (E members) and Adam moments, trained together; state persists across fits."""
 
@@ -99,10 +152,7 @@ class Trainer:
             if self._flat_lr is None or self._flat_lr[0] != key:
                 self._flat_lr = (key, self._per_element((self.lr * active).float()).unsqueeze(0))
             return self._flat_lr[1].expand(n_batches, -1)
-        k = torch.arange(1, n_batches + 1, dtype=torch.float64).view(-1, 1)
-        t = (self.steps + k * active).clamp_min(1.0)  # [n_batches, E]
-        lr_t = self.lr * torch.sqrt(1 - self.beta2**t) / (1 - self.beta1**t) * active
-        return self._per_element(lr_t.float())
+        return self._per_element(_lr_rows(self.lr, self.steps, active, n_batches, torch.tensor(False)))
 
     def _member_finite(self) -> list[bool]:
         """Whether every parameter of each member is finite: [E] (NaN/inf propagate into the sums)."""
@@ -195,40 +245,25 @@ class Trainer:
                 yp = torch.gather(y, 1, perm.unsqueeze(-1).expand(-1, -1, d_out))
             else:
                 xp, yp = x[perm], y[perm]  # [E, N, .]
-            xs = list(xp[:, : full * bs].reshape(e, full, bs, d_in).transpose(0, 1).contiguous().unbind(0))
-            ys = list(yp[:, : full * bs].reshape(e, full, bs, d_out).transpose(0, 1).contiguous().unbind(0))
-            if rest:
-                xs.append(xp[:, full * bs :].contiguous())
-                ys.append(yp[:, full * bs :].contiguous())
+            xs, ys = _batches(xp, full, bs), _batches(yp, full, bs)
             kl_sum = torch.zeros(e) if flipout else None
             for xb, yb, db, scale, lr_j, w_j in zip(xs, ys, d_views, scales, lr_rows, weights):
                 step(xb, yb, db, scale)
                 if kl_sum is not None:
                     kl_sum.add_(stack.penalty(params, grads, kl_weight), alpha=w_j)  # type: ignore[arg-type]
-                m.lerp_(grad, a1)
-                v.lerp_(grad.square_(), a2)
-                theta.sub_(m * lr_j / v.sqrt().add_(eps))
-                if anchor is not None:
-                    # at most all the way back (a larger step would overshoot and diverge)
-                    theta.sub_((theta - anchor).mul_((lr_j * anchor_rate).clamp_(max=1.0)))
+                _adam_step(theta, m, v, grad, a1, a2, lr_j, eps, anchor, anchor_rate)
             self.steps += n_batches * active
-            loss = (d_full.square().sum(dim=(0, 2, 3)) + d_rest.square().sum(dim=(1, 2))) / (n * d_out)
+            loss = _epoch_loss(d_full, d_rest, n * d_out)
             if kl_sum is not None:
                 loss += kl_weight * kl_sum
             epoch_loss = loss.tolist()
             for i in range(e):
                 if not running[i]:
                     continue
-                epochs[i] += 1
-                li = epoch_loss[i]
-                if not math.isfinite(li):
-                    rollbacks += self._roll_back(i, saved, li)
-                    running[i] = False
-                elif li < best[i]:
-                    best[i], wait[i], last_loss[i] = li, 0, li
-                else:
-                    wait[i], last_loss[i] = wait[i] + 1, li
-                    running[i] = wait[i] < patience
+                verdict = _early_stop(i, epoch_loss[i], best, wait, epochs, last_loss, patience)
+                if verdict == "diverged":
+                    rollbacks += self._roll_back(i, saved, epoch_loss[i])
+                running[i] = verdict == "go on"
                 if not running[i]:
                     active[i], changed = 0.0, True
             if on_epoch is not None:
@@ -240,3 +275,275 @@ class Trainer:
                 rollbacks += self._roll_back(i, saved, "non-finite weights")
         self.rollbacks += rollbacks
         return FitReport(epochs=epochs, loss=last_loss, rollbacks=rollbacks)
+
+
+# -- many trainers as one program (the runs of a sweep) --------------------------------------------------
+class _Chunk:
+    """Working copies of some members' parameters, moments, step counts and anchors, gathered from
+    the shared storage into a flat layout of their own (small enough to stay in the CPU's cache)."""
+
+    def __init__(self, home: _Home, rows: torch.Tensor) -> None:
+        self.home, self.rows, self.size = home, rows, len(rows)
+        stack = home.stack
+        self.theta, self.m, self.v = (home.gather(b, rows) for b in ("theta", "m", "v"))
+        self.anchor = home.gather("anchor", rows) if home.anchored else None
+        self.anchor_rate = home.gather("anchor_rate", rows) if home.anchored else None
+        self.grad = torch.zeros_like(self.theta)
+        self.num = torch.empty_like(self.theta)  # the Adam step's numerator m * lr
+        self.params = stack.bind(self.theta, self.size)
+        self.grads = stack.bind(self.grad, self.size)
+        rows_of = lambda flat: [t.view(self.size, -1) for layer in stack.bind(flat, self.size) for t in layer]  # noqa: E731
+        self.m_rows, self.num_rows, self.theta_rows = rows_of(self.m), rows_of(self.num), rows_of(self.theta)
+        self.anchor_rows = rows_of(self.anchor) if self.anchor is not None else None
+        self.rate_rows = rows_of(self.anchor_rate) if self.anchor_rate is not None else None
+
+    def adam_step(self, lr: torch.Tensor, eps: float) -> None:
+        """:func:`_adam_step` for members that all train, step sizes per member lr [size]: the same
+        float32 operations element by element (the rates as scalars, lr not spread over every
+        parameter first)."""
+        self.m.lerp_(self.grad, 1 - Trainer.beta1)
+        self.v.lerp_(self.grad.square_(), 1 - Trainer.beta2)
+        col = lr.view(-1, 1)
+        for m_r, n_r in zip(self.m_rows, self.num_rows):
+            torch.mul(m_r, col, out=n_r)
+        denom = torch.sqrt(self.v, out=self.grad).add_(eps)  # the gradient is spent: its buffer is reused
+        self.theta.sub_(self.num.div_(denom))
+        if self.anchor_rows is not None and self.rate_rows is not None:
+            for t_r, a_r, r_r in zip(self.theta_rows, self.anchor_rows, self.rate_rows):
+                t_r.sub_((t_r - a_r).mul_((col * r_r).clamp_(max=1.0)))
+
+    def put_back(self) -> None:
+        for b in ("theta", "m", "v"):
+            self.home.scatter(b, self.rows, getattr(self, b))
+
+
+class _Home:
+    """Storage for every member of every trainer, parameter-major like a Trainer of K * E members
+    (trainer k's member j is row k * E + j)."""
+
+    def __init__(self, trainers: list[Trainer]) -> None:
+        self.stack, self.e = trainers[0].stack, trainers[0].members
+        total = len(trainers) * self.e
+        self.anchored = trainers[0].anchor is not None
+        names = ("theta", "m", "v") + (("anchor", "anchor_rate") if self.anchored else ())
+        self.flat = {b: torch.zeros(total * self.stack.size) for b in names}
+        self.views = {b: [t for layer in self.stack.bind(f, total) for t in layer] for b, f in self.flat.items()}
+        self.steps = torch.zeros(total, dtype=torch.float64)
+
+    def load(self, k: int, t: Trainer) -> None:
+        """Copy trainer k's state into its rows."""
+        rows = slice(k * self.e, (k + 1) * self.e)
+        for b, views in self.views.items():
+            for home, own in zip(views, (x for layer in self.stack.bind(getattr(t, b), self.e) for x in layer)):
+                home[rows].copy_(own)
+        self.steps[rows] = t.steps
+
+    def store(self, k: int, t: Trainer, keep: list[bool]) -> None:
+        """Copy trainer k's rows back into it, for the members where ``keep`` (the others keep the
+        trainer's own state: that of the start of the fit)."""
+        sel = torch.tensor([j for j in range(self.e) if keep[j]], dtype=torch.long)
+        rows = sel + k * self.e
+        for b in ("theta", "m", "v"):
+            own = [x for layer in self.stack.bind(getattr(t, b), self.e) for x in layer]
+            for home, mine in zip(self.views[b], own):
+                mine.index_copy_(0, sel, home.index_select(0, rows))
+        t.steps[sel] = self.steps[rows]
+
+    def finite(self, k: int) -> list[bool]:
+        total = torch.zeros(self.e)
+        for home in self.views["theta"]:
+            total += home[k * self.e : (k + 1) * self.e].sum(dim=tuple(range(1, home.ndim)))
+        return torch.isfinite(total).tolist()
+
+    def gather(self, b: str, rows: torch.Tensor) -> torch.Tensor:
+        flat = torch.empty(len(rows) * self.stack.size)
+        for home, w in zip(self.views[b], (x for layer in self.stack.bind(flat, len(rows)) for x in layer)):
+            torch.index_select(home, 0, rows, out=w)
+        return flat
+
+    def scatter(self, b: str, rows: torch.Tensor, flat: torch.Tensor) -> None:
+        for home, w in zip(self.views[b], (x for layer in self.stack.bind(flat, len(rows)) for x in layer)):
+            home.index_copy_(0, rows, w)
+
+
+@dataclass
+class _Fit:
+    """The bookkeeping of one trainer's fit in progress (as the locals of Trainer._fit)."""
+
+    e: int
+    epoch: int = 0
+
+    def __post_init__(self) -> None:
+        self.running = [True] * self.e
+        self.best = [math.inf] * self.e
+        self.wait = [0] * self.e
+        self.epochs = np.zeros(self.e, dtype=np.int64)
+        self.last_loss = np.full(self.e, np.nan)
+        self.diverged: list[tuple[int, float]] = []
+
+
+class SharedFits:
+    """Fits of many trainers (runs of a sweep) advanced together, one epoch at a time.
+
+    :meth:`start` begins a fit of trainer k on its own data; :meth:`epoch` trains every member of
+    every fit in progress for one epoch as one tensor program and returns the fits that ended. Each
+    trainer ends as its own ``Trainer.fit`` would have left it: the same shuffles from its own
+    generator, early stopping, rollbacks and Adam steps, so the same numbers (tests/test_nn.py).
+    Fits need not start together: a run whose fit ended can go on to its next point and start
+    another while the others train, so the batch stays full instead of waiting for the slowest
+    member (what the per-run path's frozen members cost). Members that have stopped are left out.
+    The members of an epoch are trained in chunks of at most ``chunk`` (measured:
+    bench/bench_batched_training.py; beyond it the working set spills out of the cache).
+
+    The trainers must share an architecture of plain dense layers, the ensemble size, the learning
+    rate and the anchoring (all or none); every fit has the same batch size, patience, epoch cap and
+    number of points."""
+
+    def __init__(
+        self,
+        trainers: list[Trainer],
+        n: int,
+        batch_size: int,
+        max_epochs: int,
+        patience: int,
+        chunk: int = 40,
+    ) -> None:
+        ref = trainers[0]
+        for t in trainers:
+            same = t.stack.spec == ref.stack.spec and t.members == ref.members and t.lr == ref.lr
+            if not same or (t.anchor is None) != (ref.anchor is None):
+                raise ValueError("shared fits: the trainers must share the architecture, ensemble size, lr and anchoring")
+        if not ref.stack.dense:
+            raise ValueError("shared fits: only plain dense stacks (the ensemble) can be batched")
+        self.trainers, self.e, self.n = trainers, ref.members, int(n)
+        self.bs = max(1, min(int(batch_size), self.n))
+        self.full, self.rest = divmod(self.n, self.bs)
+        self.n_batches = self.full + (self.rest > 0)
+        self.max_epochs, self.patience, self.chunk = int(max_epochs), int(patience), max(1, int(chunk))
+        self.home = _Home(trainers)
+        K = len(trainers)
+        self.X: torch.Tensor | None = None
+        self.Y: torch.Tensor | None = None
+        self.perms = torch.zeros(K, self.e, self.n, dtype=torch.long)
+        self.fits: dict[int, _Fit] = {}
+
+    @property
+    def busy(self) -> bool:
+        return bool(self.fits)
+
+    def start(self, k: int, x: torch.Tensor, y: torch.Tensor) -> None:
+        """Begin a fit of trainer k on x [n, in], y [n, out] (standardised)."""
+        if k in self.fits:
+            raise ValueError(f"trainer {k} is already fitting")
+        if x.ndim != 2 or x.shape[0] != self.n or y.shape[0] != self.n:
+            raise ValueError(f"shared fits: every fit needs [{self.n}, .] data, got {tuple(x.shape)}")
+        if self.X is None or self.Y is None:
+            self.X = torch.zeros(len(self.trainers), self.n, x.shape[1])
+            self.Y = torch.zeros(len(self.trainers), self.n, y.shape[1])
+        self.X[k], self.Y[k] = x, y
+        self.home.load(k, self.trainers[k])
+        self.fits[k] = _Fit(self.e)
+
+    def epoch(self) -> list[tuple[int, FitReport]]:
+        """One epoch of every fit in progress; the (trainer, report) of the fits that ended."""
+        torch.set_flush_denormal(True)
+        try:
+            return self._epoch()
+        finally:
+            torch.set_flush_denormal(False)
+
+    @torch.inference_mode()
+    def _epoch(self) -> list[tuple[int, FitReport]]:
+        e, n, home = self.e, self.n, self.home
+        assert self.X is not None and self.Y is not None
+        order = sorted(self.fits)
+        # each trainer draws its shuffles as its own fit would (one sort for all of them)
+        draws = torch.stack([torch.rand(e, n, generator=self.trainers[k].gen) for k in order])
+        self.perms[order] = torch.argsort(draws, dim=2)
+        members = [(k, j) for k in order for j in range(e) if self.fits[k].running[j]]
+        owner = torch.tensor([k for k, _ in members], dtype=torch.long)
+        rows = torch.tensor([k * e + j for k, j in members], dtype=torch.long)
+        steps = home.steps[rows]
+        # a trainer's step sizes are flat once all its training members have saturated (Trainer._schedule)
+        unsat = torch.zeros(len(self.trainers), dtype=torch.bool)
+        unsat[owner[steps < Trainer.saturated_steps]] = True
+        lr_all = _lr_rows(self.trainers[0].lr, steps, torch.ones(len(rows), dtype=torch.float64), self.n_batches, ~unsat[owner])
+        perm = self.perms[owner, torch.tensor([j for _, j in members], dtype=torch.long)]
+        losses = []
+        for c0 in range(0, len(rows), self.chunk):
+            sl = slice(c0, c0 + self.chunk)
+            losses.append(self._train_chunk(rows[sl], owner[sl], perm[sl], lr_all[:, sl]))
+        home.steps[rows] = steps + self.n_batches
+        epoch_loss = torch.cat(losses).tolist()
+        for (k, j), li in zip(members, epoch_loss):
+            f = self.fits[k]
+            verdict = _early_stop(j, li, f.best, f.wait, f.epochs, f.last_loss, self.patience)
+            if verdict == "diverged":
+                f.diverged.append((j, li))
+            f.running[j] = verdict == "go on"
+        ended = []
+        for k in order:
+            f = self.fits[k]
+            f.epoch += 1
+            if f.epoch >= self.max_epochs or not any(f.running):
+                ended.append((k, self._finish(k, self.fits.pop(k))))
+        return ended
+
+    def _train_chunk(self, rows, owner, perm, lr_rows) -> torch.Tensor:
+        assert self.X is not None and self.Y is not None
+        c = _Chunk(self.home, rows)
+        full, bs, rest, d_out = self.full, self.bs, self.rest, self.Y.shape[-1]
+        d_full, d_rest = torch.empty(full, c.size, bs, d_out), torch.empty(c.size, rest, d_out)
+        d_views = list(d_full.unbind(0)) + ([d_rest] if rest else [])
+        scales = [2.0 / (bs * d_out)] * full + ([2.0 / (rest * d_out)] if rest else [])
+        step = c.home.stack.residual_step(c.params, c.grads, self.trainers[0].gen)
+        own = owner.view(-1, 1)
+        xb_all, yb_all = _batches(self.X[own, perm], full, bs), _batches(self.Y[own, perm], full, bs)
+        eps = self.trainers[0].eps
+        for xb, yb, db, scale, lr_j in zip(xb_all, yb_all, d_views, scales, lr_rows.unbind(0)):
+            step(xb, yb, db, scale)
+            c.adam_step(lr_j, eps)
+        c.put_back()
+        return _epoch_loss(d_full, d_rest, self.n * d_out)
+
+    def _finish(self, k: int, f: _Fit) -> FitReport:
+        """Write trainer k's members back (not those that diverged: they keep the state of the start
+        of the fit, as Trainer._roll_back restores it); a member whose weights are not finite after
+        its last step is rolled back too."""
+        t = self.trainers[k]
+        keep = [True] * self.e
+        for j, why in f.diverged:
+            keep[j] = False
+            log.warning("member %d: non-finite training loss (%s); rolled back to the last good weights", j, why)
+        for j, ok in enumerate(self.home.finite(k)):
+            if keep[j] and not ok:
+                keep[j] = False
+                log.warning("member %d: non-finite training loss (non-finite weights); rolled back", j)
+        self.home.store(k, t, keep)
+        rollbacks = keep.count(False)
+        t.rollbacks += rollbacks
+        return FitReport(epochs=f.epochs, loss=f.last_loss, rollbacks=rollbacks)
+
+
+def fit_many(
+    trainers: list[Trainer],
+    xs: list[torch.Tensor],
+    ys: list[torch.Tensor],
+    batch_size: int,
+    max_epochs: int,
+    patience: int,
+    chunk: int = 40,
+) -> list[FitReport]:
+    """``trainers[k].fit(xs[k], ys[k], ...)`` for every k as one tensor program (:class:`SharedFits`),
+    each on its own data xs[k] [N, in], ys[k] [N, out] of one N: the same numbers, in less time."""
+    if not trainers:
+        return []
+    if len(xs) != len(trainers) or len(ys) != len(trainers):
+        raise ValueError("fit_many: one x and one y per trainer")
+    fits = SharedFits(trainers, xs[0].shape[0], batch_size, max_epochs, patience, chunk)
+    for k, (x, y) in enumerate(zip(xs, ys)):
+        fits.start(k, x, y)
+    reports: dict[int, FitReport] = {}
+    while fits.busy:
+        reports.update(fits.epoch())
+    return [reports[k] for k in range(len(trainers))]
