@@ -18,8 +18,8 @@ import numpy as np
 from dynamics.data import load_dagon
 from dynamics.io import RunMismatch, atomic_write_csv, atomic_write_json, load_finished
 from dynamics.learned.buffers import make_strategy
-from dynamics.learned.models import ModelConfig, make_model
 from dynamics.learned.lockstep import groups, run_streams
+from dynamics.learned.models import ModelConfig, make_model
 from dynamics.learned.online import METRIC_COLUMNS, OnlineLearner, RunResult, make_stream, run_offline, run_stream
 
 from .executors import Pool, Reporter, make_pool, run_jobs
@@ -233,9 +233,9 @@ def plan_batches(todo: Sequence[RunSpec], workers: int, batch: int | None) -> li
     for s in todo:
         per_key.setdefault(batch_key(s), []).append(s)
     jobs: list[list[RunSpec]] = []
-    for key, runs in per_key.items():
+    for runs in per_key.values():
         size = max(1, int(batch)) if batch is not None else -(-len(runs) // max(1, workers))
-        jobs += groups(runs, lambda s, key=key: key, size)
+        jobs += groups(runs, batch_key, size)
     # a batch's work is about its runs' work over the batch's speed-up; the order only needs to be rough
     jobs.sort(key=lambda g: sum(EXPECTED_COST.get(s.strategy, 0.5) for s in g) / len(g) ** 0.5, reverse=True)
     return jobs

@@ -83,7 +83,8 @@ def test_runs_in_lockstep_give_the_numbers_of_the_runs_alone(dagon_csv):
     runs = [(s, seed) for s in ("fifo", "riro", "greedy", "threshold-greedy", "reservoir") for seed in (0, 1)]
     alone = [run_stream(_learner(s, seed, config), stream) for s, seed in runs]
     seen = []
-    together = run_streams([_learner(s, seed, config) for s, seed in runs], stream, progress=lambda d, t: seen.append(d))
+    learners = [_learner(s, seed, config) for s, seed in runs]
+    together = run_streams(learners, stream, progress=lambda d, t: seen.append(d))
     assert seen[-1] == 60 and seen == sorted(seen)
     for (s, seed), a, b in zip(runs, alone, together):
         for c in METRIC_COLUMNS:

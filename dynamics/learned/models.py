@@ -365,7 +365,8 @@ def batch_key(model: UncertaintyModel, max_epochs: int | None = None) -> tuple |
     if type(model) is not EnsembleModel or not model.stack.dense:
         return None
     cfg = model.config
-    return (cfg, model.d_in, model.d_out, cfg.max_epochs if max_epochs is None else int(max_epochs), model.trainer.anchor is None)
+    epochs = cfg.max_epochs if max_epochs is None else int(max_epochs)
+    return (cfg, model.d_in, model.d_out, epochs, model.trainer.anchor is None)
 
 
 def fit_together(

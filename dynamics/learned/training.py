@@ -412,7 +412,7 @@ class SharedFits:
         for t in trainers:
             same = t.stack.spec == ref.stack.spec and t.members == ref.members and t.lr == ref.lr
             if not same or (t.anchor is None) != (ref.anchor is None):
-                raise ValueError("shared fits: the trainers must share the architecture, ensemble size, lr and anchoring")
+                raise ValueError("shared fits: the trainers must share the architecture, ensemble size, lr, anchoring")
         if not ref.stack.dense:
             raise ValueError("shared fits: only plain dense stacks (the ensemble) can be batched")
         self.trainers, self.e, self.n = trainers, ref.members, int(n)
@@ -467,7 +467,8 @@ class SharedFits:
         # a trainer's step sizes are flat once all its training members have saturated (Trainer._schedule)
         unsat = torch.zeros(len(self.trainers), dtype=torch.bool)
         unsat[owner[steps < Trainer.saturated_steps]] = True
-        lr_all = _lr_rows(self.trainers[0].lr, steps, torch.ones(len(rows), dtype=torch.float64), self.n_batches, ~unsat[owner])
+        ones = torch.ones(len(rows), dtype=torch.float64)
+        lr_all = _lr_rows(self.trainers[0].lr, steps, ones, self.n_batches, ~unsat[owner])
         perm = self.perms[owner, torch.tensor([j for _, j in members], dtype=torch.long)]
         losses = []
         for c0 in range(0, len(rows), self.chunk):
