@@ -58,7 +58,17 @@ def build_parser() -> Parser:
     parser = Parser(prog="auv", description="Online-learned AUV dynamics: replay, control, estimation.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     sub.required = True
-    from . import benchmark_cmd, calibrate_cmd, compare_cmd, estimate_cmd, replay_cmd, simulate_cmd, toy_cmd, track_cmd
+    from . import (
+        benchmark_cmd,
+        calibrate_cmd,
+        compare_cmd,
+        estimate_cmd,
+        replay_cmd,
+        simulate_cmd,
+        toy_cmd,
+        track_cmd,
+        tune_cmd,
+    )
 
     replay_cmd.add_parser(sub)
     toy_cmd.add_parser(sub)
@@ -68,6 +78,7 @@ def build_parser() -> Parser:
     compare_cmd.add_parser(sub)
     estimate_cmd.add_parser(sub)
     benchmark_cmd.add_parser(sub)
+    tune_cmd.add_parser(sub)
     return parser
 
 

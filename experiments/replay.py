@@ -18,7 +18,7 @@ import numpy as np
 from dynamics.data import load_dagon
 from dynamics.io import RunMismatch, atomic_write_csv, atomic_write_json, load_finished
 from dynamics.learned.buffers import make_strategy
-from dynamics.learned.lockstep import groups, run_streams
+from dynamics.learned.lockstep import groups, run_offline_many, run_streams
 from dynamics.learned.models import ModelConfig, make_model
 from dynamics.learned.online import METRIC_COLUMNS, OnlineLearner, RunResult, make_stream, run_offline, run_stream
 
@@ -53,15 +53,17 @@ class RunSpec:
     limit: int | None = None
     scaling: str = "none"
     offline: dict = field(default_factory=dict)
+    tag: str = ""  # a sub-folder of its own (auv tune: the trial's number); not part of the identity
 
     @property
     def key(self) -> str:
-        return f"{self.uq}/{self.strategy}/seed{self.seed}"
+        return f"{self.tag + '/' if self.tag else ''}{self.uq}/{self.strategy}/seed{self.seed}"
 
     def config(self) -> dict:
         """The run's identity, stored in summary.json and compared on resume (the path may differ)."""
         d = asdict(self)
         d.pop("data")
+        d.pop("tag")
         if self.strategy != "offline":
             d.pop("offline")
         return d
@@ -76,7 +78,7 @@ def file_sha256(path: str | Path) -> str:
 
 
 def run_dir(out: Path, spec: RunSpec) -> Path:
-    return out / spec.uq / spec.strategy / f"seed{spec.seed}"
+    return out / spec.key
 
 
 def _stream_and_model(spec: RunSpec):
@@ -115,10 +117,13 @@ def execute(spec: RunSpec, report: Callable[[int, int], None] | None = None) -> 
 def batch_key(spec: RunSpec) -> tuple | None:
     """What runs must share to be stepped together over one stream (None: it runs alone): the
     ensemble's streaming runs of one model configuration on one stream."""
-    if spec.uq != "ensemble" or spec.strategy == "offline":
+    if spec.uq != "ensemble":
         return None
     model = tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in sorted(spec.model.items()))
-    return (model, spec.buffer, spec.data, spec.data_sha256, spec.split, spec.eval_split, spec.limit, spec.scaling)
+    stream = (spec.buffer, spec.data, spec.data_sha256, spec.split, spec.eval_split, spec.limit, spec.scaling)
+    if spec.strategy == "offline":  # seeds of the Offline bound: one long fit each, trained together
+        return ("offline", model, tuple(sorted(spec.offline.items())), *stream)
+    return (model, *stream)
 
 
 def execute_batch(specs: Sequence[RunSpec], report: Callable[[int, int], None] | None = None) -> list[RunResult]:
@@ -128,12 +133,15 @@ def execute_batch(specs: Sequence[RunSpec], report: Callable[[int, int], None] |
         return [execute(specs[0], report)]
     if len({batch_key(s) for s in specs}) != 1 or batch_key(specs[0]) is None:
         raise ValueError("execute_batch: the runs must share a batch key")
-    learners, stream = [], None
-    for spec in specs:
-        data, stream, model = _stream_and_model(spec)
-        learners.append(_learner(spec, model, data))
-    assert stream is not None
-    results = run_streams(learners, stream, report)
+    built = [_stream_and_model(spec) for spec in specs]
+    stream = built[0][1]
+    if specs[0].strategy == "offline":
+        off = OfflineConfig(**specs[0].offline)
+        models = [m for _, _, m in built]
+        results = run_offline_many(models, stream, off.max_epochs, off.patience, off.batch_size, off.eval_every, report)
+    else:
+        learners = [_learner(spec, model, data) for spec, (data, _, model) in zip(specs, built)]
+        results = run_streams(learners, stream, report)
     return [_finish(spec, r) for spec, r in zip(specs, results)]
 
 
@@ -235,6 +243,7 @@ def plan_batches(todo: Sequence[RunSpec], workers: int, batch: int | None) -> li
     jobs: list[list[RunSpec]] = []
     for runs in per_key.values():
         size = max(1, int(batch)) if batch is not None else -(-len(runs) // max(1, workers))
+        runs = sorted(runs, key=lambda s: -EXPECTED_COST.get(s.strategy, 0.5))  # the costly runs together
         jobs += groups(runs, batch_key, size)
     # a batch's work is about its runs' work over the batch's speed-up; the order only needs to be rough
     jobs.sort(key=lambda g: sum(EXPECTED_COST.get(s.strategy, 0.5) for s in g) / len(g) ** 0.5, reverse=True)

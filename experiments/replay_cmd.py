@@ -74,6 +74,12 @@ class ReplayConfig:
     max_epochs: int | None = opt(None, "model: epochs per retrain at most", check=ge(1))
     members: int | None = opt(None, "model: ensemble size E", check=ge(2))
     samples: int | None = opt(None, "model: stochastic passes (dropout, flipout)", check=ge(2))
+    presets: str | None = opt(
+        None,
+        "TOML file of presets per [uq.strategy] table (model hyperparameters and the strategy's p / t / "
+        "q, e.g. auv tune's best.toml); the model options given here still win",
+        metavar="TOML",
+    )
     out: str = opt("runs/replay", "output folder", run=False)
     workers: int | None = opt(None, "parallel runs (default: CPU cores; 0 = in this process)", check=ge(0), run=False)
     scheduler: str | None = opt(None, "Dask scheduler address (tcp://host:8786): run on that cluster", run=False)
@@ -115,6 +121,42 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
+PRESET_MODEL_KEYS = ("hidden", "lr", "batch_size", "patience", "max_epochs", "members", "samples", "dropout")
+PRESET_PARAM_KEYS = ("p", "t", "q")
+
+
+def load_presets(path: str) -> dict[tuple[str, str], tuple[dict, dict]]:
+    """{(uq, strategy): (model keyword arguments, strategy parameters)} from a presets file: tables
+    [uq.strategy] of ModelConfig fields and p / t / q. A wrong name, key or value is a one-line error."""
+    import tomllib
+
+    try:
+        with open(path, "rb") as f:
+            doc = tomllib.load(f)
+    except OSError as exc:
+        raise CLIError(f"--presets: cannot read {path!r}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise CLIError(f"{path}: {exc}") from None
+    out: dict[tuple[str, str], tuple[dict, dict]] = {}
+    for uq, table in doc.items():
+        if uq not in MODELS.names() or not isinstance(table, dict):
+            raise CLIError(f"{path}: [{uq}] is not an uncertainty model ({', '.join(MODELS.names())})")
+        for strategy, keys in table.items():
+            if strategy not in STRATEGIES.names() or not isinstance(keys, dict):
+                raise CLIError(f"{path}: [{uq}.{strategy}] is not a strategy")
+            model = {k: v for k, v in keys.items() if k in PRESET_MODEL_KEYS}
+            params = {k: v for k, v in keys.items() if k in PRESET_PARAM_KEYS}
+            unknown = sorted(set(keys) - set(model) - set(params))
+            if unknown:
+                raise CLIError(f"{path}: [{uq}.{strategy}] unknown key {unknown[0]!r}")
+            try:
+                ModelConfig(**{**model_preset(uq, strategy), **model})
+            except (TypeError, ValueError) as exc:
+                raise CLIError(f"{path}: [{uq}.{strategy}] {exc}") from None
+            out[(uq, strategy)] = (model, params)
+    return out
+
+
 def model_config(uq: str, strategy: str, overrides: dict) -> ModelConfig:
     return ModelConfig(**{**model_preset(uq, strategy), **overrides})
 
@@ -133,17 +175,20 @@ def build_specs(cfg: ReplayConfig) -> list[RunSpec]:
     sha = file_sha256(path)
     offline = OfflineConfig(cfg.offline_epochs, cfg.offline_patience, cfg.offline_batch_size)
     specs = []
+    presets = load_presets(cfg.presets) if cfg.presets else {}
     for uq in cfg.uq:
         for strategy in cfg.strategy:
             params = default_params(uq, strategy)
+            preset_model, preset_params = presets.get((uq, strategy), ({}, {}))
+            params.update(preset_params)
             if strategy in ("threshold", "threshold-greedy") and cfg.threshold is not None:
                 params["t"] = cfg.threshold
             if strategy == "riro" and cfg.accept_prob is not None:
                 params["p"] = cfg.accept_prob
             if strategy == "adaptive-threshold":
-                params = {"q": cfg.quantile, "window": cfg.window, "drop": cfg.adaptive_drop}
+                params = {"q": cfg.quantile, "window": cfg.window, "drop": cfg.adaptive_drop, **preset_params}
             for seed in cfg.seeds:
-                mc = model_config(uq, strategy, overrides)
+                mc = model_config(uq, strategy, {**preset_model, **overrides})
                 specs.append(
                     RunSpec(
                         uq=uq,

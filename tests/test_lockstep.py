@@ -112,6 +112,7 @@ def test_groups_split_each_key_evenly():
     assert sorted(map(len, out)) == [1, 2, 2, 2, 3]  # 0,2,4,6,8 -> 3+2; 1,3,5,7 -> 2+2; 9 alone
     assert sorted(i for g in out for i in g) == items
     assert all(len({i % 2 for i in g}) == 1 for g in out)
+    assert [0, 2, 4] in out and [6, 8] in out  # cut in order
 
 
 def _spec(strategy, seed, hidden=(32, 32), uq="ensemble"):
@@ -126,7 +127,10 @@ def test_plan_batches_groups_by_model_and_spreads_over_workers():
     assert sorted(map(len, jobs)) == [1, 1, 1, 1, 2, 4, 5]
     for g in jobs:
         assert len({batch_key(s) for s in g}) == 1
-    assert batch_key(_spec("offline", 0)) is None and batch_key(_spec("fifo", 0, uq="dropout")) is None
+    assert batch_key(_spec("offline", 0)) not in (None, batch_key(_spec("fifo", 0)))  # offline seeds batch apart
+    assert batch_key(_spec("fifo", 0, uq="dropout")) is None
+    costly = next(g for g in jobs if len(g) == 5)
+    assert sorted({s.strategy for s in costly}) == ["fifo", "riro"]  # the costly runs together
     assert all(len(g) == 1 for g in plan_batches(specs, workers=2, batch=1))
 
 
@@ -147,3 +151,21 @@ def test_replay_batched_and_per_run_write_the_same_results(tmp_path, dagon_csv):
             assert "batch" not in json.loads((tmp_path / "p" / rel / "summary.json").read_text())
     # a finished batch is resumed like finished runs
     assert main([*base, "--out", str(tmp_path / "b")]) == 0
+
+
+def test_offline_seeds_together_give_the_numbers_of_each_alone(dagon_csv):
+    """The Offline bound's long fits (evaluated every few epochs) batched: the same rows, epochs, MSE."""
+    from dynamics.learned.lockstep import run_offline_many
+    from dynamics.learned.online import run_offline
+
+    stream = make_stream(load_dagon(dagon_csv), buffer=40, limit=200)
+    config = ModelConfig(hidden=(8, 8), members=4, batch_size=32, lr=1e-2)
+    alone = [run_offline(make_model("ensemble", 6, 3, config, seed=s), stream, 150, 2, 32, 7) for s in (0, 1, 2)]
+    models = [make_model("ensemble", 6, 3, config, seed=s) for s in (0, 1, 2)]
+    together = run_offline_many(models, stream, 150, 2, 32, 7)
+    assert len({a.summary["epochs"] for a in alone}) > 1  # the seeds stopped at different epochs
+    for a, b in zip(alone, together):
+        assert b.summary["epochs"] == a.summary["epochs"] and b.summary["batch"] == 3
+        for c in ("iteration", "mse", "r2"):
+            np.testing.assert_allclose(b.metrics[c], a.metrics[c], rtol=1e-6)
+        assert b.summary["final_mse"] == pytest.approx(a.summary["final_mse"], rel=1e-6)

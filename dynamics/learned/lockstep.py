@@ -17,8 +17,10 @@ import time
 from collections.abc import Callable, Hashable, Sequence
 from typing import TypeVar
 
+import numpy as np
+
 from .models import EnsembleModel, batch_key
-from .online import Decision, OnlineLearner, Record, RunResult, Stream
+from .online import Decision, OnlineLearner, Record, RunResult, Stream, evaluate, offline_result
 from .training import SharedFits
 
 Progress = Callable[[int, int], None]
@@ -105,9 +107,59 @@ def run_streams(
     return results
 
 
+def run_offline_many(
+    models: Sequence[EnsembleModel],
+    stream: Stream,
+    max_epochs: int,
+    patience: int,
+    batch_size: int | None = None,
+    eval_every: int = 10,
+    progress: Progress | None = None,
+    chunk: int = 40,
+) -> list[RunResult]:
+    """:func:`~dynamics.learned.online.run_offline` for several models (seeds) as one tensor program:
+    the members that have stopped leave it (the Offline bound's patience of 30 lets members run for
+    very different numbers of epochs). The models must share a batch key."""
+    if not models:
+        return []
+    if len({batch_key(m) for m in models} | {None}) != 2:
+        raise ValueError("run_offline_many: the models must be dense ensembles of one configuration")
+    t0 = time.perf_counter()
+    X = np.concatenate([stream.init_X, stream.X])
+    Y = np.concatenate([stream.init_Y, stream.Y])
+    bs = models[0].config.batch_size if batch_size is None else int(batch_size)
+    fits = SharedFits([m.trainer for m in models], len(X), bs, max_epochs, patience, chunk)
+    rows: list[list[tuple[int, float, float]]] = [[] for _ in models]
+
+    def hook(k: int) -> Callable[[int], None]:
+        def on_epoch(j: int) -> None:
+            if (j + 1) % eval_every == 0:
+                rows[k].append((j + 1, *evaluate(models[k], stream)))
+            if k == 0 and progress is not None:
+                progress(j + 1, max_epochs)
+
+        return on_epoch
+
+    for k, m in enumerate(models):
+        x, y = m._training_data(X, Y)
+        fits.start(k, x, y, on_epoch=hook(k))
+    reports = {}
+    while fits.busy:
+        for k, report in fits.epoch():
+            models[k]._count(report)
+            reports[k] = report
+    share = (time.perf_counter() - t0) / len(models)
+    results = [offline_result(m, stream, rows[k], reports[k], share, len(X)) for k, m in enumerate(models)]
+    for r in results:
+        r.summary["batch"] = len(models)
+    return results
+
+
 def groups(items: Sequence[T], key: Callable[[T], Hashable | None], size: int) -> list[list[T]]:
     """Sort ``items`` into batches of at most ``size`` that share ``key`` (None: a batch of its own),
-    in the order their keys first appear; a key's items are spread evenly over its batches."""
+    in the order their keys first appear; a key's items are cut in order into batches of even sizes
+    (so a caller that sorts them by cost puts the costly runs together: a batch is as fast as its
+    busiest runs, and many of them fill it best)."""
     by_key: dict[Hashable, list[T]] = {}
     alone: list[list[T]] = []
     for it in items:
@@ -119,5 +171,6 @@ def groups(items: Sequence[T], key: Callable[[T], Hashable | None], size: int) -
     out: list[list[T]] = []
     for members in by_key.values():
         n = -(-len(members) // max(1, size))  # batches for this key
-        out += [members[j::n] for j in range(n)]
+        cuts = [-(-j * len(members) // n) for j in range(n + 1)]
+        out += [members[a:b] for a, b in zip(cuts[:-1], cuts[1:])]
     return out + alone

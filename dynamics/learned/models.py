@@ -245,7 +245,9 @@ class _NetModel:
         """(mean [N, d_out], std [N, d_out]) over the members / passes (population std), original units."""
         with torch.inference_mode():
             out = self._copies(X)
-            std, mean = torch.std_mean(out, dim=0, correction=0)
+            # (torch.std_mean over the leading axis is ~30x slower for a test set of thousands of rows)
+            mean = out.mean(dim=0)
+            std = (out - mean).square_().mean(dim=0).sqrt_()
         return (
             mean.double().numpy() * self._y.std + self._y.mean,
             std.double().numpy() * self._y.std,

@@ -251,6 +251,12 @@ def run_offline(
             progress(k + 1, max_epochs)
 
     report = model.fit(X, Y, max_epochs=max_epochs, patience=patience, batch_size=batch_size, on_epoch=on_epoch)
+    return offline_result(model, stream, rows, report, time.perf_counter() - t0, len(X))
+
+
+def offline_result(model: UncertaintyModel, stream: Stream, rows: list, report, wall_s: float, n: int) -> RunResult:
+    """The Offline bound's metrics and summary from its evaluations ``rows`` [(epoch, mse, r2)] during
+    its one fit (``report``), with a last one after the final epoch."""
     epochs = int(report.epochs.max())
     if not rows or rows[-1][0] != epochs:
         rows.append((epochs, *evaluate(model, stream)))
@@ -274,9 +280,9 @@ def run_offline(
         "dataset_use": 1.0,
         "final_mse": float(mse[-1]),
         "retrains": 1,
-        "wall_s": time.perf_counter() - t0,
+        "wall_s": wall_s,
         "epochs": epochs,
-        "iterations": len(X),
+        "iterations": n,
         "nan_rollbacks": model.rollbacks,
     }
     return RunResult(metrics=out, summary=summary)

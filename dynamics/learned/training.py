@@ -372,6 +372,8 @@ class _Fit:
 
     e: int
     epoch: int = 0
+    on_epoch: Callable[[int], None] | None = None
+    saved: tuple[torch.Tensor, ...] | None = None  # the trainer's state at the start (kept when it is peeked)
 
     def __post_init__(self) -> None:
         self.running = [True] * self.e
@@ -431,8 +433,9 @@ class SharedFits:
     def busy(self) -> bool:
         return bool(self.fits)
 
-    def start(self, k: int, x: torch.Tensor, y: torch.Tensor) -> None:
-        """Begin a fit of trainer k on x [n, in], y [n, out] (standardised)."""
+    def start(self, k: int, x: torch.Tensor, y: torch.Tensor, on_epoch: Callable[[int], None] | None = None) -> None:
+        """Begin a fit of trainer k on x [n, in], y [n, out] (standardised). ``on_epoch(j)`` runs after
+        its epoch j with the trainer holding the weights of that moment (as Trainer.fit's)."""
         if k in self.fits:
             raise ValueError(f"trainer {k} is already fitting")
         if x.ndim != 2 or x.shape[0] != self.n or y.shape[0] != self.n:
@@ -441,8 +444,10 @@ class SharedFits:
             self.X = torch.zeros(len(self.trainers), self.n, x.shape[1])
             self.Y = torch.zeros(len(self.trainers), self.n, y.shape[1])
         self.X[k], self.Y[k] = x, y
-        self.home.load(k, self.trainers[k])
-        self.fits[k] = _Fit(self.e)
+        t = self.trainers[k]
+        self.home.load(k, t)
+        saved = (t.theta.clone(), t.m.clone(), t.v.clone(), t.steps.clone()) if on_epoch is not None else None
+        self.fits[k] = _Fit(self.e, on_epoch=on_epoch, saved=saved)
 
     def epoch(self) -> list[tuple[int, FitReport]]:
         """One epoch of every fit in progress; the (trainer, report) of the fits that ended."""
@@ -485,6 +490,9 @@ class SharedFits:
         ended = []
         for k in order:
             f = self.fits[k]
+            if f.on_epoch is not None:
+                self._peek(k, f)
+                f.on_epoch(f.epoch)
             f.epoch += 1
             if f.epoch >= self.max_epochs or not any(f.running):
                 ended.append((k, self._finish(k, self.fits.pop(k))))
@@ -507,6 +515,22 @@ class SharedFits:
         c.put_back()
         return _epoch_loss(d_full, d_rest, self.n * d_out)
 
+    def _peek(self, k: int, f: _Fit) -> None:
+        """Trainer k takes the weights of its fit so far (a diverged member its state at the start)."""
+        diverged = {j for j, _ in f.diverged}
+        self.home.store(k, self.trainers[k], [j not in diverged for j in range(self.e)])
+        self._restore(k, f, diverged)
+
+    def _restore(self, k: int, f: _Fit, members) -> None:
+        if f.saved is None:
+            return  # the trainer still holds its state of the start of the fit
+        t = self.trainers[k]
+        for j in members:
+            sel = t._member == j
+            for buf, old in zip((t.theta, t.m, t.v), f.saved[:3]):
+                buf[sel] = old[sel]
+            t.steps[j] = f.saved[3][j]
+
     def _finish(self, k: int, f: _Fit) -> FitReport:
         """Write trainer k's members back (not those that diverged: they keep the state of the start
         of the fit, as Trainer._roll_back restores it); a member whose weights are not finite after
@@ -521,6 +545,7 @@ class SharedFits:
                 keep[j] = False
                 log.warning("member %d: non-finite training loss (non-finite weights); rolled back", j)
         self.home.store(k, t, keep)
+        self._restore(k, f, [j for j in range(self.e) if not keep[j]])
         rollbacks = keep.count(False)
         t.rollbacks += rollbacks
         return FitReport(epochs=f.epochs, loss=f.last_loss, rollbacks=rollbacks)

@@ -1,0 +1,131 @@
+"""``auv tune``: the paper's search space, its outputs, resuming after kill -9, two processes sharing a study."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from experiments.cli import main
+from experiments.tune_cmd import BATCHES, LAYERS, LRS, PATIENCES, UNITS, preset_table, suggest
+
+SMALL = ["--buffer", "20", "--limit", "3", "--workers", "0", "--no-progress"]
+
+
+def _study(out: Path, name: str):
+    return optuna.load_study(study_name=name, storage=f"sqlite:///{(out / 'study.db').resolve()}")
+
+
+def test_the_search_space_is_the_papers():
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    seen = {"hidden": set(), "lr": set(), "batch_size": set(), "patience": set(), "t": []}
+    for _ in range(200):
+        t = study.ask()
+        s = suggest(t, "threshold")
+        study.tell(t, 0.0)
+        seen["hidden"].add(s["hidden"])
+        for k in ("lr", "batch_size", "patience"):
+            seen[k].add(s[k])
+        seen["t"].append(s["threshold"])
+    assert {len(h) for h in seen["hidden"]} == set(LAYERS)
+    assert {u for h in seen["hidden"] for u in h} == set(UNITS)
+    assert all(len(set(h)) == 1 for h in seen["hidden"])  # the same units in every layer
+    assert seen["lr"] == set(LRS) and seen["batch_size"] == set(BATCHES) and seen["patience"] == set(PATIENCES)
+    assert 1e-3 <= min(seen["t"]) and max(seen["t"]) <= 1e-1
+    riro = optuna.trial.FixedTrial({"layers": 2, "units": 8, "lr": 1e-3, "batch_size": 4, "patience": 5, "p": 0.3})
+    assert suggest(riro, "riro") == {"hidden": (8, 8), "lr": 1e-3, "batch_size": 4, "patience": 5, "accept_prob": 0.3}
+    assert preset_table(riro.params)["hidden"] == [8, 8]
+
+
+def test_tune_writes_its_files_and_best_toml_reproduces_the_best_trial(tmp_path, dagon_csv):
+    out = tmp_path / "t"
+    argv = ["tune", "--data", str(dagon_csv), "--strategy", "threshold", "--trials", "2", "--out", str(out), *SMALL]
+    assert main(argv) == 0
+    for f in ("trials.csv", "best.toml", "history.png", "config.toml", "study.db"):
+        assert (out / f).is_file(), f
+    rows = (out / "trials.csv").read_text().splitlines()
+    assert rows[0].startswith("number,state,cumulative_mse,layers,units,lr,batch_size,patience,t")
+    assert len(rows) == 3 and all(",COMPLETE," in r for r in rows[1:])
+    study = _study(out, "ensemble-threshold")
+    best = study.best_trial
+    # the preset file replays the best trial: the same validation cumulative MSE
+    rep = tmp_path / "r"
+    argv = ["replay", "--data", str(dagon_csv), "--presets", str(out / "best.toml"), "--strategy", "threshold"]
+    argv += ["--eval-split", "val", "--out", str(rep), *SMALL]
+    assert main(argv) == 0
+    summ = json.loads((rep / "ensemble" / "threshold" / "seed0" / "summary.json").read_text())
+    assert summ["cumulative_mse"] == pytest.approx(best.value, rel=1e-9)
+    assert summ["config"]["params"]["t"] == pytest.approx(best.params["t"])
+    # --trials is the study's total: a rerun with 3 adds one
+    assert (
+        main(["tune", "--data", str(dagon_csv), "--strategy", "threshold", "--trials", "3", "--out", str(out), *SMALL])
+        == 0
+    )
+    assert len(_study(out, "ensemble-threshold").get_trials(states=(TrialState.COMPLETE,))) == 3
+
+
+def _tune(out: Path, dagon_csv, trials: int, *extra: str) -> subprocess.Popen:
+    argv = [sys.executable, "-m", "experiments.cli", "tune", "--data", str(dagon_csv), "--strategy", "riro"]
+    argv += ["--trials", str(trials), "--out", str(out), "--heartbeat", "0.5", *SMALL, *extra]
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def test_a_killed_tune_resumes_without_losing_or_repeating_a_trial(tmp_path, dagon_csv):
+    out = tmp_path / "t"
+    proc = _tune(out, dagon_csv, 3)
+    deadline = time.time() + 120
+    killed = None
+    while time.time() < deadline and killed is None:  # kill -9 while a trial is running
+        time.sleep(0.3)
+        if (out / "study.db").exists():
+            try:
+                running = _study(out, "ensemble-riro").get_trials(states=(TrialState.RUNNING,))
+            except Exception:  # noqa: BLE001 - the study is being created
+                continue
+            if running:
+                os.kill(proc.pid, signal.SIGKILL)
+                killed = running[0]
+    proc.wait(timeout=30)
+    assert killed is not None, "no trial was seen running"
+    done = _tune(out, dagon_csv, 3)
+    log, _ = done.communicate(timeout=300)
+    assert done.returncode == 0, log
+    assert f"took over stale trial(s) [{killed.number}]" in log
+    trials = _study(out, "ensemble-riro").get_trials()
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    assert len(complete) == 3  # the study's total, no more
+    assert [t.state for t in trials if t.number == killed.number] == [TrialState.FAIL]
+    retry = [t for t in complete if t.user_attrs.get("retry_of") == killed.number]
+    assert len(retry) == 1 and retry[0].params == killed.params  # asked again, once
+
+
+def test_two_processes_share_one_study(tmp_path, dagon_csv):
+    out = tmp_path / "t"
+    main(["tune", "--data", str(dagon_csv), "--strategy", "riro", "--trials", "1", "--out", str(out), *SMALL])
+    a, b = _tune(out, dagon_csv, 5), _tune(out, dagon_csv, 5)
+    for p in (a, b):
+        log, _ = p.communicate(timeout=300)
+        assert p.returncode == 0, log
+    trials = _study(out, "ensemble-riro").get_trials()
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    assert len(complete) == 5
+    assert len({t.user_attrs["pid"] for t in complete if t.number > 0}) == 2  # both did some of the work
+    assert len({t.number for t in complete}) == 5
+
+
+def test_tune_refuses_bad_input(tmp_path, dagon_csv, capsys):
+    out = tmp_path / "t"
+    base = ["tune", "--data", str(dagon_csv), "--strategy", "riro", "--trials", "1", "--out", str(out), *SMALL]
+    assert main([*base, "--storage", "nosuchdb://x"]) == 2
+    assert "--storage" in capsys.readouterr().err
+    assert main([*base, "--eval-split", "test"]) == 2
+    assert main(base) == 0
+    capsys.readouterr()
+    assert main([*base[:-7], "--buffer", "30", *SMALL[2:]]) == 2  # the same study with another objective
+    assert "other settings (buffer)" in capsys.readouterr().err
