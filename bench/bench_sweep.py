@@ -59,9 +59,11 @@ def main(argv=None) -> int:
             summaries[name] = res.summaries
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    def figure(s: dict) -> float:  # the Offline bound has no cumulative MSE: its final MSE
+        return s["cumulative_mse"] if s["cumulative_mse"] is not None else s["final_mse"]
+
     worst = max(
-        abs(summaries["batched"][k]["cumulative_mse"] - s["cumulative_mse"]) / abs(s["cumulative_mse"])
-        for k, s in summaries["per-run"].items()
+        abs(figure(summaries["batched"][k]) - figure(s)) / abs(figure(s)) for k, s in summaries["per-run"].items()
     )
     n = len(specs)
     print(

@@ -284,18 +284,22 @@ class _Chunk:
 
     def __init__(self, home: _Home, rows: torch.Tensor) -> None:
         self.home, self.rows, self.size = home, rows, len(rows)
-        stack = home.stack
-        self.theta, self.m, self.v = (home.gather(b, rows) for b in ("theta", "m", "v"))
-        self.anchor = home.gather("anchor", rows) if home.anchored else None
-        self.anchor_rate = home.gather("anchor_rate", rows) if home.anchored else None
-        self.grad = torch.zeros_like(self.theta)
-        self.num = torch.empty_like(self.theta)  # the Adam step's numerator m * lr
-        self.params = stack.bind(self.theta, self.size)
-        self.grads = stack.bind(self.grad, self.size)
-        rows_of = lambda flat: [t.view(self.size, -1) for layer in stack.bind(flat, self.size) for t in layer]  # noqa: E731
-        self.m_rows, self.num_rows, self.theta_rows = rows_of(self.m), rows_of(self.num), rows_of(self.theta)
-        self.anchor_rows = rows_of(self.anchor) if self.anchor is not None else None
-        self.rate_rows = rows_of(self.anchor_rate) if self.anchor_rate is not None else None
+        stack, size = home.stack, self.size
+        names = ("theta", "m", "v", "grad", "num") + (("anchor", "anchor_rate") if home.anchored else ())
+        flats = torch.empty(len(names), size * stack.size).unbind(0)
+        self.flat = dict(zip(names, flats))
+        self.bound = {b: stack.bind(f, size) for b, f in self.flat.items()}  # once per buffer
+        self.flat["grad"].zero_()
+        for b in ("theta", "m", "v", "anchor", "anchor_rate"):
+            if b in self.flat:
+                home.gather(b, rows, self.bound[b])
+        self.theta, self.m, self.v = self.flat["theta"], self.flat["m"], self.flat["v"]
+        self.grad, self.num = self.flat["grad"], self.flat["num"]  # num: the Adam step's numerator m * lr
+        self.params, self.grads = self.bound["theta"], self.bound["grad"]
+        rows_of = lambda b: [t.view(size, -1) for layer in self.bound[b] for t in layer]  # noqa: E731
+        self.m_rows, self.num_rows, self.theta_rows = rows_of("m"), rows_of("num"), rows_of("theta")
+        self.anchor_rows = rows_of("anchor") if home.anchored else None
+        self.rate_rows = rows_of("anchor_rate") if home.anchored else None
 
     def adam_step(self, lr: torch.Tensor, eps: float) -> None:
         """:func:`_adam_step` for members that all train, step sizes per member lr [size]: the same
@@ -314,7 +318,7 @@ class _Chunk:
 
     def put_back(self) -> None:
         for b in ("theta", "m", "v"):
-            self.home.scatter(b, self.rows, getattr(self, b))
+            self.home.scatter(b, self.rows, self.bound[b])
 
 
 class _Home:
@@ -329,12 +333,23 @@ class _Home:
         self.flat = {b: torch.zeros(total * self.stack.size) for b in names}
         self.views = {b: [t for layer in self.stack.bind(f, total) for t in layer] for b, f in self.flat.items()}
         self.steps = torch.zeros(total, dtype=torch.float64)
+        self._bound: dict[tuple[int, str], tuple[torch.Tensor, list[torch.Tensor]]] = {}
+
+    def _own(self, t: Trainer, b: str) -> list[torch.Tensor]:
+        """Trainer t's buffer b as per-parameter views [E, ...] (bound once per buffer tensor)."""
+        buf = getattr(t, b)
+        key = (id(t), b)
+        hit = self._bound.get(key)
+        if hit is None or hit[0] is not buf:
+            hit = (buf, [x for layer in self.stack.bind(buf, self.e) for x in layer])
+            self._bound[key] = hit
+        return hit[1]
 
     def load(self, k: int, t: Trainer) -> None:
         """Copy trainer k's state into its rows."""
         rows = slice(k * self.e, (k + 1) * self.e)
         for b, views in self.views.items():
-            for home, own in zip(views, (x for layer in self.stack.bind(getattr(t, b), self.e) for x in layer)):
+            for home, own in zip(views, self._own(t, b)):
                 home[rows].copy_(own)
         self.steps[rows] = t.steps
 
@@ -344,8 +359,7 @@ class _Home:
         sel = torch.tensor([j for j in range(self.e) if keep[j]], dtype=torch.long)
         rows = sel + k * self.e
         for b in ("theta", "m", "v"):
-            own = [x for layer in self.stack.bind(getattr(t, b), self.e) for x in layer]
-            for home, mine in zip(self.views[b], own):
+            for home, mine in zip(self.views[b], self._own(t, b)):
                 mine.index_copy_(0, sel, home.index_select(0, rows))
         t.steps[sel] = self.steps[rows]
 
@@ -355,14 +369,13 @@ class _Home:
             total += home[k * self.e : (k + 1) * self.e].sum(dim=tuple(range(1, home.ndim)))
         return torch.isfinite(total).tolist()
 
-    def gather(self, b: str, rows: torch.Tensor) -> torch.Tensor:
-        flat = torch.empty(len(rows) * self.stack.size)
-        for home, w in zip(self.views[b], (x for layer in self.stack.bind(flat, len(rows)) for x in layer)):
+    def gather(self, b: str, rows: torch.Tensor, into) -> None:
+        """Copy the members ``rows`` of buffer b into the bound views ``into`` (a chunk's layout)."""
+        for home, w in zip(self.views[b], (x for layer in into for x in layer)):
             torch.index_select(home, 0, rows, out=w)
-        return flat
 
-    def scatter(self, b: str, rows: torch.Tensor, flat: torch.Tensor) -> None:
-        for home, w in zip(self.views[b], (x for layer in self.stack.bind(flat, len(rows)) for x in layer)):
+    def scatter(self, b: str, rows: torch.Tensor, bound) -> None:
+        for home, w in zip(self.views[b], (x for layer in bound for x in layer)):
             home.index_copy_(0, rows, w)
 
 
