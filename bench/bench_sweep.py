@@ -59,6 +59,7 @@ def main(argv=None) -> int:
             summaries[name] = res.summaries
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
     def figure(s: dict) -> float:  # the Offline bound has no cumulative MSE: its final MSE
         return s["cumulative_mse"] if s["cumulative_mse"] is not None else s["final_mse"]
 

@@ -234,19 +234,31 @@ def sweep(
     return SweepResult(summaries, failed, skipped)
 
 
+def _cost(job: list[RunSpec]) -> float:
+    """A batch's rough cost: its runs' work over the speed-up of stepping them together."""
+    return sum(EXPECTED_COST.get(s.strategy, 0.5) for s in job) / len(job) ** 0.5
+
+
 def plan_batches(todo: Sequence[RunSpec], workers: int, batch: int | None) -> list[list[RunSpec]]:
-    """The jobs: batches of runs that share a key (at most ``batch`` runs; by default each key's runs
-    are spread over ``workers`` batches), longest expected first (less idle tail)."""
+    """The jobs, costliest first (less idle tail): one batch per key (runs of one model configuration
+    on one stream, the costly ones first), cut into batches of at most ``batch`` runs when it is
+    given. Otherwise a batch is split in two (its runs dealt out alternately) only while there are
+    fewer batches than ``workers``: runs of one batch share its kernels, runs of two run in parallel."""
     per_key: dict = {}
     for s in todo:
         per_key.setdefault(batch_key(s), []).append(s)
     jobs: list[list[RunSpec]] = []
-    for runs in per_key.values():
-        size = max(1, int(batch)) if batch is not None else -(-len(runs) // max(1, workers))
-        runs = sorted(runs, key=lambda s: -EXPECTED_COST.get(s.strategy, 0.5))  # the costly runs together
-        jobs += groups(runs, batch_key, size)
-    # a batch's work is about its runs' work over the batch's speed-up; the order only needs to be rough
-    jobs.sort(key=lambda g: sum(EXPECTED_COST.get(s.strategy, 0.5) for s in g) / len(g) ** 0.5, reverse=True)
+    for key, runs in per_key.items():
+        runs = sorted(runs, key=lambda s: -EXPECTED_COST.get(s.strategy, 0.5))
+        if key is None:
+            jobs += [[r] for r in runs]
+        else:
+            jobs += groups(runs, batch_key, max(1, int(batch)) if batch is not None else len(runs))
+    while batch is None and len(jobs) < workers and any(len(j) > 1 for j in jobs):
+        big = max((j for j in jobs if len(j) > 1), key=_cost)
+        jobs.remove(big)
+        jobs += [big[0::2], big[1::2]]
+    jobs.sort(key=_cost, reverse=True)
     return jobs
 
 

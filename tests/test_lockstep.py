@@ -15,7 +15,7 @@ from dynamics.learned.online import METRIC_COLUMNS, OnlineLearner, make_stream, 
 from dynamics.learned.presets import default_params
 from dynamics.learned.training import SharedFits, Trainer, fit_many
 from experiments.cli import main
-from experiments.replay import RunSpec, batch_key, plan_batches
+from experiments.replay import RunSpec, _cost, batch_key, plan_batches
 
 
 def _state(t: Trainer):
@@ -119,19 +119,25 @@ def _spec(strategy, seed, hidden=(32, 32), uq="ensemble"):
     return RunSpec(uq, strategy, seed, {}, {"hidden": list(hidden)}, 100, "d.csv", "x")
 
 
-def test_plan_batches_groups_by_model_and_spreads_over_workers():
+def test_plan_batches_groups_by_model_and_splits_only_for_idle_workers():
     specs = [_spec(s, k) for s in ("fifo", "riro", "reservoir") for k in range(3)]
     specs += [_spec("greedy", k, hidden=(8,)) for k in range(3)] + [_spec("offline", k) for k in range(2)]
     specs += [_spec("fifo", 0, uq="dropout")]
-    jobs = plan_batches(specs, workers=2, batch=None)
-    assert sorted(map(len, jobs)) == [1, 1, 1, 1, 2, 4, 5]
+    jobs = plan_batches(specs, workers=2, batch=None)  # four keys and a run alone: enough jobs, none split
+    assert sorted(map(len, jobs)) == [1, 2, 3, 9]
     for g in jobs:
         assert len({batch_key(s) for s in g}) == 1
     assert batch_key(_spec("offline", 0)) not in (None, batch_key(_spec("fifo", 0)))  # offline seeds batch apart
     assert batch_key(_spec("fifo", 0, uq="dropout")) is None
-    costly = next(g for g in jobs if len(g) == 5)
-    assert sorted({s.strategy for s in costly}) == ["fifo", "riro"]  # the costly runs together
+    nine = next(g for g in jobs if len(g) == 9)
+    assert [s.strategy for s in nine][:3] == ["fifo"] * 3  # its costly runs first
+    assert [_cost(g) for g in jobs] == sorted((_cost(g) for g in jobs), reverse=True)  # costliest batch first
     assert all(len(g) == 1 for g in plan_batches(specs, workers=2, batch=1))
+    assert sorted(map(len, plan_batches(specs, workers=2, batch=4))) == [1, 2, 3, 3, 3, 3]  # even sizes
+    # one key and four workers: split until every worker has a batch, runs dealt out alternately
+    split = plan_batches(specs[:9], workers=4, batch=None)
+    assert sorted(map(len, split)) == [2, 2, 2, 3]
+    assert all(len({s.strategy for s in g}) > 1 or len(g) < 3 for g in split)
 
 
 def test_replay_batched_and_per_run_write_the_same_results(tmp_path, dagon_csv):

@@ -129,3 +129,44 @@ def test_tune_refuses_bad_input(tmp_path, dagon_csv, capsys):
     capsys.readouterr()
     assert main([*base[:-7], "--buffer", "30", *SMALL[2:]]) == 2  # the same study with another objective
     assert "other settings (buffer)" in capsys.readouterr().err
+
+
+def test_a_scheduler_and_two_workers_started_from_the_command_line(tmp_path, dagon_csv):
+    """docs/tune.md's cluster recipe, locally: `dask scheduler`, two `dask worker`s, then auv replay
+    and auv tune with --scheduler give the local pool's numbers and the study's total."""
+    import socket
+
+    from distributed import Client
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    addr = f"tcp://127.0.0.1:{port}"
+    dask = str(Path(sys.executable).with_name("dask"))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "env": env}
+    scheduler = [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"]
+    procs = [subprocess.Popen(scheduler, **quiet)]
+    try:
+        for _ in range(2):
+            procs.append(subprocess.Popen([dask, "worker", addr, "--nthreads", "1", "--no-dashboard"], **quiet))
+        with Client(addr, timeout=60) as c:
+            c.wait_for_workers(2, timeout=120)
+        base = ["replay", "--data", str(dagon_csv), "--strategy", "fifo,riro", "--seeds", "0,1", "--no-progress"]
+        base += ["--buffer", "20", "--limit", "4", "--hidden", "8", "--members", "3"]
+        assert main([*base, "--workers", "0", "--out", str(tmp_path / "local")]) == 0
+        assert main([*base, "--scheduler", addr, "--out", str(tmp_path / "dask")]) == 0
+        for rel in ("ensemble/fifo/seed1", "ensemble/riro/seed0"):
+            a = json.loads((tmp_path / "local" / rel / "summary.json").read_text())
+            b = json.loads((tmp_path / "dask" / rel / "summary.json").read_text())
+            assert b["cumulative_mse"] == a["cumulative_mse"]
+        out = tmp_path / "t"
+        argv = ["tune", "--data", str(dagon_csv), "--strategy", "riro", "--trials", "2", "--out", str(out)]
+        argv += ["--buffer", "20", "--limit", "3", "--workers", "2", "--scheduler", addr, "--no-progress"]
+        assert main(argv) == 0
+        assert len(_study(out, "ensemble-riro").get_trials(states=(TrialState.COMPLETE,))) == 2
+    finally:
+        for p in procs[::-1]:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=30)

@@ -308,10 +308,13 @@ class _Chunk:
         self.m.lerp_(self.grad, 1 - Trainer.beta1)
         self.v.lerp_(self.grad.square_(), 1 - Trainer.beta2)
         col = lr.view(-1, 1)
-        for m_r, n_r in zip(self.m_rows, self.num_rows):
-            torch.mul(m_r, col, out=n_r)
+        if bool((lr == lr[0]).all()):  # one step size (bias corrections saturated): one kernel
+            torch.mul(self.m, float(lr[0]), out=self.num)
+        else:
+            for m_r, n_r in zip(self.m_rows, self.num_rows):
+                torch.mul(m_r, col, out=n_r)
         denom = torch.sqrt(self.v, out=self.grad).add_(eps)  # the gradient is spent: its buffer is reused
-        self.theta.sub_(self.num.div_(denom))
+        self.theta.addcdiv_(self.num, denom, value=-1.0)  # theta - num / denom, bit for bit
         if self.anchor_rows is not None and self.rate_rows is not None:
             for t_r, a_r, r_r in zip(self.theta_rows, self.anchor_rows, self.rate_rows):
                 t_r.sub_((t_r - a_r).mul_((col * r_r).clamp_(max=1.0)))
