@@ -24,7 +24,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dynamics.learned.nn import stack_from  # noqa: E402
-from dynamics.learned.training import Trainer  # noqa: E402
+from dynamics.learned.training import Trainer, _Chunk, _Home  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -65,10 +65,35 @@ def main(argv=None) -> int:
         one = (time.perf_counter() - t0) / args.fits
         rows.append({"runs": R, "per_run_s": per_run, "batched_s": one, "speedup": per_run / one})
         print(f"  {R:>3}  {per_run:18.4f}  {one:18.4f}  {per_run / one:7.2f}x")
+    # one mini-batch step (forward, backward, Adam) of the sweep engine's chunk, by members in the chunk
+    print(f"\n  one step of the engine's chunk (batch 16), {args.threads} thread(s)")
+    print(f"  {'members':>7}  {'ms/step':>8}  {'us per member':>13}")
+    steps = []
+    for R in (1, 2, 4, 6, 12, 27):
+        trs = [Trainer(stack, E, torch.Generator().manual_seed(r), 1e-3) for r in range(R)]
+        home = _Home(trs)
+        for r, t in enumerate(trs):
+            home.load(r, t)
+        c = _Chunk(home, torch.arange(R * E))
+        step = stack.residual_step(c.params, c.grads, None)
+        x, y, d = torch.randn(c.size, 16, 6), torch.randn(c.size, 16, 3), torch.empty(c.size, 16, 3)
+        lr = torch.full((c.size,), 1e-3)
+        lr[0] = 2e-3  # step sizes per member (the bias corrections not yet saturated)
+        for _ in range(20):
+            step(x, y, d, 0.1)
+            c.adam_step(lr, 1e-7)
+        t0 = time.perf_counter()
+        for _ in range(300):
+            step(x, y, d, 0.1)
+            c.adam_step(lr, 1e-7)
+        dt = (time.perf_counter() - t0) / 300
+        steps.append({"members": c.size, "ms_per_step": dt * 1e3, "us_per_member": dt / c.size * 1e6})
+        print(f"  {c.size:>7}  {dt * 1e3:8.3f}  {dt / c.size * 1e6:13.2f}")
     p = Path(args.out)
     p.parent.mkdir(parents=True, exist_ok=True)
     meta = {"members": E, "points": N, "epochs": args.epochs, "threads": args.threads, "torch": torch.__version__}
-    p.write_text(json.dumps({"rows": rows, "config": meta, "machine": platform.platform()}, indent=2) + "\n")
+    record = {"rows": rows, "chunk_steps": steps, "config": meta, "machine": platform.platform()}
+    p.write_text(json.dumps(record, indent=2) + "\n")
     print(f"wrote {p}")
     return 0
 

@@ -57,7 +57,8 @@ def test_unreadable_data_names_the_file(capsys, tmp_path):
 
 
 def _numbers(summary):
-    return {k: v for k, v in summary.items() if k not in ("wall_s",)}
+    """A run's figures, without how it was run (its time, the size of the batch it was stepped in)."""
+    return {k: v for k, v in summary.items() if k not in ("wall_s", "batch")}
 
 
 def test_replay_writes_runs_tables_and_figures(capsys, dagon_csv, tmp_path):
