@@ -59,6 +59,12 @@ class ReplayConfig:
         "too, min-max scaled to [0, 1] over the whole file: the paper's flipout runs)",
         choices=SCALINGS,
     )
+    units: str = opt(
+        "standardised",
+        "what the networks learn in: standardised inputs and targets (statistics of the first fit), "
+        "or raw (the data's own units, as the paper's code did)",
+        choices=("standardised", "raw"),
+    )
     offline_epochs: int = opt(OfflineConfig.max_epochs, "Offline: epochs at most", check=ge(1))
     offline_patience: int = opt(OfflineConfig.patience, "Offline: early-stopping patience", check=ge(1))
     offline_batch_size: int = opt(OfflineConfig.batch_size, "Offline: batch size", check=ge(1))
@@ -108,7 +114,10 @@ class ReplayConfig:
     def model_overrides(self) -> dict:
         """The model options given explicitly (they apply to every run)."""
         keys = ("hidden", "lr", "batch_size", "patience", "max_epochs", "members", "samples")
-        return {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
+        out = {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
+        if self.units == "raw":
+            out["standardise"] = False
+        return out
 
 
 def add_parser(sub) -> None:

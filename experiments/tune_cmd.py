@@ -72,6 +72,9 @@ class TuneConfig:
     buffer: int = opt(100, "rehearsal buffer size B", check=ge(1))
     split: str = opt("subsampled_sequential", "train/val/test split", choices=("subsampled_sequential", "sequential"))
     scaling: str = opt("none", "units of the columns (as auv replay --scaling)", choices=("none", "minmax"))
+    units: str = opt(
+        "standardised", "what the networks learn in (as auv replay --units)", choices=("standardised", "raw")
+    )
     workers: int | None = opt(None, "trials run at once (default: CPU cores; 0 = in this process)", check=ge(0))
     scheduler: str | None = opt(None, "Dask scheduler address: run the trials' runs on that cluster", run=False)
     heartbeat: float = opt(10.0, "seconds between a running trial's heartbeats", check=gt(0), run=False)
@@ -234,6 +237,7 @@ def trial_replay(cfg: TuneConfig, settings: dict) -> ReplayConfig:
         split=cfg.split,
         eval_split=cfg.eval_split,
         scaling=cfg.scaling,
+        units=cfg.units,
         **settings,
     )
 
@@ -257,6 +261,7 @@ def run(args) -> int:
         raise CLIError(f"--storage {url!r}: {type(exc).__name__}: {str(exc).splitlines()[0]}") from None
     mine = {"strategy": cfg.strategy, "uq": cfg.uq, "eval_split": cfg.eval_split, "limit": cfg.limit}
     mine |= {"seeds": list(cfg.seeds), "buffer": cfg.buffer, "split": cfg.split, "scaling": cfg.scaling}
+    mine |= {"units": cfg.units}
     stored = study.user_attrs.get("objective")
     if stored is None:
         study.set_user_attr("objective", mine)

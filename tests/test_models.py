@@ -221,3 +221,19 @@ def test_stochastic_models_vary_between_passes(uq):
     m.fit(x, y)
     s = m.sample(x[:5])
     assert np.all(s.std(axis=0) > 0)
+
+
+def test_raw_units_leave_the_data_unscaled():
+    """standardise=False (auv replay --units raw, the paper's code's way): the networks see the data as it is."""
+    rng = np.random.default_rng(0)
+    X = rng.normal(5.0, 3.0, size=(64, 6))
+    Y = X[:, :3] * 0.01
+    raw = make_model("ensemble", 6, 3, ModelConfig(members=3, standardise=False), seed=0)
+    std = make_model("ensemble", 6, 3, ModelConfig(members=3), seed=0)
+    raw.fit(X, Y, max_epochs=3)
+    std.fit(X, Y, max_epochs=3)
+    assert np.array_equal(raw.x_scaler.mean, np.zeros(6)) and np.array_equal(raw.y_scaler.std, np.ones(3))
+    assert not np.allclose(std.x_scaler.mean, 0.0)
+    dp = raw.dense_params()
+    assert np.array_equal(dp.x_std, np.ones(6))
+    assert not np.allclose(raw.predict(X)[0], std.predict(X)[0])

@@ -170,3 +170,23 @@ def test_a_scheduler_and_two_workers_started_from_the_command_line(tmp_path, dag
             p.terminate()
         for p in procs:
             p.wait(timeout=30)
+
+
+def test_replay_presets_file_errors_name_the_file_and_the_key(tmp_path, dagon_csv, capsys):
+    base = ["replay", "--data", str(dagon_csv), "--strategy", "fifo", "--out", str(tmp_path / "r"), "--no-progress"]
+    cases = {
+        '["ensemble"."fifo"]\nhiden = [8]\n': "unknown key 'hiden'",
+        '["ensemble"."lifo"]\nlr = 0.1\n': "[ensemble.lifo] is not a strategy",
+        '["nosuchuq"."fifo"]\nlr = 0.1\n': "[nosuchuq] is not an uncertainty model",
+        '["ensemble"."fifo"]\nlr = -1.0\n': "invalid lr",
+        '["ensemble"."fifo"\nlr = 1\n': "presets.toml",
+    }
+    for text, message in cases.items():
+        f = tmp_path / "presets.toml"
+        f.write_text(text)
+        assert main([*base, "--presets", str(f)]) == 2
+        err = capsys.readouterr().err
+        assert message in err and str(f) in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "r" / "ensemble").exists()  # nothing ran
+    assert main([*base, "--presets", str(tmp_path / "missing.toml")]) == 2
+    assert "cannot read" in capsys.readouterr().err

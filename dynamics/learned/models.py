@@ -35,6 +35,9 @@ class ModelConfig:
     members: int = 10  # ensemble size E
     samples: int = 10  # stochastic passes for dropout / flipout prediction
     dropout: float = 0.2
+    # standardise inputs and targets inside the model (False: learn in the data's own units, as the
+    # paper's code did: its ensemble saw m/s and rad/s^2 as they are)
+    standardise: bool = True
 
     def __post_init__(self) -> None:
         checks = {
@@ -200,8 +203,12 @@ class _NetModel:
             finite = np.isfinite(X).all(1) & np.isfinite(Y).all(1)
             if not finite.any():
                 raise ValueError("fit: the first fit needs at least one finite row to set the scaling")
-            xf, yf = self.scale_floor if self.scale_floor is not None else (None, None)
-            self.x_scaler, self.y_scaler = Scaler.fit(X[finite], xf), Scaler.fit(Y[finite], yf)
+            if self.config.standardise:
+                xf, yf = self.scale_floor if self.scale_floor is not None else (None, None)
+                self.x_scaler, self.y_scaler = Scaler.fit(X[finite], xf), Scaler.fit(Y[finite], yf)
+            else:  # the data's own units
+                self.x_scaler = Scaler(np.zeros(self.d_in), np.ones(self.d_in))
+                self.y_scaler = Scaler(np.zeros(self.d_out), np.ones(self.d_out))
         return self._xt(X), torch.as_tensor((Y - self._y.mean) / self._y.std, dtype=torch.float32)
 
     def _count(self, report: FitReport) -> None:
