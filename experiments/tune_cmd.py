@@ -319,10 +319,13 @@ def run(args) -> int:
             for t, _ in asked:
                 values = [res.summaries[s.key]["cumulative_mse"] for s in specs[t.number] if s.key in res.summaries]
                 ok = len(values) == len(specs[t.number]) and all(v is not None and math.isfinite(v) for v in values)
+                params = ", ".join(f"{k} {v}" for k, v in t.params.items())
                 if ok:
                     study.tell(t, sum(values) / len(values))
+                    print(f"trial {t.number}: {sum(values) / len(values):.5g} ({params})", file=sys.stderr)
                 else:
                     study.tell(t, state=TrialState.FAIL)
+                    print(f"trial {t.number}: failed ({params})", file=sys.stderr)
                 ran += 1
     report(study, cfg, out, ran)
     return 0
