@@ -30,6 +30,9 @@ def test_fit_many_equals_each_trainer_alone(anchor):
     if anchor:
         for t in alone + batched:
             t.set_anchor(anchor)
+    for t in (alone[1], batched[1], alone[2], batched[2]):  # past the bias corrections: flat step sizes
+        t.steps[:] = Trainer.saturated_steps
+    alone[2].steps[0] = batched[2].steps[0] = 5.0  # ... but for one member: its trainer's are not flat
     g = torch.Generator().manual_seed(0)
     for _ in range(3):  # warm-started fits: Adam state and step counts carry over
         xs = [torch.randn(37, 6, generator=g) for _ in alone]
