@@ -130,7 +130,17 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
-PRESET_MODEL_KEYS = ("hidden", "lr", "batch_size", "patience", "max_epochs", "members", "samples", "dropout")
+PRESET_MODEL_KEYS = (
+    "hidden",
+    "lr",
+    "batch_size",
+    "patience",
+    "max_epochs",
+    "members",
+    "samples",
+    "dropout",
+    "standardise",
+)
 PRESET_PARAM_KEYS = ("p", "t", "q")
 
 

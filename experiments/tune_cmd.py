@@ -24,6 +24,7 @@ import socket
 import sys
 import threading
 import time
+import uuid
 import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -103,6 +104,20 @@ def add_parser(sub) -> None:
 
 
 # -- the search space --------------------------------------------------------------------------------
+MAX_FAILURES = 5  # trials failed in a row after which auv tune stops (a systematic failure)
+
+
+def make_sampler(cfg: TuneConfig, number: int):
+    """The sampler for trial ``number``, seeded by --seed and the number (reproducible, and distinct
+    for trials asked at the same moment by processes sharing a study)."""
+    import optuna
+
+    seed = (cfg.seed * 1_000_003 + number) % 2**32
+    if cfg.sampler == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    return optuna.samplers.TPESampler(seed=seed, n_startup_trials=10)
+
+
 def suggest(trial, strategy: str) -> dict:
     """Draw a trial's hyperparameters (define-by-run); returns the replay settings they give."""
     layers = trial.suggest_categorical("layers", LAYERS)
@@ -122,14 +137,16 @@ def suggest(trial, strategy: str) -> dict:
     return out
 
 
-def preset_table(params: dict) -> dict:
-    """A trial's parameters as a presets table of ``auv replay --presets``."""
+def preset_table(params: dict, units: str = "standardised") -> dict:
+    """A trial's parameters as a presets table of ``auv replay --presets`` (with the units it learned in)."""
     table: dict = {"hidden": [int(params["units"])] * int(params["layers"])}
     for k in ("lr", "batch_size", "patience"):
         table[k] = params[k]
     for k in ("p", "t", "q"):
         if k in params:
             table[k] = params[k]
+    if units == "raw":
+        table["standardise"] = False
     return table
 
 
@@ -149,6 +166,7 @@ def open_storage(url: str):
 
 
 HOST = socket.gethostname()
+OWNER = uuid.uuid4().hex  # this process, as its trials name it (a pid can come back, in a container)
 
 
 def _alive(pid: int) -> bool:
@@ -168,7 +186,10 @@ def is_stale(t, now: float, grace: float) -> bool:
         if not _alive(attrs["pid"]):
             return True
     beat = attrs.get("heartbeat")
-    return beat is None or now - float(beat) > grace
+    if beat is None:  # asked a moment ago, its first heartbeat not written yet: count from its start
+        start = t.datetime_start
+        return start is not None and now - start.timestamp() > grace
+    return now - float(beat) > grace
 
 
 def take_over_stale(study, grace: float) -> list[int]:
@@ -178,7 +199,7 @@ def take_over_stale(study, grace: float) -> list[int]:
     now = time.time()
     taken = []
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        if t.user_attrs.get("pid") == os.getpid() and t.user_attrs.get("host") == HOST:
+        if t.user_attrs.get("owner") == OWNER:
             continue  # one of ours
         if is_stale(t, now, grace):
             try:
@@ -272,7 +293,9 @@ def run(args) -> int:
     build_specs(trial_replay(cfg, {}))  # validates the data file and the stream before any trial
     workers = cfg.workers if cfg.workers is not None else (os.cpu_count() or 1)
     grace = cfg.grace if cfg.grace is not None else 6 * cfg.heartbeat
-    ran = 0
+    if grace <= 2 * cfg.heartbeat:
+        raise CLIError(f"--grace {grace:g}: must be more than two heartbeats ({2 * cfg.heartbeat:g} s)")
+    ran = failures = 0
     with make_pool(workers, cfg.scheduler) as pool:
         while True:
             taken = take_over_stale(study, grace)
@@ -285,16 +308,15 @@ def run(args) -> int:
                 break
             asked = []
             for _ in range(want):
-                seed = (cfg.seed * 1_000_003 + len(study.get_trials(deepcopy=False))) % 2**32
-                study.sampler = (
-                    optuna.samplers.RandomSampler(seed=seed)
-                    if cfg.sampler == "random"
-                    else optuna.samplers.TPESampler(seed=seed, n_startup_trials=10)
-                )
                 t = study.ask()
-                for k, v in (("host", HOST), ("pid", os.getpid()), ("heartbeat", time.time())):
+                for k, v in (("host", HOST), ("pid", os.getpid()), ("owner", OWNER), ("heartbeat", time.time())):
                     t.set_user_attr(k, v)
-                settings = suggest(t, cfg.strategy)
+                # reseeded by the trial's own number: processes asking at the same moment draw apart
+                study.sampler = make_sampler(cfg, t.number)
+                try:
+                    settings = suggest(t, cfg.strategy)
+                except optuna.exceptions.UpdateFinishedTrialError:  # taken over meanwhile: leave it
+                    continue
                 if surplus(study, t.number, cfg.trials):  # another process asked the last ones first
                     t.set_user_attr("surplus", True)
                     study.tell(t, state=TrialState.FAIL)
@@ -320,13 +342,19 @@ def run(args) -> int:
                 values = [res.summaries[s.key]["cumulative_mse"] for s in specs[t.number] if s.key in res.summaries]
                 ok = len(values) == len(specs[t.number]) and all(v is not None and math.isfinite(v) for v in values)
                 params = ", ".join(f"{k} {v}" for k, v in t.params.items())
-                if ok:
-                    study.tell(t, sum(values) / len(values))
+                if ok:  # (a trial another process took over meanwhile stays as it marked it)
+                    study.tell(t, sum(values) / len(values), skip_if_finished=True)
                     print(f"trial {t.number}: {sum(values) / len(values):.5g} ({params})", file=sys.stderr)
+                    failures = 0
                 else:
-                    study.tell(t, state=TrialState.FAIL)
+                    study.tell(t, state=TrialState.FAIL, skip_if_finished=True)
                     print(f"trial {t.number}: failed ({params})", file=sys.stderr)
+                    failures += 1
                 ran += 1
+            if failures >= MAX_FAILURES:  # failed trials do not count toward --trials: do not ask forever
+                print(f"auv tune: {failures} trials in a row failed; stopping", file=sys.stderr)
+                report(study, cfg, out, ran)
+                return 1
     report(study, cfg, out, ran)
     return 0
 
@@ -357,7 +385,7 @@ def report(study, cfg: TuneConfig, out: Path, ran: int) -> None:
     if not done:
         return
     best = min(done, key=lambda t: t.value)
-    table = preset_table(best.params)
+    table = preset_table(best.params, cfg.units)
     header = (
         f"auv tune: best of {len(done)} trials (trial {best.number}, validation cumulative MSE {best.value:.6g});\n"
         f"use with: auv replay --presets best.toml --strategy {cfg.strategy} --uq {cfg.uq}"
@@ -375,7 +403,8 @@ def presets_toml(tables: dict[tuple[str, str], dict], header: str = "") -> str:
     for (uq, strategy), table in tables.items():
         lines.append(f'\n["{uq}"."{strategy}"]')
         for k, v in table.items():
-            lines.append(f"{k} = {list(v) if isinstance(v, (list, tuple)) else repr(v)}")
+            text = str(v).lower() if isinstance(v, bool) else list(v) if isinstance(v, (list, tuple)) else repr(v)
+            lines.append(f"{k} = {text}")
     return "\n".join(lines) + "\n"
 
 

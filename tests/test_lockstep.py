@@ -91,7 +91,7 @@ def test_runs_in_lockstep_give_the_numbers_of_the_runs_alone(dagon_csv):
     assert seen[-1] == 60 and seen == sorted(seen)
     for (s, seed), a, b in zip(runs, alone, together):
         for c in METRIC_COLUMNS:
-            np.testing.assert_allclose(b.metrics[c], a.metrics[c], rtol=1e-6, err_msg=f"{s} seed {seed}: {c}")
+            np.testing.assert_array_equal(b.metrics[c], a.metrics[c], err_msg=f"{s} seed {seed}: {c}")  # bit for bit
         # the criterion, should the kernels ever differ in the last bits: within 1%
         assert b.summary["cumulative_mse"] == pytest.approx(a.summary["cumulative_mse"], rel=0.01)
         assert b.summary["retrains"] == a.summary["retrains"] and b.summary["batch"] == len(runs)
@@ -154,7 +154,7 @@ def test_replay_batched_and_per_run_write_the_same_results(tmp_path, dagon_csv):
             got = np.genfromtxt(tmp_path / "b" / rel / "metrics.csv", delimiter=",", names=True)
             want = np.genfromtxt(tmp_path / "p" / rel / "metrics.csv", delimiter=",", names=True)
             for c in ("mse", "cumulative_mse", "uncertainty", "stored"):
-                np.testing.assert_allclose(got[c], want[c], rtol=1e-6)
+                np.testing.assert_array_equal(got[c], want[c])
             summ = json.loads((tmp_path / "b" / rel / "summary.json").read_text())
             assert summ["batch"] == 6
             assert "batch" not in json.loads((tmp_path / "p" / rel / "summary.json").read_text())
@@ -176,5 +176,15 @@ def test_offline_seeds_together_give_the_numbers_of_each_alone(dagon_csv):
     for a, b in zip(alone, together):
         assert b.summary["epochs"] == a.summary["epochs"] and b.summary["batch"] == 3
         for c in ("iteration", "mse", "r2"):
-            np.testing.assert_allclose(b.metrics[c], a.metrics[c], rtol=1e-6)
-        assert b.summary["final_mse"] == pytest.approx(a.summary["final_mse"], rel=1e-6)
+            np.testing.assert_array_equal(b.metrics[c], a.metrics[c])
+        assert b.summary["final_mse"] == a.summary["final_mse"]
+
+
+def test_shared_fits_refuse_no_epochs_and_a_changed_anchoring():
+    t = Trainer(stack_from(6, 3, (8,)), 5, torch.Generator().manual_seed(0), 1e-3)
+    with pytest.raises(ValueError, match="max_epochs"):
+        SharedFits([t], n=10, batch_size=4, max_epochs=0, patience=2)
+    fits = SharedFits([t], n=10, batch_size=4, max_epochs=3, patience=2)
+    t.set_anchor(1.0)
+    with pytest.raises(ValueError, match="anchoring"):
+        fits.start(0, torch.randn(10, 6), torch.randn(10, 3))

@@ -41,6 +41,7 @@ def test_the_search_space_is_the_papers():
     riro = optuna.trial.FixedTrial({"layers": 2, "units": 8, "lr": 1e-3, "batch_size": 4, "patience": 5, "p": 0.3})
     assert suggest(riro, "riro") == {"hidden": (8, 8), "lr": 1e-3, "batch_size": 4, "patience": 5, "accept_prob": 0.3}
     assert preset_table(riro.params)["hidden"] == [8, 8]
+    assert preset_table(riro.params, "raw")["standardise"] is False  # best.toml keeps the units
 
 
 def test_tune_writes_its_files_and_best_toml_reproduces_the_best_trial(tmp_path, dagon_csv):
@@ -60,7 +61,7 @@ def test_tune_writes_its_files_and_best_toml_reproduces_the_best_trial(tmp_path,
     argv += ["--eval-split", "val", "--out", str(rep), *SMALL]
     assert main(argv) == 0
     summ = json.loads((rep / "ensemble" / "threshold" / "seed0" / "summary.json").read_text())
-    assert summ["cumulative_mse"] == pytest.approx(best.value, rel=1e-9)
+    assert summ["cumulative_mse"] == best.value  # the same computation, exactly
     assert summ["config"]["params"]["t"] == pytest.approx(best.params["t"])
     # --trials is the study's total: a rerun with 3 adds one
     assert (
@@ -108,15 +109,15 @@ def test_a_killed_tune_resumes_without_losing_or_repeating_a_trial(tmp_path, dag
 def test_two_processes_share_one_study(tmp_path, dagon_csv):
     out = tmp_path / "t"
     main(["tune", "--data", str(dagon_csv), "--strategy", "riro", "--trials", "1", "--out", str(out), *SMALL])
-    a, b = _tune(out, dagon_csv, 5), _tune(out, dagon_csv, 5)
+    a, b = _tune(out, dagon_csv, 8), _tune(out, dagon_csv, 8)
     for p in (a, b):
         log, _ = p.communicate(timeout=300)
         assert p.returncode == 0, log
     trials = _study(out, "ensemble-riro").get_trials()
     complete = [t for t in trials if t.state == TrialState.COMPLETE]
-    assert len(complete) == 5
+    assert len(complete) == 8
     assert len({t.user_attrs["pid"] for t in complete if t.number > 0}) == 2  # both did some of the work
-    assert len({t.number for t in complete}) == 5
+    assert len({tuple(sorted(t.params.items())) for t in complete}) == 8  # no two drew the same parameters
 
 
 def test_tune_refuses_bad_input(tmp_path, dagon_csv, capsys):

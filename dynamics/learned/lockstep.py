@@ -122,7 +122,8 @@ def run_offline_many(
     very different numbers of epochs). The models must share a batch key."""
     if not models:
         return []
-    if len({batch_key(m) for m in models} | {None}) != 2:
+    keys = {batch_key(m) for m in models}
+    if None in keys or len(keys) != 1:
         raise ValueError("run_offline_many: the models must be dense ensembles of one configuration")
     t0 = time.perf_counter()
     X = np.concatenate([stream.init_X, stream.X])

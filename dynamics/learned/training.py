@@ -406,7 +406,12 @@ class SharedFits:
     :meth:`start` begins a fit of trainer k on its own data; :meth:`epoch` trains every member of
     every fit in progress for one epoch as one tensor program and returns the fits that ended. Each
     trainer ends as its own ``Trainer.fit`` would have left it: the same shuffles from its own
-    generator, early stopping, rollbacks and Adam steps, so the same numbers (tests/test_nn.py).
+    generator, early stopping, rollbacks and Adam steps, so the same numbers (tests/test_lockstep.py).
+    One difference, in a failure case only: when a member has been rolled back while others of its
+    trainer go on, Trainer.fit keeps computing it frozen, and a non-finite gradient there can make its
+    weights NaN until the final check rolls it back a second time (two rollbacks counted, NaN weights
+    seen by ``on_epoch`` meanwhile); here it has left the batch (one rollback). The final weights
+    are the same.
     Fits need not start together: a run whose fit ended can go on to its next point and start
     another while the others train, so the batch stays full instead of waiting for the slowest
     member (what the per-run path's frozen members cost). Members that have stopped are left out.
@@ -433,6 +438,8 @@ class SharedFits:
                 raise ValueError("shared fits: the trainers must share the architecture, ensemble size, lr, anchoring")
         if not ref.stack.dense:
             raise ValueError("shared fits: only plain dense stacks (the ensemble) can be batched")
+        if int(max_epochs) < 1:
+            raise ValueError(f"shared fits: max_epochs must be >= 1, got {max_epochs}")
         self.trainers, self.e, self.n = trainers, ref.members, int(n)
         self.bs = max(1, min(int(batch_size), self.n))
         self.full, self.rest = divmod(self.n, self.bs)
@@ -461,6 +468,8 @@ class SharedFits:
             self.Y = torch.zeros(len(self.trainers), self.n, y.shape[1])
         self.X[k], self.Y[k] = x, y
         t = self.trainers[k]
+        if (t.anchor is not None) != self.home.anchored:
+            raise ValueError(f"trainer {k}: its anchoring changed since the shared fits were built")
         self.home.load(k, t)
         saved = (t.theta.clone(), t.m.clone(), t.v.clone(), t.steps.clone()) if on_epoch is not None else None
         self.fits[k] = _Fit(self.e, on_epoch=on_epoch, saved=saved)
