@@ -59,7 +59,7 @@ class TuneConfig:
     uq: str = opt("ensemble", "uncertainty model", choices=MODELS.names)
     trials: int = opt(60, "trials in the study in all (a rerun adds only the missing ones)", check=ge(1))
     sampler: str = opt("random", "random (the paper's search) or tpe", choices=("random", "tpe"))
-    seed: int = opt(0, "seed of the sampler (each trial's draw also depends on the trials before it)")
+    seed: int = opt(0, "seed of the sampler (each trial's draw is seeded by it and the trial's number)")
     seeds: tuple[int, ...] = opt((0,), "replay seeds per trial (the objective is their mean)")
     storage: str | None = opt(
         None,
@@ -271,6 +271,9 @@ def run(args) -> int:
     except ImportError:  # pragma: no cover - a declared dependency
         raise CLIError("auv tune needs optuna (pip install optuna)") from None
     out = check_out_dir(Path(cfg.out), "--out")
+    grace = cfg.grace if cfg.grace is not None else 6 * cfg.heartbeat
+    if grace <= 2 * cfg.heartbeat:
+        raise CLIError(f"--grace {grace:g}: must be more than two heartbeats ({2 * cfg.heartbeat:g} s)")
     out.mkdir(parents=True, exist_ok=True)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     url = cfg.storage or f"sqlite:///{(out / 'study.db').resolve()}"
@@ -292,9 +295,6 @@ def run(args) -> int:
     atomic_write_text(out / "config.toml", to_toml(cfg, "auv tune settings (auv tune --config config.toml)"))
     build_specs(trial_replay(cfg, {}))  # validates the data file and the stream before any trial
     workers = cfg.workers if cfg.workers is not None else (os.cpu_count() or 1)
-    grace = cfg.grace if cfg.grace is not None else 6 * cfg.heartbeat
-    if grace <= 2 * cfg.heartbeat:
-        raise CLIError(f"--grace {grace:g}: must be more than two heartbeats ({2 * cfg.heartbeat:g} s)")
     ran = failures = 0
     with make_pool(workers, cfg.scheduler) as pool:
         while True:

@@ -126,6 +126,8 @@ def test_tune_refuses_bad_input(tmp_path, dagon_csv, capsys):
     assert main([*base, "--storage", "nosuchdb://x"]) == 2
     assert "--storage" in capsys.readouterr().err
     assert main([*base, "--eval-split", "test"]) == 2
+    assert main([*base, "--grace", "1", "--heartbeat", "1"]) == 2
+    assert "--grace 1: must be more than two heartbeats" in capsys.readouterr().err
     assert main(base) == 0
     capsys.readouterr()
     assert main([*base[:-7], "--buffer", "30", *SMALL[2:]]) == 2  # the same study with another objective
