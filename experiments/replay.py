@@ -240,10 +240,11 @@ def _cost(job: list[RunSpec]) -> float:
 
 
 def plan_batches(todo: Sequence[RunSpec], workers: int, batch: int | None) -> list[list[RunSpec]]:
-    """The jobs, costliest first (less idle tail): one batch per key (runs of one model configuration
-    on one stream, the costly ones first), cut into batches of at most ``batch`` runs when it is
-    given. Otherwise a batch is split in two (its runs dealt out alternately) only while there are
-    fewer batches than ``workers``: runs of one batch share its kernels, runs of two run in parallel."""
+    """The jobs, costliest first (less idle tail): each key's runs (one model configuration on one
+    stream) sorted by cost and cut in order into batches of at most ``batch`` runs, by default into
+    one batch per worker, so the costly runs share a batch and every worker has one of each key.
+    (One batch per key and a split only for idle workers left the 18 runs of the paper's 2x32
+    presets on one core: 13.1 min for the 27-run table against 11.5.)"""
     per_key: dict = {}
     for s in todo:
         per_key.setdefault(batch_key(s), []).append(s)
@@ -252,12 +253,9 @@ def plan_batches(todo: Sequence[RunSpec], workers: int, batch: int | None) -> li
         runs = sorted(runs, key=lambda s: -EXPECTED_COST.get(s.strategy, 0.5))
         if key is None:
             jobs += [[r] for r in runs]
-        else:
-            jobs += groups(runs, batch_key, max(1, int(batch)) if batch is not None else len(runs))
-    while batch is None and len(jobs) < workers and any(len(j) > 1 for j in jobs):
-        big = max((j for j in jobs if len(j) > 1), key=_cost)
-        jobs.remove(big)
-        jobs += [big[0::2], big[1::2]]
+            continue
+        size = max(1, int(batch)) if batch is not None else -(-len(runs) // max(1, workers))
+        jobs += groups(runs, batch_key, size)
     jobs.sort(key=_cost, reverse=True)
     return jobs
 

@@ -122,25 +122,22 @@ def _spec(strategy, seed, hidden=(32, 32), uq="ensemble"):
     return RunSpec(uq, strategy, seed, {}, {"hidden": list(hidden)}, 100, "d.csv", "x")
 
 
-def test_plan_batches_groups_by_model_and_splits_only_for_idle_workers():
+def test_plan_batches_groups_by_model_and_spreads_each_model_over_the_workers():
     specs = [_spec(s, k) for s in ("fifo", "riro", "reservoir") for k in range(3)]
     specs += [_spec("greedy", k, hidden=(8,)) for k in range(3)] + [_spec("offline", k) for k in range(2)]
     specs += [_spec("fifo", 0, uq="dropout")]
-    jobs = plan_batches(specs, workers=2, batch=None)  # four keys and a run alone: enough jobs, none split
-    assert sorted(map(len, jobs)) == [1, 2, 3, 9]
+    jobs = plan_batches(specs, workers=2, batch=None)
+    assert sorted(map(len, jobs)) == [1, 1, 1, 1, 2, 4, 5]  # 9 -> 5 + 4, 3 -> 2 + 1, 2 -> 1 + 1, 1 alone
     for g in jobs:
         assert len({batch_key(s) for s in g}) == 1
     assert batch_key(_spec("offline", 0)) not in (None, batch_key(_spec("fifo", 0)))  # offline seeds batch apart
     assert batch_key(_spec("fifo", 0, uq="dropout")) is None
-    nine = next(g for g in jobs if len(g) == 9)
-    assert [s.strategy for s in nine][:3] == ["fifo"] * 3  # its costly runs first
+    five = next(g for g in jobs if len(g) == 5)
+    assert sorted({s.strategy for s in five}) == ["fifo", "riro"]  # the costly runs together
     assert [_cost(g) for g in jobs] == sorted((_cost(g) for g in jobs), reverse=True)  # costliest batch first
     assert all(len(g) == 1 for g in plan_batches(specs, workers=2, batch=1))
     assert sorted(map(len, plan_batches(specs, workers=2, batch=4))) == [1, 2, 3, 3, 3, 3]  # even sizes
-    # one key and four workers: split until every worker has a batch, runs dealt out alternately
-    split = plan_batches(specs[:9], workers=4, batch=None)
-    assert sorted(map(len, split)) == [2, 2, 2, 3]
-    assert all(len({s.strategy for s in g}) > 1 or len(g) < 3 for g in split)
+    assert sorted(map(len, plan_batches(specs, workers=1, batch=None))) == [1, 2, 3, 9]  # one worker: one per key
 
 
 def test_replay_batched_and_per_run_write_the_same_results(tmp_path, dagon_csv):
