@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from ..registry import Registry
+from . import fused
 from .nn import MLPStack, stack_from
 from .training import FitReport, Trainer, fit_many
 
@@ -38,6 +39,9 @@ class ModelConfig:
     # standardise inputs and targets inside the model (False: learn in the data's own units, as the
     # paper's code did: its ensemble saw m/s and rad/s^2 as they are)
     standardise: bool = True
+    # "torch" (kernels per mini-batch) or "fused" (one compiled C call per epoch: dynamics/learned/fused.py;
+    # the same arithmetic in another summation order, so equal to float32 rounding, not bit for bit)
+    engine: str = "torch"
 
     def __post_init__(self) -> None:
         checks = {
@@ -49,6 +53,7 @@ class ModelConfig:
             "members": self.members >= 2,
             "samples": self.samples >= 2,
             "dropout": 0.0 <= self.dropout < 1.0,
+            "engine": self.engine in fused.ENGINES,
         }
         for name, ok in checks.items():
             if not ok:
@@ -160,7 +165,7 @@ class _NetModel:
         self.d_in, self.d_out = d_in, d_out
         self.gen = torch.Generator().manual_seed(int(seed))
         self.stack = self._make_stack()
-        self.trainer = Trainer(self.stack, self.train_copies, self.gen, self.config.lr)
+        self.trainer = Trainer(self.stack, self.train_copies, self.gen, self.config.lr, self.config.engine)
         self.x_scaler: Scaler | None = None
         self.y_scaler: Scaler | None = None
         self._tscale: tuple[torch.Tensor, ...] | None = None  # the scalers as float32 tensors

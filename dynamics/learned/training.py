@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from . import fused
 from .nn import MLPStack
 
 log = logging.getLogger(__name__)
@@ -90,8 +91,10 @@ class Trainer:
 
     beta1, beta2, eps = 0.9, 0.999, 1e-7  # Keras's Adam defaults
 
-    def __init__(self, stack: MLPStack, members: int, gen: torch.Generator, lr: float) -> None:
+    def __init__(self, stack: MLPStack, members: int, gen: torch.Generator, lr: float, engine: str = "torch") -> None:
+        fused.check(engine)
         self.stack, self.gen, self.lr = stack, gen, float(lr)
+        self.engine = engine  # "fused": one C call per epoch (dynamics/learned/fused.py), dense stacks only
         self.members = members
         self.theta = stack.init(gen, members)  # [E * P], parameter-major
         self.grad = torch.zeros_like(self.theta)
@@ -143,11 +146,14 @@ class Trainer:
     # Past this many steps both bias corrections equal 1 in float32 (beta2^t < 2^-24).
     saturated_steps = 17_000
 
+    def _saturated(self, active: torch.Tensor) -> bool:
+        return bool((self.steps[active > 0] >= self.saturated_steps).all())
+
     def _schedule(self, n_batches: int, active: torch.Tensor) -> torch.Tensor:
         """Adam step sizes lr * sqrt(1 - b2^t) / (1 - b1^t) of the coming epoch's batches, per element
         and zero for frozen members: [n_batches, E * P] (or [1, E * P] once every active member's
         bias correction is exactly 1 in float32; cached per set of active members)."""
-        if bool((self.steps[active > 0] >= self.saturated_steps).all()):
+        if self._saturated(active):
             key = tuple(active.tolist())
             if self._flat_lr is None or self._flat_lr[0] != key:
                 self._flat_lr = (key, self._per_element((self.lr * active).float()).unsqueeze(0))
@@ -233,30 +239,40 @@ class Trainer:
         anchor, anchor_rate = self.anchor, self.anchor_rate
         saved = (theta.clone(), m.clone(), v.clone(), self.steps.clone())  # the last good state
         changed = True
+        use_fused = self.engine == "fused" and stack.dense and anchor is None
+        dims = [d_in, *stack.spec.hidden, d_out]
+        xc, yc = (x.float().contiguous(), y.float().contiguous()) if use_fused else (x, y)
         for epoch in range(max_epochs):
-            if changed:  # moment rates, zero for frozen members
-                a1 = self._per_element((1 - self.beta1) * active.float())
-                a2 = self._per_element((1 - self.beta2) * active.float())
-                changed = False
-            lr_rows = self._schedule(n_batches, active).unbind(0)
-            perm = torch.argsort(torch.rand(e, n, generator=self.gen), dim=1)  # each member its own order
-            if own:
-                xp = torch.gather(x, 1, perm.unsqueeze(-1).expand(-1, -1, d_in))
-                yp = torch.gather(y, 1, perm.unsqueeze(-1).expand(-1, -1, d_out))
+            if use_fused:  # the epoch, its shuffle and its loss in one call (the same draws as below)
+                keys = torch.rand(e, n, generator=self.gen)
+                betas = (self.beta1, self.beta2)
+                loss = fused.epoch(dims, e, theta, m, v, xc, yc, bs, keys, self.steps, self.lr, betas, active > 0, eps)
+                self.steps += n_batches * active
+                epoch_loss = loss.tolist()
             else:
-                xp, yp = x[perm], y[perm]  # [E, N, .]
-            xs, ys = _batches(xp, full, bs), _batches(yp, full, bs)
-            kl_sum = torch.zeros(e) if flipout else None
-            for xb, yb, db, scale, lr_j, w_j in zip(xs, ys, d_views, scales, lr_rows, weights):
-                step(xb, yb, db, scale)
+                if changed:  # moment rates, zero for frozen members
+                    a1 = self._per_element((1 - self.beta1) * active.float())
+                    a2 = self._per_element((1 - self.beta2) * active.float())
+                    changed = False
+                lr_rows = self._schedule(n_batches, active).unbind(0)
+                perm = torch.argsort(torch.rand(e, n, generator=self.gen), dim=1)  # each member its own order
+                if own:
+                    xp = torch.gather(x, 1, perm.unsqueeze(-1).expand(-1, -1, d_in))
+                    yp = torch.gather(y, 1, perm.unsqueeze(-1).expand(-1, -1, d_out))
+                else:
+                    xp, yp = x[perm], y[perm]  # [E, N, .]
+                xs, ys = _batches(xp, full, bs), _batches(yp, full, bs)
+                kl_sum = torch.zeros(e) if flipout else None
+                for xb, yb, db, scale, lr_j, w_j in zip(xs, ys, d_views, scales, lr_rows, weights):
+                    step(xb, yb, db, scale)
+                    if kl_sum is not None:
+                        kl_sum.add_(stack.penalty(params, grads, kl_weight), alpha=w_j)  # type: ignore[arg-type]
+                    _adam_step(theta, m, v, grad, a1, a2, lr_j, eps, anchor, anchor_rate)
+                self.steps += n_batches * active
+                loss = _epoch_loss(d_full, d_rest, n * d_out)
                 if kl_sum is not None:
-                    kl_sum.add_(stack.penalty(params, grads, kl_weight), alpha=w_j)  # type: ignore[arg-type]
-                _adam_step(theta, m, v, grad, a1, a2, lr_j, eps, anchor, anchor_rate)
-            self.steps += n_batches * active
-            loss = _epoch_loss(d_full, d_rest, n * d_out)
-            if kl_sum is not None:
-                loss += kl_weight * kl_sum
-            epoch_loss = loss.tolist()
+                    loss += kl_weight * kl_sum
+                epoch_loss = loss.tolist()
             for i in range(e):
                 if not running[i]:
                     continue
@@ -419,7 +435,7 @@ class SharedFits:
     bench/bench_batched_training.py; beyond it the working set spills out of the cache).
 
     The trainers must share an architecture of plain dense layers, the ensemble size, the learning
-    rate and the anchoring (all or none); every fit has the same batch size, patience, epoch cap and
+    rate, the engine and the anchoring (all or none); every fit has the same batch size, patience, epoch cap and
     number of points."""
 
     def __init__(
@@ -434,8 +450,11 @@ class SharedFits:
         ref = trainers[0]
         for t in trainers:
             same = t.stack.spec == ref.stack.spec and t.members == ref.members and t.lr == ref.lr
+            same = same and t.engine == ref.engine
             if not same or (t.anchor is None) != (ref.anchor is None):
-                raise ValueError("shared fits: the trainers must share the architecture, ensemble size, lr, anchoring")
+                raise ValueError(
+                    "shared fits: the trainers must share the architecture, ensemble size, lr, engine, anchoring"
+                )
         if not ref.stack.dense:
             raise ValueError("shared fits: only plain dense stacks (the ensemble) can be batched")
         if int(max_epochs) < 1:
@@ -451,6 +470,7 @@ class SharedFits:
         self.Y: torch.Tensor | None = None
         self.perms = torch.zeros(K, self.e, self.n, dtype=torch.long)
         self.fits: dict[int, _Fit] = {}
+        self._keys: torch.Tensor | None = None  # the fused engine's shuffle draws [K * E, n]
 
     @property
     def busy(self) -> bool:
@@ -484,6 +504,8 @@ class SharedFits:
 
     @torch.inference_mode()
     def _epoch(self) -> list[tuple[int, FitReport]]:
+        if self.trainers[0].engine == "fused" and not self.home.anchored:
+            return self._fused_epoch()
         e, n, home = self.e, self.n, self.home
         assert self.X is not None and self.Y is not None
         order = sorted(self.fits)
@@ -512,6 +534,9 @@ class SharedFits:
             if verdict == "diverged":
                 f.diverged.append((j, li))
             f.running[j] = verdict == "go on"
+        return self._end_epoch(order)
+
+    def _end_epoch(self, order: list[int]) -> list[tuple[int, FitReport]]:
         ended = []
         for k in order:
             f = self.fits[k]
@@ -523,6 +548,37 @@ class SharedFits:
                 ended.append((k, self._finish(k, self.fits.pop(k))))
         return ended
 
+    def _fused_epoch(self) -> list[tuple[int, FitReport]]:
+        """The fused engine's epoch: every training member of every fit in one call, in place in the
+        shared storage (its layout is the C epoch's), each trainer drawing its shuffle as its own fit."""
+        e, home = self.e, self.home
+        assert self.X is not None and self.Y is not None
+        order = sorted(self.fits)
+        if self._keys is None:
+            self._keys = torch.zeros(len(self.trainers) * e, self.n)
+        active = torch.zeros(len(self.trainers) * e, dtype=torch.bool)
+        for k in order:
+            self._keys[k * e : (k + 1) * e] = torch.rand(e, self.n, generator=self.trainers[k].gen)
+            active[k * e : (k + 1) * e] = torch.tensor(self.fits[k].running)
+        t0 = self.trainers[0]
+        dims = [t0.stack.spec.n_in, *t0.stack.spec.hidden, t0.stack.spec.n_out]
+        theta, m, v = home.flat["theta"], home.flat["m"], home.flat["v"]
+        betas = (Trainer.beta1, Trainer.beta2)
+        loss = fused.epoch(
+            dims, len(active), theta, m, v, self.X, self.Y, self.bs, self._keys, home.steps, t0.lr, betas, active,
+            t0.eps, group=e,
+        ).tolist()  # fmt: skip
+        home.steps[active] += self.n_batches
+        for k in order:
+            f = self.fits[k]
+            for j in range(e):
+                if f.running[j]:
+                    verdict = _early_stop(j, loss[k * e + j], f.best, f.wait, f.epochs, f.last_loss, self.patience)
+                    if verdict == "diverged":
+                        f.diverged.append((j, loss[k * e + j]))
+                    f.running[j] = verdict == "go on"
+        return self._end_epoch(order)
+
     def _train_chunk(self, rows, owner, perm, lr_rows) -> torch.Tensor:
         assert self.X is not None and self.Y is not None
         c = _Chunk(self.home, rows)
@@ -532,8 +588,8 @@ class SharedFits:
         scales = [2.0 / (bs * d_out)] * full + ([2.0 / (rest * d_out)] if rest else [])
         step = c.home.stack.residual_step(c.params, c.grads, self.trainers[0].gen)
         own = owner.view(-1, 1)
-        xb_all, yb_all = _batches(self.X[own, perm], full, bs), _batches(self.Y[own, perm], full, bs)
         eps = self.trainers[0].eps
+        xb_all, yb_all = _batches(self.X[own, perm], full, bs), _batches(self.Y[own, perm], full, bs)
         for xb, yb, db, scale, lr_j in zip(xb_all, yb_all, d_views, scales, lr_rows.unbind(0)):
             step(xb, yb, db, scale)
             c.adam_step(lr_j, eps)

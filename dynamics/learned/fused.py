@@ -1,0 +1,163 @@
+"""The fused training engine: one C call per epoch instead of ~20 torch kernels per mini-batch.
+
+A training step of these nets (2x32, batch 16; batch 1 in much of the paper's search) is small enough
+that torch's per-kernel cost dominates it. ``_fused.c`` runs a whole epoch of a dense ReLU ensemble
+(forward, residual, backward, Adam) member by member in plain loops. It is compiled on first use with
+the system's C compiler (``$CC``, else ``cc``) and cached under ``$AUV_CACHE_DIR`` (default
+``~/.cache/auv-online-mpc``), keyed by the source, the compiler and the CPU.
+
+Its numbers agree with the torch engine to float32 rounding (a different summation order), not bit
+for bit; each member is computed alone, so a run gives the same bits inside a batch or alone.
+``ModelConfig.engine = "fused"`` (``--engine fused``) selects it; "torch" stays the default.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import torch
+
+ENGINES = ("torch", "fused")
+_SOURCE = Path(__file__).with_name("_fused.c")
+_FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fPIC", "-shared", "-std=c11")
+_lib: ctypes.CDLL | None = None
+
+
+class FusedUnavailable(RuntimeError):
+    """The fused engine cannot be built here (no C compiler, or it failed)."""
+
+
+def _compiler() -> str:
+    cc = os.environ.get("CC") or "cc"
+    path = shutil.which(cc)
+    if path is None:
+        raise FusedUnavailable(f"the fused engine needs a C compiler, {cc!r} not found (set $CC, or --engine torch)")
+    return path
+
+
+def _cpu_key() -> str:
+    try:
+        flags = next((ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("flags")), "")
+    except OSError:
+        flags = ""
+    return flags or platform.processor() or platform.machine()
+
+
+def library_path() -> Path:
+    cc = _compiler()
+    key = hashlib.sha256(
+        b"\0".join([_SOURCE.read_bytes(), cc.encode(), " ".join(_FLAGS).encode(), _cpu_key().encode()])
+    ).hexdigest()[:16]
+    root = Path(os.environ.get("AUV_CACHE_DIR") or Path.home() / ".cache" / "auv-online-mpc")
+    return root / f"fused-{key}.so"
+
+
+def load() -> ctypes.CDLL:
+    """The compiled library (built once per machine and source, atomically: concurrent workers are safe)."""
+    global _lib
+    if _lib is not None:
+        return _lib
+    path = library_path()
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
+        os.close(fd)
+        try:
+            done = subprocess.run(
+                [_compiler(), *_FLAGS, str(_SOURCE), "-o", tmp, "-lm"], capture_output=True, text=True, check=False
+            )
+            if done.returncode != 0:
+                last = (done.stderr.strip().splitlines() or ["no message"])[-1]
+                raise FusedUnavailable(f"the fused engine did not compile: {last}")
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    lib = ctypes.CDLL(str(path))
+    p, i64, f64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
+    f32 = ctypes.c_float
+    lib.auv_fused_epoch.argtypes = [i64, i64, p, p, p, p, p, p, i64, i64, i64, p, p, f64, f64, f64, p, f32, p]
+    lib.auv_fused_epoch.restype = ctypes.c_int
+    _lib = lib
+    return lib
+
+
+def check(engine: str) -> None:
+    """Raise ValueError for an unknown engine, FusedUnavailable when "fused" cannot be built here."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    if engine == "fused":
+        load()
+
+
+def _ptr(t: torch.Tensor, dtype: torch.dtype = torch.float32) -> int:
+    if t.dtype != dtype or not t.is_contiguous():
+        raise ValueError(f"fused epoch: expected a contiguous {dtype} tensor, got {t.dtype} {tuple(t.shape)}")
+    return t.data_ptr()
+
+
+def epoch(
+    dims: list[int],
+    members: int,
+    theta: torch.Tensor,
+    m: torch.Tensor,
+    v: torch.Tensor,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    bs: int,
+    keys: torch.Tensor,
+    steps: torch.Tensor,
+    lr: float,
+    betas: tuple[float, float],
+    active: torch.Tensor,
+    eps: float,
+    group: int | None = None,
+) -> torch.Tensor:
+    """One epoch of ``members`` dense ReLU MLPs of layer sizes ``dims``, in place on the flat
+    parameter-major theta, m, v [members * P]. x [N, in], y [N, out] shared by all, or x [B, N, in],
+    y [B, N, out] with member e training on block e // group (default group 1: each its own points);
+    keys [E, N] float32: each member visits its points in increasing key (the draws
+    whose argsort is Trainer._fit's shuffle); steps [E] float64: each member's Adam step count
+    before the epoch (not updated here); active [E] bool: the members to train. Returns each
+    member's mean squared residual over the epoch, [E] float64 (the early-stopping loss)."""
+    lib = load()
+    n = x.shape[-2]
+    blocks = 0 if x.ndim == 2 else (int(group) if group is not None else 1)
+    if blocks and x.shape[0] * blocks != members:
+        raise ValueError(f"fused epoch: {x.shape[0]} data blocks for {members} members in groups of {blocks}")
+    if keys.shape != (members, n) or steps.shape != (members,) or active.shape != (members,):
+        raise ValueError(f"fused epoch: keys [{members}, {n}], steps and active [{members}] expected")
+    dims_t = torch.tensor(dims, dtype=torch.int64)
+    act = active.to(torch.uint8).contiguous()
+    loss = torch.zeros(members, dtype=torch.float64)
+    rc = lib.auv_fused_epoch(
+        members,
+        len(dims) - 1,
+        dims_t.data_ptr(),
+        _ptr(theta),
+        _ptr(m),
+        _ptr(v),
+        _ptr(x),
+        _ptr(y),
+        blocks,
+        n,
+        bs,
+        _ptr(keys),
+        _ptr(steps, torch.float64),
+        float(lr),
+        float(betas[0]),
+        float(betas[1]),
+        _ptr(act, torch.uint8),
+        float(eps),
+        loss.data_ptr(),
+    )
+    if rc != 0:
+        raise RuntimeError(f"fused epoch failed (code {rc})")
+    return loss
