@@ -22,6 +22,19 @@ class CLIError(Exception):
     """A user error: printed as one line, exit code 2."""
 
 
+def check_engine(engine: str) -> None:
+    """--engine fused: build (or find) the compiled epoch now, so a machine without a C compiler gets
+    one line before anything runs."""
+    if engine != "fused":
+        return
+    from dynamics.learned import fused
+
+    try:
+        fused.load()
+    except fused.FusedUnavailable as exc:
+        raise CLIError(f"--engine fused: {exc}") from None
+
+
 class Parser(argparse.ArgumentParser):
     def error(self, message: str) -> typing.NoReturn:  # argparse would print the usage block first
         raise CLIError(f"{self.prog}: error: {message}")

@@ -15,7 +15,7 @@ from dynamics.learned.online import SCALINGS, make_stream
 from dynamics.learned.presets import default_params, model_preset
 
 from . import tables
-from .cli import CLIError, check_out_dir, command_settings
+from .cli import CLIError, check_engine, check_out_dir, command_settings
 from .config import ConfigError, add_options, check_fields, each, ge, gt, opt, to_toml, within
 from .paper import PAPER_STRATEGIES, STRATEGY_ORDER
 from .plots import replay_figures
@@ -64,6 +64,12 @@ class ReplayConfig:
         "what the networks learn in: standardised inputs and targets (statistics of the first fit), "
         "or raw (the data's own units, as the paper's code did)",
         choices=("standardised", "raw"),
+    )
+    engine: str = opt(
+        "torch",
+        "training engine: torch (kernels per mini-batch) or fused (one compiled C call per epoch, "
+        "several times faster; equal to float32 rounding, not bit for bit; needs a C compiler)",
+        choices=("torch", "fused"),
     )
     offline_epochs: int = opt(OfflineConfig.max_epochs, "Offline: epochs at most", check=ge(1))
     offline_patience: int = opt(OfflineConfig.patience, "Offline: early-stopping patience", check=ge(1))
@@ -117,6 +123,8 @@ class ReplayConfig:
         out = {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
         if self.units == "raw":
             out["standardise"] = False
+        if self.engine != "torch":
+            out["engine"] = self.engine
         return out
 
 
@@ -140,6 +148,7 @@ PRESET_MODEL_KEYS = (
     "samples",
     "dropout",
     "standardise",
+    "engine",
 )
 PRESET_PARAM_KEYS = ("p", "t", "q")
 
@@ -230,6 +239,7 @@ def build_specs(cfg: ReplayConfig) -> list[RunSpec]:
 
 def run(args) -> int:
     cfg = command_settings(ReplayConfig, args)
+    check_engine(cfg.engine)
     out = check_out_dir(Path(cfg.out), "--out")
     specs = build_specs(cfg)
     workers = cfg.workers if cfg.workers is not None else min(len(specs), os.cpu_count() or 1)

@@ -33,7 +33,7 @@ from dynamics.io import atomic_write_csv, atomic_write_text
 from dynamics.learned.buffers import online_strategies
 from dynamics.learned.models import MODELS
 
-from .cli import CLIError, check_out_dir, command_settings
+from .cli import CLIError, check_engine, check_out_dir, command_settings
 from .config import add_options, check_fields, ge, gt, opt, to_toml
 from .executors import make_pool
 from .replay import ConfigMismatch, sweep
@@ -76,6 +76,7 @@ class TuneConfig:
     units: str = opt(
         "standardised", "what the networks learn in (as auv replay --units)", choices=("standardised", "raw")
     )
+    engine: str = opt("torch", "training engine (as auv replay --engine)", choices=("torch", "fused"))
     workers: int | None = opt(None, "trials run at once (default: CPU cores; 0 = in this process)", check=ge(0))
     scheduler: str | None = opt(None, "Dask scheduler address: run the trials' runs on that cluster", run=False)
     heartbeat: float = opt(10.0, "seconds between a running trial's heartbeats", check=gt(0), run=False)
@@ -137,7 +138,7 @@ def suggest(trial, strategy: str) -> dict:
     return out
 
 
-def preset_table(params: dict, units: str = "standardised") -> dict:
+def preset_table(params: dict, units: str = "standardised", engine: str = "torch") -> dict:
     """A trial's parameters as a presets table of ``auv replay --presets`` (with the units it learned in)."""
     table: dict = {"hidden": [int(params["units"])] * int(params["layers"])}
     for k in ("lr", "batch_size", "patience"):
@@ -147,6 +148,8 @@ def preset_table(params: dict, units: str = "standardised") -> dict:
             table[k] = params[k]
     if units == "raw":
         table["standardise"] = False
+    if engine != "torch":
+        table["engine"] = engine
     return table
 
 
@@ -259,6 +262,7 @@ def trial_replay(cfg: TuneConfig, settings: dict) -> ReplayConfig:
         eval_split=cfg.eval_split,
         scaling=cfg.scaling,
         units=cfg.units,
+        engine=cfg.engine,
         **settings,
     )
 
@@ -270,6 +274,7 @@ def run(args) -> int:
         from optuna.trial import TrialState
     except ImportError:  # pragma: no cover - a declared dependency
         raise CLIError("auv tune needs optuna (pip install optuna)") from None
+    check_engine(cfg.engine)
     out = check_out_dir(Path(cfg.out), "--out")
     grace = cfg.grace if cfg.grace is not None else 6 * cfg.heartbeat
     if grace <= 2 * cfg.heartbeat:
@@ -285,7 +290,7 @@ def run(args) -> int:
         raise CLIError(f"--storage {url!r}: {type(exc).__name__}: {str(exc).splitlines()[0]}") from None
     mine = {"strategy": cfg.strategy, "uq": cfg.uq, "eval_split": cfg.eval_split, "limit": cfg.limit}
     mine |= {"seeds": list(cfg.seeds), "buffer": cfg.buffer, "split": cfg.split, "scaling": cfg.scaling}
-    mine |= {"units": cfg.units}
+    mine |= {"units": cfg.units} | ({"engine": cfg.engine} if cfg.engine != "torch" else {})
     stored = study.user_attrs.get("objective")
     if stored is None:
         study.set_user_attr("objective", mine)
@@ -385,7 +390,7 @@ def report(study, cfg: TuneConfig, out: Path, ran: int) -> None:
     if not done:
         return
     best = min(done, key=lambda t: t.value)
-    table = preset_table(best.params, cfg.units)
+    table = preset_table(best.params, cfg.units, cfg.engine)
     header = (
         f"auv tune: best of {len(done)} trials (trial {best.number}, validation cumulative MSE {best.value:.6g});\n"
         f"use with: auv replay --presets best.toml --strategy {cfg.strategy} --uq {cfg.uq}"
