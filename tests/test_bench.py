@@ -5,6 +5,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+from .conftest import needs_cc
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -40,3 +42,22 @@ def test_bench_batched_training_runs(tmp_path, capsys):
     args = ["--runs", "1,2", "--epochs", "2", "--fits", "1", "--out", str(out)]
     assert load("bench_batched_training").main(args) == 0
     assert [r["runs"] for r in json.loads(out.read_text())["rows"]] == [1, 2]
+
+
+@needs_cc
+def test_bench_fused_runs(tmp_path, capsys, monkeypatch):
+    mod = load("bench_fused")
+    monkeypatch.setattr(mod, "CASES", [((4,), 8, 20)])
+    out = tmp_path / "fused.json"
+    assert mod.main(["--repeats", "1", "--out", str(out)]) == 0
+    (case,) = json.loads(out.read_text())["cases"]
+    assert case["torch_s"] > 0 and case["fused_s"] > 0 and case["max_weight_diff"] < 1e-3
+
+
+@needs_cc
+def test_bench_sweep_runs_every_path(tmp_path, dagon_csv, capsys):
+    out = tmp_path / "sweep.json"
+    args = ["--data", str(dagon_csv), "--strategies", "fifo", "--seeds", "0", "--limit", "4", "--workers", "0"]
+    assert load("bench_sweep").main([*args, "--paths", "per-run,batched,fused", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert set(res["wall_s"]) == {"per-run", "batched", "fused"} and res["max_rel_diff_cumulative_mse"]["batched"] == 0

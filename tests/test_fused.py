@@ -1,0 +1,207 @@
+"""The fused engine (one compiled C call per epoch): the torch engine's arithmetic to float32
+rounding, a run's bits the same batched or alone, and its errors."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from dynamics.data import load_dagon
+from dynamics.learned import fused
+from dynamics.learned.buffers import make_strategy
+from dynamics.learned.lockstep import run_streams
+from dynamics.learned.models import ModelConfig, make_model
+from dynamics.learned.nn import stack_from
+from dynamics.learned.online import METRIC_COLUMNS, OnlineLearner, make_stream, run_stream
+from dynamics.learned.presets import default_params
+from dynamics.learned.training import Trainer, _epoch_loss, fit_many
+from experiments.cli import main
+
+from .conftest import needs_cc
+
+CASES = [((32, 32), 16), ((64, 64), 1), ((8,), 1), ((16, 16, 16), 3), ((4, 4, 4, 4), 7), ((64, 64, 64), 32)]
+
+
+def _pair(hidden, seed=0, members=5, lr=1e-3):
+    stack = stack_from(6, 3, hidden)
+    return [Trainer(stack, members, torch.Generator().manual_seed(seed), lr, engine=e) for e in ("torch", "fused")]
+
+
+@needs_cc
+@pytest.mark.parametrize("hidden,bs", CASES)
+def test_an_epoch_is_the_torch_engines_to_float32_rounding(hidden, bs):
+    """One epoch from the same start and the same shuffle (37 points: a short last batch)."""
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(37, 6, generator=g)
+    y = torch.randn(37, 3, generator=g) * 0.3 + x[:, :3]
+    t, f = _pair(hidden)
+    rt = t.fit(x, y, batch_size=bs, max_epochs=1, patience=3)
+    rf = f.fit(x, y, batch_size=bs, max_epochs=1, patience=3)
+    assert not torch.equal(t.theta, f.theta)  # it is another summation order ...
+    assert torch.allclose(f.theta, t.theta, rtol=0, atol=2e-6)  # ... of the same arithmetic
+    assert torch.allclose(f.v, t.v, rtol=1e-4, atol=1e-12)
+    assert torch.equal(f.steps, t.steps) and torch.equal(f.gen.get_state(), t.gen.get_state())
+    np.testing.assert_allclose(rf.loss, rt.loss, rtol=1e-5)
+    moved = (f.theta - t.theta).abs().max() / (t.theta - _pair(hidden)[0].theta).abs().max()
+    assert moved < 1e-3  # the engines differ by far less than the epoch moved the weights
+
+
+@needs_cc
+def test_warm_fits_with_early_stopping_stay_together():
+    """Warm-started fits whose members stop at different epochs: each member stops where the torch
+    engine's does and the weights stay within float32 noise of each other."""
+    g = torch.Generator().manual_seed(2)
+    t, f = _pair((16, 16), members=6, lr=1e-2)
+    for _ in range(3):
+        x = torch.randn(50, 6, generator=g)
+        y = torch.tanh(x[:, :3]) + 0.05 * torch.randn(50, 3, generator=g)
+        rt = t.fit(x, y, batch_size=8, max_epochs=40, patience=3)
+        rf = f.fit(x, y, batch_size=8, max_epochs=40, patience=3)
+        assert rf.epochs.tolist() == rt.epochs.tolist() and len(set(rt.epochs.tolist())) > 1
+        np.testing.assert_allclose(rf.loss, rt.loss, rtol=1e-4)
+    assert torch.allclose(f.theta, t.theta, atol=1e-4)
+
+
+@needs_cc
+def test_the_epoch_loss_is_the_mean_squared_residual():
+    stack = stack_from(6, 3, (8,))
+    trainer = Trainer(stack, 4, torch.Generator().manual_seed(0), 0.0 + 1e-30, engine="fused")  # ~no step
+    x, y = torch.randn(21, 6), torch.randn(21, 3)
+    before = trainer.theta.clone()
+    report = trainer.fit(x, y, batch_size=5, max_epochs=1, patience=2)
+    out = stack.forward(stack.bind(before, 4), x.expand(4, -1, -1), trainer.gen)[0]
+    want = _epoch_loss(torch.empty(0, 4, 5, 3), out - y, 21 * 3).numpy()
+    np.testing.assert_allclose(report.loss, want, rtol=1e-5)
+
+
+@needs_cc
+def test_frozen_members_are_not_touched():
+    stack = stack_from(6, 3, (8, 8))
+    t = Trainer(stack, 4, torch.Generator().manual_seed(0), 1e-2, engine="fused")
+    theta, m = t.theta.clone(), t.m.clone()
+    active = torch.tensor([True, False, True, False])
+    fused.epoch([6, 8, 8, 3], 4, t.theta, t.m, t.v, torch.randn(10, 6), torch.randn(10, 3), 4, torch.rand(4, 10),
+                t.steps, 1e-2, (0.9, 0.999), active, 1e-7)  # fmt: skip
+    member = stack.member_index(4)
+    for j in range(4):
+        sel = member == j
+        assert torch.equal(t.theta[sel], theta[sel]) != bool(active[j])
+        assert torch.equal(t.m[sel], m[sel]) != bool(active[j])
+
+
+@needs_cc
+def test_batched_fits_give_each_trainers_bits_alone():
+    stack = stack_from(6, 3, (16, 16))
+    make = lambda: [Trainer(stack, 5, torch.Generator().manual_seed(k), 1e-2, engine="fused") for k in range(4)]  # noqa: E731
+    alone, batched = make(), make()
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        xs = [torch.randn(37, 6, generator=g) for _ in alone]
+        ys = [torch.randn(37, 3, generator=g) * 0.2 + x[:, :3] for x in xs]
+        want = [t.fit(x, y, batch_size=8, max_epochs=60, patience=3) for t, x, y in zip(alone, xs, ys)]
+        got = fit_many(batched, xs, ys, batch_size=8, max_epochs=60, patience=3)
+        for a, b, ra, rb in zip(alone, batched, want, got):
+            assert rb.epochs.tolist() == ra.epochs.tolist()
+            for u, w in zip((a.theta, a.m, a.v, a.steps), (b.theta, b.m, b.v, b.steps)):
+                assert torch.equal(u, w)
+            np.testing.assert_array_equal(ra.loss, rb.loss)
+
+
+@needs_cc
+def test_other_stacks_and_anchored_fits_keep_the_torch_arithmetic():
+    """Dropout stacks and anchored fits have no fused epoch: the engine falls back, bit for bit."""
+    for kind in ("dropout", "anchor"):
+        stack = stack_from(6, 3, (8,), dropout=0.2 if kind == "dropout" else 0.0)
+        t, f = (Trainer(stack, 3, torch.Generator().manual_seed(0), 1e-2, engine=e) for e in ("torch", "fused"))
+        if kind == "anchor":
+            t.set_anchor(5.0)
+            f.set_anchor(5.0)
+        x, y = torch.randn(20, 6), torch.randn(20, 3)
+        t.fit(x, y, batch_size=4, max_epochs=5, patience=2)
+        f.fit(x, y, batch_size=4, max_epochs=5, patience=2)
+        assert torch.equal(t.theta, f.theta), kind
+
+
+def _learner(strategy, seed, config):
+    model = make_model("ensemble", 6, 3, config, seed=seed)
+    rng = np.random.default_rng([seed, 7919])
+    return OnlineLearner(model, make_strategy(strategy, rng, **default_params("ensemble", strategy)), 40, 6, 3)
+
+
+@needs_cc
+def test_runs_in_lockstep_give_the_fused_bits_of_the_runs_alone(dagon_csv):
+    stream = make_stream(load_dagon(dagon_csv), buffer=40, limit=60)
+    config = ModelConfig(hidden=(16, 16), members=5, engine="fused")
+    runs = [(s, seed) for s in ("fifo", "riro", "greedy") for seed in (0, 1)]
+    alone = [run_stream(_learner(s, seed, config), stream) for s, seed in runs]
+    together = run_streams([_learner(s, seed, config) for s, seed in runs], stream)
+    for (s, seed), a, b in zip(runs, alone, together):
+        for c in METRIC_COLUMNS:
+            np.testing.assert_array_equal(b.metrics[c], a.metrics[c], err_msg=f"{s} seed {seed}: {c}")
+
+
+@needs_cc
+def test_the_stream_learns_as_with_the_torch_engine(dagon_csv):
+    """Whole runs: early-stopping decisions are chaotic in the last bits, so the two engines' runs part
+    like two seeds do; what must agree is how well they learn. FIFO over 200 points, 4 seeds: the
+    mean cumulative MSE within 10% (a wrong gradient or step is off by far more), and every run
+    within the spread of the torch engine's own seeds."""
+    stream = make_stream(load_dagon(dagon_csv), buffer=40, limit=200)
+    got = {}
+    for engine in ("torch", "fused"):
+        config = ModelConfig(hidden=(16, 16), members=5, engine=engine)
+        got[engine] = [run_stream(_learner("fifo", s, config), stream).summary["cumulative_mse"] for s in range(4)]
+    t, f = np.array(got["torch"]), np.array(got["fused"])
+    assert f.mean() == pytest.approx(t.mean(), rel=0.10)
+    assert (f > t.min() * 0.8).all() and (f < t.max() * 1.25).all()
+
+
+@needs_cc
+def test_replay_engine_option_and_its_errors(tmp_path, dagon_csv, capsys):
+    base = ["replay", "--data", str(dagon_csv), "--strategy", "fifo,riro", "--seeds", "0,1", "--limit", "25"]
+    base += ["--hidden", "8,8", "--members", "3", "--workers", "0", "--no-progress", "--engine", "fused"]
+    assert main([*base, "--out", str(tmp_path / "b")]) == 0
+    assert main([*base, "--batch", "1", "--out", str(tmp_path / "p")]) == 0
+    for rel in ("ensemble/fifo/seed0", "ensemble/riro/seed1"):
+        a = json.loads((tmp_path / "b" / rel / "summary.json").read_text())
+        b = json.loads((tmp_path / "p" / rel / "summary.json").read_text())
+        assert a["cumulative_mse"] == b["cumulative_mse"] and a["config"]["model"]["engine"] == "fused"
+    assert main([*base[:-1], "cuda", "--out", str(tmp_path / "x")]) == 2
+    assert "--engine" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="engine"):
+        ModelConfig(engine="cuda")
+
+
+def test_no_compiler_is_one_line_and_exit_2(tmp_path, dagon_csv):
+    env = {**os.environ, "CC": "no-such-cc", "AUV_CACHE_DIR": str(tmp_path / "cache")}
+    cmd = [sys.executable, "-c", "import sys; from experiments.cli import main; sys.exit(main())", "replay"]
+    cmd += ["--data", str(dagon_csv), "--engine", "fused"]
+    cmd += ["--limit", "5", "--out", str(tmp_path / "o")]
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
+    assert done.returncode == 2
+    err = done.stderr.strip().splitlines()
+    assert len(err) == 1 and "--engine fused" in err[0] and "no-such-cc" in err[0] and "Traceback" not in done.stderr
+
+
+@needs_cc
+def test_tune_with_the_fused_engine_writes_it_into_best_toml(tmp_path, dagon_csv):
+    import tomllib
+
+    out = tmp_path / "t"
+    args = ["tune", "--data", str(dagon_csv), "--strategy", "fifo", "--trials", "2", "--engine", "fused"]
+    args += ["--buffer", "20", "--limit", "4", "--workers", "0", "--no-progress", "--out", str(out)]
+    assert main(args) == 0
+    table = tomllib.loads((out / "best.toml").read_text())["ensemble"]["fifo"]
+    assert table["engine"] == "fused"
+    assert main([*args[:-2], "--engine", "torch", "--out", str(out)]) == 2  # another objective: refused
+    pre = tmp_path / "presets.toml"
+    pre.write_text((out / "best.toml").read_text())
+    base = ["replay", "--data", str(dagon_csv), "--strategy", "fifo", "--seeds", "0", "--buffer", "20"]
+    base += ["--limit", "4", "--eval-split", "val", "--workers", "0", "--no-progress", "--presets", str(pre)]
+    assert main([*base, "--out", str(tmp_path / "r")]) == 0
+    summary = json.loads((tmp_path / "r" / "ensemble" / "fifo" / "seed0" / "summary.json").read_text())
+    assert summary["config"]["model"]["engine"] == "fused"
