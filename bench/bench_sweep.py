@@ -1,13 +1,16 @@
-"""A replay sweep two ways in one run: every run alone (the per-run path, ``auv replay --batch 1``)
-against runs of one model configuration stepped together (the batched engine, the default).
+"""A replay sweep several ways in one run: every run alone (the per-run path, ``auv replay --batch 1``),
+runs of one model configuration stepped together (the batched engine, the default), and the same
+batches trained by the fused C epoch (``--engine fused``; ``fused-per-run``: that engine, runs alone).
 
     python bench/bench_sweep.py --data ../shared/data/dagon_dataset.csv [--strategies all]
-        [--seeds 0,1,2] [--limit 500] [--workers 2] [--order batched-first]
+        [--seeds 0,1,2] [--limit 500] [--workers 2] [--paths per-run,batched,fused] [--reverse]
 
-Both paths run the same runs on the same pool size, one torch thread per worker process; the
-script checks that every run's cumulative MSE agrees (the engine is bit-equal: tests/test_lockstep.py)
-and reports the wall times, the throughput in runs per minute and their ratio. The machine's speed
-drifts, so the two paths run back to back and ``--order`` swaps which goes first.
+Every path runs the same runs on the same pool size, one torch thread per worker process. The
+script reports the wall times, the throughput in runs per minute, each path's ratio to the per-run
+path and the largest relative difference of a run's cumulative MSE from the per-run path's (zero
+for the batched engine, which is bit-equal: tests/test_lockstep.py; float32 rounding grown over the
+stream for the fused one). The machine's speed drifts, so the paths run back to back and
+``--reverse`` runs them in the opposite order.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import shutil
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -34,7 +38,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--limit", type=int, default=500, help="stream points per run (0: the whole stream)")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--order", choices=("per-run-first", "batched-first"), default="per-run-first")
+    ap.add_argument("--paths", default="per-run,batched", help="of per-run, batched, fused, fused-per-run")
+    ap.add_argument("--reverse", action="store_true", help="run the paths in the opposite order")
     ap.add_argument("--out", default="runs/bench/sweep.json")
     args = ap.parse_args(argv)
     strategies = tuple(args.strategies.split(","))
@@ -44,37 +49,43 @@ def main(argv=None) -> int:
         seeds=tuple(int(s) for s in args.seeds.split(",")),
         limit=args.limit or None,
     )
-    specs = build_specs(cfg)
-    paths = {"per-run": 1, "batched": None}
-    order = list(paths) if args.order == "per-run-first" else list(reversed(paths))
+    known = {"per-run": ("torch", 1), "batched": ("torch", None), "fused": ("fused", None)}
+    known["fused-per-run"] = ("fused", 1)
+    paths = [x for x in args.paths.split(",") if x]
+    if "per-run" not in paths or any(x not in known for x in paths):
+        raise SystemExit(f"--paths: per-run and any of {', '.join(known)}, got {args.paths!r}")
+    order = list(reversed(paths)) if args.reverse else paths
     walls, summaries = {}, {}
     tmp = Path(tempfile.mkdtemp(prefix="bench_sweep_"))
     try:
         for name in order:
+            engine, batch = known[name]
+            specs = build_specs(replace(cfg, engine=engine))
             t0 = time.perf_counter()
-            res = sweep(specs, tmp / name, workers=args.workers, show_progress=False, batch=paths[name])
+            res = sweep(specs, tmp / name, workers=args.workers, show_progress=False, batch=batch)
             walls[name] = time.perf_counter() - t0
             if res.failed:
                 raise SystemExit(f"{name}: runs failed: {res.failed}")
-            summaries[name] = res.summaries
+            summaries[name] = [res.summaries[sp.key] for sp in specs]  # build_specs' order: run by run
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
     def figure(s: dict) -> float:  # the Offline bound has no cumulative MSE: its final MSE
         return s["cumulative_mse"] if s["cumulative_mse"] is not None else s["final_mse"]
 
-    worst = max(
-        abs(figure(summaries["batched"][k]) - figure(s)) / abs(figure(s)) for k, s in summaries["per-run"].items()
-    )
-    n = len(specs)
+    base = summaries["per-run"]
+    worst = {
+        name: max(abs(figure(mine) - figure(s)) / abs(figure(s)) for mine, s in zip(summaries[name], base))
+        for name in paths
+    }
+    n = len(base)
     print(
         f"{n} runs ({', '.join(strategies)}; seeds {args.seeds}; {args.limit or 'all'} points), {args.workers} workers"
     )
-    print(f"  {'path':<8}  {'wall s':>8}  {'runs/min':>9}")
+    print(f"  {'path':<13}  {'wall s':>8}  {'runs/min':>9}  {'vs per-run':>10}  {'max rel. diff':>13}")
     for name in paths:
-        print(f"  {name:<8}  {walls[name]:8.1f}  {60 * n / walls[name]:9.2f}")
-    ratio = walls["per-run"] / walls["batched"]
-    print(f"  batched throughput / per-run: {ratio:.2f}x; largest relative difference in cumulative MSE {worst:.1e}")
+        ratio = walls["per-run"] / walls[name]
+        print(f"  {name:<13}  {walls[name]:8.1f}  {60 * n / walls[name]:9.2f}  {ratio:9.2f}x  {worst[name]:13.1e}")
     p = Path(args.out)
     p.parent.mkdir(parents=True, exist_ok=True)
     record = {
@@ -83,9 +94,9 @@ def main(argv=None) -> int:
         "seeds": args.seeds,
         "limit": args.limit,
         "workers": args.workers,
-        "order": args.order,
+        "order": order,
         "wall_s": walls,
-        "speedup": ratio,
+        "speedup": {name: walls["per-run"] / walls[name] for name in paths},
         "max_rel_diff_cumulative_mse": worst,
         "machine": platform.platform(),
     }

@@ -1,0 +1,82 @@
+"""The fused engine against the torch engine, fit by fit, in one run: ``Trainer.fit`` of a 10-member
+ensemble on 100 points (the replay buffer) for the architectures and batch sizes of the presets and
+of the paper's search, warm-started three times, one torch thread.
+
+    python bench/bench_fused.py [--repeats 3] [--out runs/bench/fused.json]
+
+Reports each engine's time per fit (the best of ``--repeats``), their ratio, the member-steps per
+second, and the largest weight difference after the fits (float32 rounding grown over the epochs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dynamics.learned.nn import stack_from  # noqa: E402
+from dynamics.learned.training import Trainer  # noqa: E402
+
+CASES = [  # (hidden, batch size, points): the presets, then corners of the paper's search space, then Offline
+    ((32, 32), 16, 100),
+    ((16, 16), 16, 100),
+    ((8,), 16, 100),
+    ((64, 64), 1, 100),
+    ((8,), 1, 100),
+    ((16, 16, 16), 4, 100),
+    ((64, 64, 64, 64), 2, 100),
+    ((64, 64, 64), 32, 3000),
+]
+
+
+def fits(engine: str, hidden, bs: int, n: int) -> tuple[float, int, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(n, 6, generator=g)
+    y = torch.tanh(x[:, :3]) + 0.05 * torch.randn(n, 3, generator=g)
+    t = Trainer(stack_from(6, 3, hidden), 10, torch.Generator().manual_seed(1), 1e-3, engine=engine)
+    t.fit(x, y, bs, 1, 3)  # warm-up (the fused library is loaded)
+    s0 = float(t.steps.sum())
+    t0 = time.perf_counter()
+    for _ in range(3):
+        t.fit(x, y, bs, 20 if n <= 1000 else 3, 3)
+    return (time.perf_counter() - t0) / 3, int(float(t.steps.sum()) - s0), t.theta.clone()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", default="runs/bench/fused.json")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    rows = []
+    head = f"  {'hidden':<14} {'batch':>5} {'points':>6}  {'torch ms':>9}  {'fused ms':>9}  {'ratio':>6}"
+    print(head + f"  {'max |dθ|':>9}")
+    for hidden, bs, n in CASES:
+        best = {}
+        for engine in ("torch", "fused"):
+            runs = [fits(engine, hidden, bs, n) for _ in range(args.repeats)]
+            best[engine] = min(runs, key=lambda r: r[0])
+        (tt, steps, th_t), (tf, _, th_f) = best["torch"], best["fused"]
+        diff = float((th_t - th_f).abs().max())
+        name = "x".join(map(str, hidden))
+        print(f"  {name:<14} {bs:>5} {n:>6}  {tt * 1e3:9.2f}  {tf * 1e3:9.2f}  {tt / tf:5.1f}x  {diff:9.1e}")
+        rows.append(
+            {"hidden": hidden, "batch_size": bs, "points": n, "torch_s": tt, "fused_s": tf, "ratio": tt / tf}
+            | {"member_steps_per_fit": steps / 3, "max_weight_diff": diff}
+        )
+    p = Path(args.out)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps({"cases": rows, "machine": platform.platform()}, indent=2) + "\n")
+    print(f"wrote {p}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
