@@ -24,7 +24,8 @@
 #define MAXL 16
 
 /* out[c] += sum_t x[t * xs] * M[t * b + c] for c < b: every product of the epoch is one of these.
- * Widths known at compile time keep out[] in registers across the sum. */
+ * Widths known at compile time keep out[] in registers across the sum (not 16: GCC's code for that
+ * width was 2.5x slower than the generic loop's). */
 #define AXPY_BODY(B)                                                                     \
     {                                                                                    \
         float acc[B];                                                                    \
@@ -44,7 +45,6 @@ static inline void axpy_block(float *restrict out, const float *restrict x, int6
     case 3: AXPY_BODY(3)
     case 4: AXPY_BODY(4)
     case 8: AXPY_BODY(8)
-    case 16: AXPY_BODY(16)
     case 32: AXPY_BODY(32)
     case 64: AXPY_BODY(64)
     default:
