@@ -4,8 +4,9 @@ of the paper's search, warm-started three times, one torch thread.
 
     python bench/bench_fused.py [--repeats 3] [--out runs/bench/fused.json]
 
-Reports each engine's time per fit (the best of ``--repeats``), their ratio, the member-steps per
-second, and the largest weight difference after the fits (float32 rounding grown over the epochs).
+Reports each engine's time per member-step (a fit's time over the steps its members took, the best
+of ``--repeats``: early stopping may end the engines' fits an epoch apart), their ratio, and the
+largest weight difference after the fits (float32 rounding grown over the epochs).
 """
 
 from __future__ import annotations
@@ -56,20 +57,21 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     rows = []
-    head = f"  {'hidden':<14} {'batch':>5} {'points':>6}  {'torch ms':>9}  {'fused ms':>9}  {'ratio':>6}"
+    head = f"  {'hidden':<14} {'batch':>5} {'points':>6}  {'torch us':>9}  {'fused us':>9}  {'ratio':>6}"
     print(head + f"  {'max |dθ|':>9}")
     for hidden, bs, n in CASES:
         best = {}
         for engine in ("torch", "fused"):
             runs = [fits(engine, hidden, bs, n) for _ in range(args.repeats)]
-            best[engine] = min(runs, key=lambda r: r[0])
-        (tt, steps, th_t), (tf, _, th_f) = best["torch"], best["fused"]
+            best[engine] = min(runs, key=lambda r: r[0] / r[1])
+        (ft, st, th_t), (ff, sf, th_f) = best["torch"], best["fused"]
+        tt, tf = ft / st * 3, ff / sf * 3  # seconds per member-step (a fit is a third of the steps)
         diff = float((th_t - th_f).abs().max())
         name = "x".join(map(str, hidden))
-        print(f"  {name:<14} {bs:>5} {n:>6}  {tt * 1e3:9.2f}  {tf * 1e3:9.2f}  {tt / tf:5.1f}x  {diff:9.1e}")
+        print(f"  {name:<14} {bs:>5} {n:>6}  {tt * 1e6:9.2f}  {tf * 1e6:9.2f}  {tt / tf:5.1f}x  {diff:9.1e}")
         rows.append(
-            {"hidden": hidden, "batch_size": bs, "points": n, "torch_s": tt, "fused_s": tf, "ratio": tt / tf}
-            | {"member_steps_per_fit": steps / 3, "max_weight_diff": diff}
+            {"hidden": hidden, "batch_size": bs, "points": n, "torch_s_per_step": tt, "fused_s_per_step": tf}
+            | {"ratio": tt / tf, "member_steps": [st, sf], "max_weight_diff": diff}
         )
     p = Path(args.out)
     p.parent.mkdir(parents=True, exist_ok=True)

@@ -51,7 +51,7 @@ def test_bench_fused_runs(tmp_path, capsys, monkeypatch):
     out = tmp_path / "fused.json"
     assert mod.main(["--repeats", "1", "--out", str(out)]) == 0
     (case,) = json.loads(out.read_text())["cases"]
-    assert case["torch_s"] > 0 and case["fused_s"] > 0 and case["max_weight_diff"] < 1e-3
+    assert case["torch_s_per_step"] > 0 and case["fused_s_per_step"] > 0 and case["max_weight_diff"] < 1e-3
 
 
 @needs_cc
