@@ -527,16 +527,16 @@ class SharedFits:
             sl = slice(c0, c0 + self.chunk)
             losses.append(self._train_chunk(rows[sl], owner[sl], perm[sl], lr_all[:, sl]))
         home.steps[rows] = steps + self.n_batches
-        epoch_loss = torch.cat(losses).tolist()
-        for (k, j), li in zip(members, epoch_loss):
+        return self._end_epoch(order, members, torch.cat(losses).tolist())
+
+    def _end_epoch(self, order: list[int], members: list[tuple[int, int]], losses: list[float]):
+        """Early stopping of each member (k, j) that trained, on its epoch loss; then the fits that ended."""
+        for (k, j), li in zip(members, losses):
             f = self.fits[k]
             verdict = _early_stop(j, li, f.best, f.wait, f.epochs, f.last_loss, self.patience)
             if verdict == "diverged":
                 f.diverged.append((j, li))
             f.running[j] = verdict == "go on"
-        return self._end_epoch(order)
-
-    def _end_epoch(self, order: list[int]) -> list[tuple[int, FitReport]]:
         ended = []
         for k in order:
             f = self.fits[k]
@@ -569,15 +569,8 @@ class SharedFits:
             t0.eps, group=e,
         ).tolist()  # fmt: skip
         home.steps[active] += self.n_batches
-        for k in order:
-            f = self.fits[k]
-            for j in range(e):
-                if f.running[j]:
-                    verdict = _early_stop(j, loss[k * e + j], f.best, f.wait, f.epochs, f.last_loss, self.patience)
-                    if verdict == "diverged":
-                        f.diverged.append((j, loss[k * e + j]))
-                    f.running[j] = verdict == "go on"
-        return self._end_epoch(order)
+        members = [(k, j) for k in order for j in range(e) if self.fits[k].running[j]]
+        return self._end_epoch(order, members, [loss[k * e + j] for k, j in members])
 
     def _train_chunk(self, rows, owner, perm, lr_rows) -> torch.Tensor:
         assert self.X is not None and self.Y is not None
