@@ -47,6 +47,24 @@ def test_fit_many_equals_each_trainer_alone(anchor):
             np.testing.assert_array_equal(ra.loss, rb.loss)
 
 
+@pytest.mark.parametrize("members,hidden", [(3, (8, 8)), (1, (8,)), (2, (4, 4))])
+def test_fit_many_is_bit_equal_whatever_the_chunk_buffers_alignment(members, hidden):
+    """On some CPUs (AMD's, through MKL) a batched product's bits depend on where its output starts
+    (mod 16 bytes); a chunk's gradient buffer once started mid-row, so the batched fits of 3-member
+    8x8 ensembles parted from the trainers' own by an ulp. Every chunk buffer now starts aligned."""
+    stack = stack_from(6, 3, hidden)
+    make = lambda: [Trainer(stack, members, torch.Generator().manual_seed(k), 1e-3) for k in range(3)]  # noqa: E731
+    alone, batched = make(), make()
+    g = torch.Generator().manual_seed(1)
+    x, y = torch.randn(100, 6, generator=g), torch.randn(100, 3, generator=g)
+    for t in alone:
+        t.fit(x, y, batch_size=16, max_epochs=5, patience=3)
+    fit_many(batched, [x] * 3, [y] * 3, batch_size=16, max_epochs=5, patience=3)
+    for a, b in zip(alone, batched):
+        for u, w in zip(_state(a), _state(b)):
+            assert torch.equal(u, w)
+
+
 def test_fit_many_rolls_back_a_diverging_member_like_the_trainer():
     stack = stack_from(2, 1, (4,))
     make = lambda: [Trainer(stack, 3, torch.Generator().manual_seed(k), 1e-2) for k in range(2)]  # noqa: E731

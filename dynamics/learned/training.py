@@ -302,7 +302,10 @@ class _Chunk:
         self.home, self.rows, self.size = home, rows, len(rows)
         stack, size = home.stack, self.size
         names = ("theta", "m", "v", "grad", "num") + (("anchor", "anchor_rate") if home.anchored else ())
-        flats = torch.empty(len(names), size * stack.size).unbind(0)
+        # each buffer starts 64 bytes aligned, as a Trainer's own: MKL's batched products write into
+        # the gradient's views, and on some CPUs their bits depend on where the output starts
+        n = size * stack.size
+        flats = torch.empty(len(names), -(-n // 16) * 16)[:, :n].unbind(0)
         self.flat = dict(zip(names, flats))
         self.bound = {b: stack.bind(f, size) for b, f in self.flat.items()}  # once per buffer
         self.flat["grad"].zero_()
