@@ -51,6 +51,29 @@ def test_an_epoch_is_the_torch_engines_to_float32_rounding(hidden, bs):
 
 
 @needs_cc
+@pytest.mark.parametrize("hidden", [(32, 32), (8,), (64, 64, 64), (4, 4, 4, 4), (7, 5)])
+def test_the_fused_prediction_is_the_torch_engines_to_float32_rounding(hidden):
+    """The C forward (the test-set evaluation and each point's uncertainty under --engine fused):
+    the same mean and spread over the members as torch's, a few rows or thousands, any width."""
+    rng = np.random.default_rng(0)
+    X, Y = rng.normal(size=(120, 6)), rng.normal(size=(120, 3))
+    cfg = {"hidden": hidden, "members": 5, "max_epochs": 2}
+    t = make_model("ensemble", 6, 3, ModelConfig(**cfg), seed=3)
+    f = make_model("ensemble", 6, 3, ModelConfig(**cfg, engine="fused"), seed=3)
+    t.fit(X, Y)
+    f.fit(X, Y)
+    f.trainer.theta.copy_(t.trainer.theta)  # the same weights: only the forward differs
+    for rows in (1, 3, 64, 2314):
+        Xt = rng.normal(size=(rows, 6)) * 2
+        (mt, st), (mf, sf) = t.predict(Xt), f.predict(Xt)
+        assert mf.shape == mt.shape == (rows, 3) and mf.dtype == np.float64
+        np.testing.assert_allclose(mf, mt, rtol=0, atol=2e-6 * np.abs(mt).max())
+        np.testing.assert_allclose(sf, st, rtol=0, atol=2e-6 * np.abs(mt).max())
+        np.testing.assert_allclose(f.uncertainty(Xt), st.mean(axis=1), rtol=1e-4)
+    assert np.abs(sf).max() > 1e-3  # the members disagree: the spread is measured, not zero
+
+
+@needs_cc
 def test_warm_fits_with_early_stopping_stay_together():
     """Warm-started fits whose members stop at different epochs: each member stops where the torch
     engine's does and the weights stay within float32 noise of each other."""

@@ -1,58 +1,185 @@
 /* One training epoch of E dense ReLU MLPs (an ensemble, or the members of many runs) in one call:
  * each member's shuffle, then mini-batch by mini-batch the forward pass, the MSE residual, the
- * hand-written backward pass and Adam, and the epoch's loss. The arithmetic is Trainer._fit's
+ * hand-written backward pass and Adam, and the epoch's loss; and the ensemble's prediction (mean
+ * and spread over the members) for many rows. The arithmetic is Trainer._fit's
  * (dynamics/learned/training.py) in another summation order, so the numbers agree to float32
  * rounding, not bit for bit. Each member is computed alone, in the same order whatever else is in
- * the call: a run gives the same bits batched or alone.
+ * the call: a run gives the same bits batched or alone. Compiled with -ffp-contract=off: every
+ * product is rounded before it is added, whatever the compiler.
  *
  * Layout (parameter-major, as MLPStack.bind): for each layer i of fan-in a = dims[i] and fan-out
  * b = dims[i + 1], the weights of all members [E, a, b], then the biases [E, 1, b].
  * x [N, dims[0]] and y [N, dims[L]] are the points; group > 0: x [E / group, N, .] and y likewise,
  * member e training on block e / group (group 1: each member its own points; group E_run: the
  * runs of a sweep, each with its own buffer). keys [E, N]: member e visits its points in increasing keys[e, .] (torch's
- * argsort of the same uniform draws). The epoch cuts them into N / bs batches of bs rows and a last
- * one of N % bs. Batch j of member e steps with Adam's rate lr sqrt(1 - beta2^t) / (1 - beta1^t),
- * t = steps[e] + j + 1. loss[e]: the mean squared residual over the epoch (all rows, all outputs).
- * Members with active[e] == 0 are not touched. */
+ * argsort of the same uniform draws; the keys are torch.rand's, never negative zero or NaN). The
+ * epoch cuts them into N / bs batches of bs rows and a last one of N % bs. Batch j of member e
+ * steps with Adam's rate lr sqrt(1 - beta2^t) / (1 - beta1^t), t = steps[e] + j + 1. loss[e]: the
+ * mean squared residual over the epoch (all rows, all outputs). Members with active[e] == 0 are
+ * not touched. */
 
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 #include <xmmintrin.h>
+#ifdef __AVX__
+#include <immintrin.h>
+#endif
 
 #define MAXL 16
 
-/* out[c] += sum_t x[t * xs] * M[t * b + c] for c < b: every product of the epoch is one of these.
- * Widths known at compile time keep out[] in registers across the sum (not 16: GCC's code for that
- * width was 2.5x slower than the generic loop's). */
-#define AXPY_BODY(B)                                                                     \
-    {                                                                                    \
-        float acc[B];                                                                    \
-        for (int c = 0; c < B; c++) acc[c] = out[c];                                     \
-        for (int64_t t = 0; t < n; t++) {                                                \
-            const float xt = x[t * xs];                                                  \
-            const float *restrict Mt = M + t * B;                                        \
-            for (int c = 0; c < B; c++) acc[c] += xt * Mt[c];                            \
-        }                                                                                \
-        for (int c = 0; c < B; c++) out[c] = acc[c];                                     \
-        return;                                                                          \
+/* -- the one product of the file ------------------------------------------------------------------
+ * z[i, c] = init[c] + sum_{t < n} X(i, t) M[t, c], t in increasing order (init: 0 when NULL), for
+ * the rows i of a tile and the columns c of a chunk of 8 V lanes (M's row stride ms);
+ * X(i, t) = x[i xr + t xt].
+ * Forward (x: activations, M: weights), the weight gradient (x: activations transposed, M: the
+ * output gradient) and the input gradient (x: the output gradient, M: the weights transposed) are
+ * all this loop. Every element is the same sequence of roundings whatever the tile: the tiles only
+ * keep R x V vectors of sums in registers and share each loaded row of M between R rows.
+ * Stored: the ReLU of the sum (relu), or the sum where mask[i mr + c] > 0 and zero elsewhere
+ * (mask != NULL), or the sum. */
+typedef float v8 __attribute__((vector_size(32)));
+typedef int32_t v8i __attribute__((vector_size(32)));
+
+static inline v8 ld8(const float *p) {
+    v8 r;
+    memcpy(&r, p, sizeof r);
+    return r;
+}
+
+static inline void st8(float *p, v8 r) { memcpy(p, &r, sizeof r); }
+
+static inline v8 keep_positive(v8 value, v8 test) {
+    const v8 zero = {0};
+    return (v8)((v8i)value & (v8i)(test > zero));
+}
+
+#define DEF_TILE(R, V)                                                                                         \
+    static void tile_##R##_##V(const float *restrict x, int64_t xr, int64_t xt, int64_t n,                  \
+                               const float *restrict M, int64_t ms, const float *restrict init,              \
+                               float *restrict z, int64_t zs, int relu, const float *restrict mask,          \
+                               int64_t mr) {                                                                 \
+        v8 acc[R][V];                                                                                          \
+        for (int j = 0; j < V; j++) {                                                                          \
+            const v8 a0 = init ? ld8(init + 8 * j) : (v8){0};                                                  \
+            for (int i = 0; i < R; i++) acc[i][j] = a0;                                                        \
+        }                                                                                                      \
+        for (int64_t t = 0; t < n; t++) {                                                                      \
+            v8 mt[V];                                                                                          \
+            for (int j = 0; j < V; j++) mt[j] = ld8(M + t * ms + 8 * j);                                       \
+            for (int i = 0; i < R; i++) {                                                                      \
+                const float s = x[i * xr + t * xt];                                                            \
+                const v8 sv = {s, s, s, s, s, s, s, s};                                                        \
+                for (int j = 0; j < V; j++) acc[i][j] = acc[i][j] + sv * mt[j];                                \
+            }                                                                                                  \
+        }                                                                                                      \
+        for (int i = 0; i < R; i++)                                                                            \
+            for (int j = 0; j < V; j++) {                                                                      \
+                v8 r = acc[i][j];                                                                              \
+                if (relu) r = keep_positive(r, r);                                                             \
+                if (mask) r = keep_positive(r, ld8(mask + i * mr + 8 * j));                                    \
+                st8(z + i * zs + 8 * j, r);                                                                    \
+            }                                                                                                  \
     }
 
-static inline void axpy_block(float *restrict out, const float *restrict x, int64_t xs, const float *restrict M,
-                              int64_t n, int64_t b) {
-    switch (b) {
-    case 3: AXPY_BODY(3)
-    case 4: AXPY_BODY(4)
-    case 8: AXPY_BODY(8)
-    case 32: AXPY_BODY(32)
-    case 64: AXPY_BODY(64)
-    default:
+DEF_TILE(1, 4)
+DEF_TILE(2, 4)
+DEF_TILE(3, 4)
+DEF_TILE(1, 2)
+DEF_TILE(2, 2)
+DEF_TILE(3, 2)
+DEF_TILE(4, 2)
+DEF_TILE(5, 2)
+DEF_TILE(6, 2)
+DEF_TILE(1, 1)
+DEF_TILE(2, 1)
+DEF_TILE(3, 1)
+DEF_TILE(4, 1)
+DEF_TILE(5, 1)
+DEF_TILE(6, 1)
+DEF_TILE(7, 1)
+DEF_TILE(8, 1)
+
+typedef void (*tile_fn)(const float *, int64_t, int64_t, int64_t, const float *, int64_t, const float *, float *,
+                        int64_t, int, const float *, int64_t);
+static const tile_fn TILES4[] = {tile_1_4, tile_2_4, tile_3_4};
+static const tile_fn TILES2[] = {tile_1_2, tile_2_2, tile_3_2, tile_4_2, tile_5_2, tile_6_2};
+static const tile_fn TILES1[] = {tile_1_1, tile_2_1, tile_3_1, tile_4_1, tile_5_1, tile_6_1, tile_7_1, tile_8_1};
+
+/* The same sums for the last nc < 8 columns (a layer's 3 outputs): rows of M are loaded as 8 lanes
+ * of which the first nc count (lanes are independent: the others never touch them); the rows whose
+ * 8 lanes would run past M's last element are copied, zero-padded, first. R rows a tile. */
+static void tail(const float *restrict x, int64_t xr, int64_t xt, int64_t n, int64_t rows, const float *restrict M,
+                 int64_t ms, int64_t nc, const float *restrict init, float *restrict z, int64_t zs, int relu,
+                 const float *restrict mask, int64_t mr) {
+    enum { R = 8, COPIED = 16 };
+    if (n < 1) { /* an empty sum: init (or 0) */
+        for (int64_t i = 0; i < rows; i++)
+            for (int64_t c = 0; c < nc; c++) {
+                float val = init ? init[c] : 0.0f;
+                if (relu && !(val > 0.0f)) val = 0.0f;
+                if (mask && !(mask[i * mr + c] > 0.0f)) val = 0.0f;
+                z[i * zs + c] = val;
+            }
+        return;
+    }
+    /* rows t < direct can be loaded in place: t ms + 8 <= (n - 1) ms + nc */
+    int64_t last = (n - 1) * ms + nc, direct = last >= 8 ? (last - 8) / ms + 1 : 0;
+    if (direct > n) direct = n;
+    if (n - direct > COPIED) direct = n - COPIED; /* cannot happen for ms >= 1 (8 / ms + 1 <= 9) */
+    float copied[COPIED][8], ini[8] = {0};
+    for (int64_t t = direct; t < n; t++)
+        for (int c = 0; c < 8; c++) copied[t - direct][c] = c < nc ? M[t * ms + c] : 0.0f;
+    if (init)
+        for (int64_t c = 0; c < nc; c++) ini[c] = init[c];
+    const v8 a0 = ld8(ini);
+    for (int64_t i0 = 0; i0 < rows; i0 += R) {
+        const int64_t r = rows - i0 < R ? rows - i0 : R;
+        const float *xi = x + i0 * xr;
+        v8 acc[R];
+        for (int i = 0; i < R; i++) acc[i] = a0;
         for (int64_t t = 0; t < n; t++) {
-            const float xt = x[t * xs];
-            for (int64_t c = 0; c < b; c++) out[c] += xt * M[t * b + c];
+            const v8 mt = t < direct ? ld8(M + t * ms) : ld8(copied[t - direct]);
+            for (int i = 0; i < R; i++) {
+                const float s = i < r ? xi[i * xr + t * xt] : 0.0f;
+                const v8 sv = {s, s, s, s, s, s, s, s};
+                acc[i] = acc[i] + sv * mt;
+            }
+        }
+        for (int64_t i = 0; i < r; i++) {
+            float out[8];
+            st8(out, acc[i]);
+            for (int64_t c = 0; c < nc; c++) {
+                float val = out[c];
+                if (relu && !(val > 0.0f)) val = 0.0f;
+                if (mask && !(mask[(i0 + i) * mr + c] > 0.0f)) val = 0.0f;
+                z[(i0 + i) * zs + c] = val;
+            }
         }
     }
+}
+
+/* z [rows, b] (row stride zs) = init + X M over all rows and the b columns (M [n, b] with row
+ * stride ms; init: b floats or NULL), in tiles of 32, 16 and 8 columns and a scalar tail */
+static void product(const float *x, int64_t xr, int64_t xt, int64_t n, int64_t rows, const float *M, int64_t ms,
+                    const float *init, float *z, int64_t zs, int64_t b, int relu, const float *mask, int64_t mr) {
+    int64_t c0 = 0;
+    while (b - c0 >= 8) {
+        int64_t left = b - c0, V = left >= 32 ? 4 : (left >= 16 ? 2 : 1), R = V == 4 ? 3 : (V == 2 ? 6 : 8);
+        const tile_fn *tiles = V == 4 ? TILES4 : (V == 2 ? TILES2 : TILES1);
+        const float *ini = init ? init + c0 : NULL;
+        const float *mk = mask ? mask + c0 : NULL;
+        for (int64_t i = 0; i < rows; i += R) {
+            int64_t r = rows - i < R ? rows - i : R;
+            tiles[r - 1](x + i * xr, xr, xt, n, M + c0, ms, ini, z + i * zs + c0, zs, relu,
+                         mk ? mk + i * mr : NULL, mr);
+        }
+        c0 += 8 * V;
+    }
+    if (b > c0)
+        tail(x, xr, xt, n, rows, M + c0, ms, b - c0, init ? init + c0 : NULL, z + c0, zs, relu, mask ? mask + c0 : NULL,
+             mr);
 }
 
 /* sum_c p[c] q[c] in eight lanes (vectorised; the lanes are summed in a fixed order) */
@@ -66,21 +193,71 @@ static inline float dot(const float *restrict p, const float *restrict q, int64_
     return s;
 }
 
-typedef struct {
-    float key;
-    int64_t idx;
-} keyed;
+/* out [b, a] = M [a, b] transposed (8 x 8 blocks in vector registers where AVX is there) */
+static void transpose(const float *restrict M, int64_t a, int64_t b, float *restrict out) {
+    int64_t k0 = 0, c0 = 0;
+#ifdef __AVX__
+    for (; k0 + 8 <= a; k0 += 8)
+        for (c0 = 0; c0 + 8 <= b; c0 += 8) {
+            __m256 r[8], t[8];
+            for (int i = 0; i < 8; i++) r[i] = _mm256_loadu_ps(M + (k0 + i) * b + c0);
+            for (int i = 0; i < 8; i += 2) {
+                t[i] = _mm256_unpacklo_ps(r[i], r[i + 1]);
+                t[i + 1] = _mm256_unpackhi_ps(r[i], r[i + 1]);
+            }
+            for (int i = 0; i < 8; i += 4) {
+                r[i] = _mm256_shuffle_ps(t[i], t[i + 2], 0x44);
+                r[i + 1] = _mm256_shuffle_ps(t[i], t[i + 2], 0xEE);
+                r[i + 2] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0x44);
+                r[i + 3] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0xEE);
+            }
+            for (int i = 0; i < 4; i++) {
+                _mm256_storeu_ps(out + (c0 + i) * a + k0, _mm256_permute2f128_ps(r[i], r[i + 4], 0x20));
+                _mm256_storeu_ps(out + (c0 + i + 4) * a + k0, _mm256_permute2f128_ps(r[i], r[i + 4], 0x31));
+            }
+        }
+#endif
+    /* what the blocks left: rows k >= k0 (all columns), and columns c >= c0 of the rows k < k0 */
+    for (int64_t c = 0; c < b; c++)
+        for (int64_t k = c < c0 ? k0 : 0; k < a; k++) out[c * a + k] = M[k * b + c];
+}
 
-static int by_key(const void *p, const void *q) {
-    const keyed *a = p, *b = q;
-    if (a->key != b->key) return a->key < b->key ? -1 : 1;
-    return a->idx < b->idx ? -1 : (a->idx > b->idx);
+/* s + d[0]^2 + d[1]^2 + ... in double, in order (a function of its own: the sum stays in a register) */
+__attribute__((noinline)) static double square_sum(const float *d, int64_t n, double s) {
+    for (int64_t q = 0; q < n; q++) s += (double)d[q] * (double)d[q];
+    return s;
+}
+
+/* order[0..N) = 0..N-1 sorted by (keys[i], i): a stable radix sort of the keys' bits, mapped so
+ * that their unsigned order is the floats' order (the same order as comparing the floats, for keys
+ * that are not NaN or negative zero) */
+static void argsort_keys(const float *keys, int64_t N, uint32_t *bits, uint32_t *bits2, int32_t *order,
+                         int32_t *order2) {
+    for (int64_t i = 0; i < N; i++) {
+        uint32_t u;
+        memcpy(&u, keys + i, sizeof u);
+        bits[i] = (u & 0x80000000u) ? ~u : (u | 0x80000000u);
+        order[i] = (int32_t)i;
+    }
+    for (int shift = 0; shift < 32; shift += 8) {
+        int64_t count[257] = {0};
+        for (int64_t i = 0; i < N; i++) count[((bits[i] >> shift) & 0xffu) + 1]++;
+        for (int d = 0; d < 256; d++) count[d + 1] += count[d];
+        for (int64_t i = 0; i < N; i++) {
+            int64_t at = count[(bits[i] >> shift) & 0xffu]++;
+            bits2[at] = bits[i];
+            order2[at] = order[i];
+        }
+        uint32_t *tb = bits; bits = bits2; bits2 = tb;
+        int32_t *to = order; order = order2; order2 = to;
+    }
+    /* four passes: the sorted keys are back in the caller's first arrays */
 }
 
 int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, float *m, float *v, const float *x,
                     const float *y, int64_t group, int64_t N, int64_t bs, const float *keys, const double *steps,
                     double lr, double beta1, double beta2, const uint8_t *active, float eps, double *loss) {
-    if (L < 1 || L > MAXL || bs < 1 || N < 1) return 1;
+    if (L < 1 || L > MAXL || bs < 1 || N < 1 || N > INT32_MAX) return 1;
     int64_t offw[MAXL], offb[MAXL], pw[MAXL], pb[MAXL]; /* block offsets; a member's offsets in its grad */
     int64_t o = 0, P = 0, width = 0;
     for (int64_t i = 0; i < L; i++) {
@@ -94,7 +271,8 @@ int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, flo
     }
     int64_t d0 = dims[0], dl = dims[L];
     int64_t full = N / bs, rest = N % bs, nb = full + (rest > 0);
-    /* scratch: every layer's input activations (bs x width each), two gradient rows, one gradient */
+    /* scratch: every layer's input activations (bs x width each), two gradient rows, one gradient,
+     * a transposed weight matrix, the sort's arrays */
     float *acts = malloc(sizeof(float) * (size_t)(L * bs * width));
     float *ga = malloc(sizeof(float) * (size_t)(bs * width));
     float *gb = malloc(sizeof(float) * (size_t)(bs * width));
@@ -102,9 +280,11 @@ int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, flo
     float *wt = malloc(sizeof(float) * (size_t)(width * width));
     float *xs = malloc(sizeof(float) * (size_t)(N * d0)), *ys = malloc(sizeof(float) * (size_t)(N * dl));
     float *d = malloc(sizeof(float) * (size_t)(bs * dl));
-    keyed *order = malloc(sizeof(keyed) * (size_t)N);
-    if (!acts || !ga || !gb || !grad || !wt || !xs || !ys || !d || !order) {
-        free(acts); free(ga); free(gb); free(grad); free(wt); free(xs); free(ys); free(d); free(order);
+    uint32_t *kb = malloc(sizeof(uint32_t) * (size_t)(2 * N));
+    int32_t *order = malloc(sizeof(int32_t) * (size_t)(2 * N));
+    if (!acts || !ga || !gb || !grad || !wt || !xs || !ys || !d || !kb || !order) {
+        free(acts); free(ga); free(gb); free(grad); free(wt);
+        free(xs); free(ys); free(d); free(kb); free(order);
         return 2;
     }
     const float a1 = (float)(1.0 - beta1), a2 = (float)(1.0 - beta2);
@@ -115,14 +295,11 @@ int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, flo
         const float b1 = a1, b2 = a2;
         const int64_t blk = group > 0 ? e / group : 0;
         const float *xe = x + blk * N * d0, *ye = y + blk * N * dl;
+        argsort_keys(keys + e * N, N, kb, kb + N, order, order + N);
         for (int64_t i = 0; i < N; i++) {
-            order[i].key = keys[e * N + i];
-            order[i].idx = i;
-        }
-        qsort(order, (size_t)N, sizeof(keyed), by_key);
-        for (int64_t i = 0; i < N; i++) {
-            memcpy(xs + i * d0, xe + order[i].idx * d0, sizeof(float) * (size_t)d0);
-            memcpy(ys + i * dl, ye + order[i].idx * dl, sizeof(float) * (size_t)dl);
+            const float *xr = xe + (int64_t)order[i] * d0, *yr = ye + (int64_t)order[i] * dl;
+            for (int64_t c = 0; c < d0; c++) xs[i * d0 + c] = xr[c];
+            for (int64_t c = 0; c < dl; c++) ys[i * dl + c] = yr[c];
         }
         double sq = 0.0;
         for (int64_t j = 0; j < nb; j++) {
@@ -137,14 +314,7 @@ int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, flo
                 const float *W = theta + offw[i] + e * a * b, *bias = theta + offb[i] + e * b;
                 const float *h = acts + i * bs * width;
                 float *z = i + 1 < L ? acts + (i + 1) * bs * width : ga;
-                for (int64_t r = 0; r < rows; r++) {
-                    float *zr = z + r * b;
-                    const float *hr = h + r * a;
-                    for (int64_t c = 0; c < b; c++) zr[c] = bias[c];
-                    axpy_block(zr, hr, 1, W, a, b);
-                    if (i + 1 < L)
-                        for (int64_t c = 0; c < b; c++) zr[c] = zr[c] > 0.0f ? zr[c] : 0.0f;
-                }
+                product(h, a, 1, a, rows, W, b, bias, z, b, b, i + 1 < L, NULL, 0);
             }
             /* residual d = out - y, and the loss gradient g = scale * d (in ga) */
             for (int64_t q = 0; q < rows * dl; q++) {
@@ -152,35 +322,28 @@ int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, flo
                 d[q] = r_;
                 ga[q] = r_ * scale;
             }
-            for (int64_t q = 0; q < rows * dl; q++) sq += (double)d[q] * (double)d[q];
+            sq = square_sum(d, rows * dl, sq);
             /* backward, last layer first: g (rows x b) in ga */
             for (int64_t i = L - 1; i >= 0; i--) {
                 int64_t a = dims[i], b = dims[i + 1];
                 const float *W = theta + offw[i] + e * a * b;
                 const float *h = acts + i * bs * width;
                 float *gW = grad + pw[i], *gB = grad + pb[i];
-                memset(gW, 0, sizeof(float) * (size_t)(a * b));
                 memset(gB, 0, sizeof(float) * (size_t)b);
                 for (int64_t r = 0; r < rows; r++)
                     for (int64_t c = 0; c < b; c++) gB[c] += ga[r * b + c];
-                for (int64_t k = 0; k < a; k++) axpy_block(gW + k * b, h + k, a, ga, rows, b); /* h^T g */
+                /* h^T g: rows of gW are the inputs k, the sum runs over the batch's rows */
+                product(h, 1, a, rows, a, ga, b, NULL, gW, b, b, 0, NULL, 0);
                 if (i == 0) break;
                 /* the gradient of the input, through the ReLU: g W^T as dot products for a few rows,
-                 * else as axpys over W transposed [b, a] (the transpose pays off from 4 rows) */
+                 * else as products with W transposed [b, a] (the transpose pays off from 4 rows) */
                 if (rows < 4) {
                     for (int64_t r = 0; r < rows; r++)
                         for (int64_t k = 0; k < a; k++)
                             gb[r * a + k] = h[r * a + k] > 0.0f ? dot(ga + r * b, W + k * b, b) : 0.0f;
                 } else {
-                    for (int64_t k = 0; k < a; k++)
-                        for (int64_t c = 0; c < b; c++) wt[c * a + k] = W[k * b + c];
-                    for (int64_t r = 0; r < rows; r++) {
-                        const float *hr = h + r * a;
-                        float *out = gb + r * a;
-                        for (int64_t k = 0; k < a; k++) out[k] = 0.0f;
-                        axpy_block(out, ga + r * b, 1, wt, b, a);
-                        for (int64_t k = 0; k < a; k++) out[k] = hr[k] > 0.0f ? out[k] : 0.0f;
-                    }
+                    transpose(W, a, b, wt);
+                    product(ga, b, 1, b, rows, wt, a, NULL, gb, a, a, 0, h, a);
                 }
                 float *t = ga; ga = gb; gb = t;
             }
@@ -207,6 +370,64 @@ int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, flo
         loss[e] = sq / (double)(N * dl);
     }
     _mm_setcsr(csr);
-    free(acts); free(ga); free(gb); free(grad); free(wt); free(xs); free(ys); free(d); free(order); /* ga and gb may have swapped: both still owned */
+    /* ga and gb may have swapped: both still owned */
+    free(acts); free(ga); free(gb); free(grad); free(wt);
+    free(xs); free(ys); free(d); free(kb); free(order);
+    return 0;
+}
+
+/* The ensemble's prediction for x [N, dims[0]]: mean[n, c] = (sum_e out_e[n, c]) / E (members in
+ * increasing order) and std[n, c] = sqrt(sum_e (out_e[n, c] - mean[n, c])^2 / E) (the population
+ * spread), out_e member e's output, all in float32; rows go through in blocks that stay in the
+ * cache, every member's layers one after the other. */
+int auv_fused_predict(int64_t E, int64_t L, const int64_t *dims, const float *theta, const float *x, int64_t N,
+                      float *mean, float *std) {
+    if (L < 1 || L > MAXL || E < 1 || N < 0) return 1;
+    enum { BLOCK = 64 };
+    int64_t offw[MAXL], offb[MAXL], o = 0, width = 0;
+    for (int64_t i = 0; i < L; i++) {
+        int64_t a = dims[i], b = dims[i + 1];
+        offw[i] = o; o += E * a * b;
+        offb[i] = o; o += E * b;
+        if (a > width) width = a;
+        if (b > width) width = b;
+    }
+    const int64_t dl = dims[L], d0 = dims[0];
+    float *h1 = malloc(sizeof(float) * (size_t)(BLOCK * width)), *h2 = malloc(sizeof(float) * (size_t)(BLOCK * width));
+    float *outs = malloc(sizeof(float) * (size_t)(E * BLOCK * dl));
+    if (!h1 || !h2 || !outs) {
+        free(h1); free(h2); free(outs);
+        return 2;
+    }
+    unsigned int csr = _mm_getcsr();
+    _mm_setcsr(csr | 0x8040);
+    const float inv = 1.0f / (float)E;
+    for (int64_t n0 = 0; n0 < N; n0 += BLOCK) {
+        int64_t rows = N - n0 < BLOCK ? N - n0 : BLOCK;
+        for (int64_t e = 0; e < E; e++) {
+            const float *h = x + n0 * d0;
+            for (int64_t i = 0; i < L; i++) {
+                int64_t a = dims[i], b = dims[i + 1];
+                float *z = i + 1 < L ? (h == h1 ? h2 : h1) : outs + e * BLOCK * dl;
+                product(h, a, 1, a, rows, theta + offw[i] + e * a * b, b, theta + offb[i] + e * b, z, b, b, i + 1 < L,
+                        NULL, 0);
+                h = z;
+            }
+        }
+        for (int64_t q = 0; q < rows * dl; q++) {
+            float s = 0.0f;
+            for (int64_t e = 0; e < E; e++) s += outs[e * BLOCK * dl + q];
+            const float mu = s * inv;
+            float s2 = 0.0f;
+            for (int64_t e = 0; e < E; e++) {
+                const float dv = outs[e * BLOCK * dl + q] - mu;
+                s2 += dv * dv;
+            }
+            mean[n0 * dl + q] = mu;
+            std[n0 * dl + q] = sqrtf(s2 * inv);
+        }
+    }
+    _mm_setcsr(csr);
+    free(h1); free(h2); free(outs);
     return 0;
 }

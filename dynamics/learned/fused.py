@@ -22,11 +22,12 @@ import subprocess
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import torch
 
 ENGINES = ("torch", "fused")
 _SOURCE = Path(__file__).with_name("_fused.c")
-_FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fPIC", "-shared", "-std=c11")
+_FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-ffp-contract=off", "-fPIC", "-shared", "-std=c11")
 _lib: ctypes.CDLL | None = None
 
 
@@ -85,6 +86,8 @@ def load() -> ctypes.CDLL:
     f32 = ctypes.c_float
     lib.auv_fused_epoch.argtypes = [i64, i64, p, p, p, p, p, p, i64, i64, i64, p, p, f64, f64, f64, p, f32, p]
     lib.auv_fused_epoch.restype = ctypes.c_int
+    lib.auv_fused_predict.argtypes = [i64, i64, p, p, p, i64, p, p]
+    lib.auv_fused_predict.restype = ctypes.c_int
     _lib = lib
     return lib
 
@@ -161,3 +164,23 @@ def epoch(
     if rc != 0:
         raise RuntimeError(f"fused epoch failed (code {rc})")
     return loss
+
+
+def predict(dims: list[int], members: int, theta: torch.Tensor, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ensemble's mean and population std over its ``members`` dense ReLU MLPs of layer sizes
+    ``dims`` (flat parameter-major theta [members * P]) for the rows x [N, in]: two float32 arrays
+    [N, out], in the units the nets compute in."""
+    lib = load()
+    xc = np.ascontiguousarray(x, dtype=np.float32)
+    if xc.ndim != 2 or xc.shape[1] != dims[0]:
+        raise ValueError(f"fused predict: x must be [N, {dims[0]}], got {list(xc.shape)}")
+    n, d_out = xc.shape[0], dims[-1]
+    mean = np.empty((n, d_out), dtype=np.float32)
+    std = np.empty((n, d_out), dtype=np.float32)
+    dims_a = np.asarray(dims, dtype=np.int64)
+    rc = lib.auv_fused_predict(
+        members, len(dims) - 1, dims_a.ctypes.data, _ptr(theta), xc.ctypes.data, n, mean.ctypes.data, std.ctypes.data
+    )
+    if rc != 0:
+        raise RuntimeError(f"fused predict failed (code {rc})")
+    return mean, std

@@ -240,6 +240,8 @@ class _NetModel:
     # set of thousands of rows can go through in slices that stay in the cache; the stochastic models'
     # passes would draw their masks and weights differently sliced, so they keep one pass
     rows_per_pass: int | None = None
+    # whether predict goes through the fused engine's C forward (a dense ensemble on --engine fused)
+    _fused_predict: bool = False
 
     def _copies(self, X: np.ndarray) -> torch.Tensor:
         if self.x_scaler is None:
@@ -265,6 +267,14 @@ class _NetModel:
 
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(mean [N, d_out], std [N, d_out]) over the members / passes (population std), original units."""
+        if self._fused_predict:  # one C call (dynamics/learned/fused.py), no torch kernels
+            if self.x_scaler is None:
+                raise RuntimeError("the model has not been fitted yet")
+            X = self._check(X, "X", self.d_in)
+            xn = (X - self.x_scaler.mean) / self.x_scaler.std
+            dims = [self.d_in, *self.stack.spec.hidden, self.d_out]
+            mean32, std32 = fused.predict(dims, self.train_copies, self.trainer.theta, xn)
+            return mean32 * self._y.std + self._y.mean, std32 * self._y.std
         with torch.inference_mode():
             out = self._copies(X)
             # (torch.std_mean over the leading axis is ~30x slower for a test set of thousands of rows)
@@ -324,6 +334,7 @@ class EnsembleModel(_NetModel):
     def __init__(self, d_in: int, d_out: int, config: ModelConfig | None = None, seed: int = 0) -> None:
         self.train_copies = (config or ModelConfig()).members
         super().__init__(d_in, d_out, config, seed)
+        self._fused_predict = self.config.engine == "fused" and self.stack.dense
 
     def _make_stack(self) -> MLPStack:
         return stack_from(self.d_in, self.d_out, self.config.hidden)
