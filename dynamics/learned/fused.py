@@ -106,6 +106,62 @@ def _ptr(t: torch.Tensor, dtype: torch.dtype = torch.float32) -> int:
     return t.data_ptr()
 
 
+class Epochs:
+    """The fused epoch bound to one fit's buffers: the pointers, sizes and rates are converted once,
+    each call passes only the epoch's shuffle draws and which members train (the buffers must stay
+    where they are, and are updated in place). Arguments as :func:`epoch`'s."""
+
+    def __init__(
+        self,
+        dims: list[int],
+        members: int,
+        theta: torch.Tensor,
+        m: torch.Tensor,
+        v: torch.Tensor,
+        x: torch.Tensor,
+        y: torch.Tensor,
+        bs: int,
+        steps: torch.Tensor,
+        lr: float,
+        betas: tuple[float, float],
+        eps: float,
+        group: int | None = None,
+    ) -> None:
+        self.lib = load()
+        n = x.shape[-2]
+        blocks = 0 if x.ndim == 2 else (int(group) if group is not None else 1)
+        if blocks and x.shape[0] * blocks != members:
+            raise ValueError(f"fused epoch: {x.shape[0]} data blocks for {members} members in groups of {blocks}")
+        if steps.shape != (members,):
+            raise ValueError(f"fused epoch: steps [{members}] expected")
+        self.members, self.n = members, n
+        self._keep = (theta, m, v, x, y, steps)  # the buffers the pointers point into stay alive
+        self._dims = np.asarray(dims, dtype=np.int64)
+        self.loss = np.zeros(members, dtype=np.float64)
+        self.active = np.zeros(members, dtype=np.uint8)
+        self._head = (members, len(dims) - 1, self._dims.ctypes.data, _ptr(theta), _ptr(m), _ptr(v), _ptr(x), _ptr(y))
+        self._mid = (blocks, n, int(bs))
+        self._steps = _ptr(steps, torch.float64)
+        self._rates = (float(lr), float(betas[0]), float(betas[1]))
+        self._active_ptr, self._eps, self._loss_ptr = self.active.ctypes.data, float(eps), self.loss.ctypes.data
+
+    def __call__(self, keys: torch.Tensor, active: np.ndarray | torch.Tensor) -> np.ndarray:
+        """One epoch: keys [members, n] float32 (see :func:`epoch`), active [members] (truthy: trains).
+        Returns each member's epoch loss, [members] float64 (a buffer reused by the next call)."""
+        if keys.shape != (self.members, self.n):
+            raise ValueError(f"fused epoch: keys [{self.members}, {self.n}] expected, got {tuple(keys.shape)}")
+        if isinstance(active, torch.Tensor):
+            active = active.numpy()
+        self.active[:] = active != 0
+        self.loss[:] = 0.0
+        rc = self.lib.auv_fused_epoch(
+            *self._head, *self._mid, _ptr(keys), self._steps, *self._rates, self._active_ptr, self._eps, self._loss_ptr
+        )
+        if rc != 0:
+            raise RuntimeError(f"fused epoch failed (code {rc})")
+        return self.loss
+
+
 def epoch(
     dims: list[int],
     members: int,
@@ -130,40 +186,10 @@ def epoch(
     whose argsort is Trainer._fit's shuffle); steps [E] float64: each member's Adam step count
     before the epoch (not updated here); active [E] bool: the members to train. Returns each
     member's mean squared residual over the epoch, [E] float64 (the early-stopping loss)."""
-    lib = load()
-    n = x.shape[-2]
-    blocks = 0 if x.ndim == 2 else (int(group) if group is not None else 1)
-    if blocks and x.shape[0] * blocks != members:
-        raise ValueError(f"fused epoch: {x.shape[0]} data blocks for {members} members in groups of {blocks}")
-    if keys.shape != (members, n) or steps.shape != (members,) or active.shape != (members,):
-        raise ValueError(f"fused epoch: keys [{members}, {n}], steps and active [{members}] expected")
-    dims_t = torch.tensor(dims, dtype=torch.int64)
-    act = active.to(torch.uint8).contiguous()
-    loss = torch.zeros(members, dtype=torch.float64)
-    rc = lib.auv_fused_epoch(
-        members,
-        len(dims) - 1,
-        dims_t.data_ptr(),
-        _ptr(theta),
-        _ptr(m),
-        _ptr(v),
-        _ptr(x),
-        _ptr(y),
-        blocks,
-        n,
-        bs,
-        _ptr(keys),
-        _ptr(steps, torch.float64),
-        float(lr),
-        float(betas[0]),
-        float(betas[1]),
-        _ptr(act, torch.uint8),
-        float(eps),
-        loss.data_ptr(),
-    )
-    if rc != 0:
-        raise RuntimeError(f"fused epoch failed (code {rc})")
-    return loss
+    if active.shape != (members,):
+        raise ValueError(f"fused epoch: keys [{members}, {x.shape[-2]}], steps and active [{members}] expected")
+    run = Epochs(dims, members, theta, m, v, x, y, bs, steps, lr, betas, eps, group)
+    return torch.from_numpy(run(keys, active.to(torch.uint8)).copy())
 
 
 def predict(dims: list[int], members: int, theta: torch.Tensor, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -242,13 +242,13 @@ class Trainer:
         use_fused = self.engine == "fused" and stack.dense and anchor is None
         dims = [d_in, *stack.spec.hidden, d_out]
         xc, yc = (x.float().contiguous(), y.float().contiguous()) if use_fused else (x, y)
+        betas = (self.beta1, self.beta2)
+        run = fused.Epochs(dims, e, theta, m, v, xc, yc, bs, self.steps, self.lr, betas, eps) if use_fused else None
         for epoch in range(max_epochs):
-            if use_fused:  # the epoch, its shuffle and its loss in one call (the same draws as below)
+            if run is not None:  # the epoch, its shuffle and its loss in one call (the same draws as below)
                 keys = torch.rand(e, n, generator=self.gen)
-                betas = (self.beta1, self.beta2)
-                loss = fused.epoch(dims, e, theta, m, v, xc, yc, bs, keys, self.steps, self.lr, betas, active > 0, eps)
+                epoch_loss = run(keys, active).tolist()
                 self.steps += n_batches * active
-                epoch_loss = loss.tolist()
             else:
                 if changed:  # moment rates, zero for frozen members
                     a1 = self._per_element((1 - self.beta1) * active.float())
@@ -474,6 +474,7 @@ class SharedFits:
         self.perms = torch.zeros(K, self.e, self.n, dtype=torch.long)
         self.fits: dict[int, _Fit] = {}
         self._keys: torch.Tensor | None = None  # the fused engine's shuffle draws [K * E, n]
+        self._run: fused.Epochs | None = None  # the fused epoch, bound to the shared buffers
 
     @property
     def busy(self) -> bool:
@@ -563,14 +564,15 @@ class SharedFits:
         for k in order:
             self._keys[k * e : (k + 1) * e] = torch.rand(e, self.n, generator=self.trainers[k].gen)
             active[k * e : (k + 1) * e] = torch.tensor(self.fits[k].running)
-        t0 = self.trainers[0]
-        dims = [t0.stack.spec.n_in, *t0.stack.spec.hidden, t0.stack.spec.n_out]
-        theta, m, v = home.flat["theta"], home.flat["m"], home.flat["v"]
-        betas = (Trainer.beta1, Trainer.beta2)
-        loss = fused.epoch(
-            dims, len(active), theta, m, v, self.X, self.Y, self.bs, self._keys, home.steps, t0.lr, betas, active,
-            t0.eps, group=e,
-        ).tolist()  # fmt: skip
+        if self._run is None:  # the shared buffers stay where they are: bound once
+            t0 = self.trainers[0]
+            dims = [t0.stack.spec.n_in, *t0.stack.spec.hidden, t0.stack.spec.n_out]
+            theta, m, v = home.flat["theta"], home.flat["m"], home.flat["v"]
+            betas = (Trainer.beta1, Trainer.beta2)
+            self._run = fused.Epochs(
+                dims, len(active), theta, m, v, self.X, self.Y, self.bs, home.steps, t0.lr, betas, t0.eps, group=e
+            )
+        loss = self._run(self._keys, active).tolist()
         home.steps[active] += self.n_batches
         members = [(k, j) for k in order for j in range(e) if self.fits[k].running[j]]
         return self._end_epoch(order, members, [loss[k * e + j] for k, j in members])
