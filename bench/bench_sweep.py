@@ -1,6 +1,6 @@
 """A replay sweep several ways in one run: every run alone (the per-run path, ``auv replay --batch 1``),
-runs of one model configuration stepped together (the batched engine, the default), and the same
-batches trained by the fused C epoch (``--engine fused``; ``fused-per-run``: that engine, runs alone).
+runs of one model configuration stepped together (the batched engine, the default), and the fused
+engine (``--engine fused``: each retrain one compiled C call; its runs always go alone).
 
     python bench/bench_sweep.py --data ../shared/data/dagon_dataset.csv [--strategies all]
         [--seeds 0,1,2] [--limit 500] [--workers 2] [--paths per-run,batched,fused] [--reverse]
@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--limit", type=int, default=500, help="stream points per run (0: the whole stream)")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--paths", default="per-run,batched", help="of per-run, batched, fused, fused-per-run")
+    ap.add_argument("--paths", default="per-run,batched", help="of per-run, batched, fused")
     ap.add_argument("--reverse", action="store_true", help="run the paths in the opposite order")
     ap.add_argument("--out", default="runs/bench/sweep.json")
     args = ap.parse_args(argv)
@@ -50,7 +50,6 @@ def main(argv=None) -> int:
         limit=args.limit or None,
     )
     known = {"per-run": ("torch", 1), "batched": ("torch", None), "fused": ("fused", None)}
-    known["fused-per-run"] = ("fused", 1)
     paths = [x for x in args.paths.split(",") if x]
     if "per-run" not in paths or any(x not in known for x in paths):
         raise SystemExit(f"--paths: per-run and any of {', '.join(known)}, got {args.paths!r}")

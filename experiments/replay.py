@@ -116,8 +116,10 @@ def execute(spec: RunSpec, report: Callable[[int, int], None] | None = None) -> 
 
 def batch_key(spec: RunSpec) -> tuple | None:
     """What runs must share to be stepped together over one stream (None: it runs alone): the
-    ensemble's streaming runs of one model configuration on one stream."""
-    if spec.uq != "ensemble":
+    ensemble's streaming runs of one model configuration on one stream. Runs on the fused engine go
+    alone: each of their fits is one C call, which stepping runs together epoch by epoch would cut
+    into one call per epoch (tests/test_fused.py: a run's bits are the same either way)."""
+    if spec.uq != "ensemble" or spec.model.get("engine", "torch") == "fused":
         return None
     model = tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in sorted(spec.model.items()))
     stream = (spec.buffer, spec.data, spec.data_sha256, spec.split, spec.eval_split, spec.limit, spec.scaling)
@@ -160,8 +162,8 @@ def write_result(out: Path, spec: RunSpec, result: RunResult) -> Path:
 EXPECTED_COST = {
     "fifo": 1.0,
     "firo": 1.0,
-    "greedy": 0.97,
-    "offline": 0.9,
+    "greedy": 0.6,  # its 8-unit net trains faster than the others' 32x32
+    "offline": 1.0,
     "threshold": 0.3,
     "riro": 0.25,
     "adaptive-threshold": 0.25,

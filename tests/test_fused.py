@@ -74,6 +74,57 @@ def test_the_fused_prediction_is_the_torch_engines_to_float32_rounding(hidden):
 
 
 @needs_cc
+def test_the_c_twister_draws_torch_rand_and_leaves_the_generator_where_torch_would():
+    g, ref = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    torch.rand(37, generator=g), torch.rand(37, generator=ref)  # somewhere inside the state's 624 words
+    tw = fused.Twister(g)
+    got = tw.uniform(7003)  # past several refills of the state
+    tw.put_back()
+    np.testing.assert_array_equal(got, torch.rand(7003, generator=ref).numpy())
+    assert torch.equal(torch.rand(10, 100, generator=g), torch.rand(10, 100, generator=ref))
+
+
+WHOLE = [((32, 32), 16, 1e-2, 2), ((8,), 16, 1e-2, 3), ((16, 16), 1, 1e-2, 5)]
+
+
+@needs_cc
+@pytest.mark.parametrize("hidden,bs,lr,patience", WHOLE)
+def test_a_whole_fit_in_one_call_is_the_epoch_loops_bits(hidden, bs, lr, patience):
+    """Trainer.fit on the fused engine runs its epochs, shuffles and early stopping in one C call; with
+    an on_epoch hook it loops over epochs in Python. Warm fits give the same bits either way, the
+    generator included."""
+    stack = stack_from(6, 3, hidden)
+    whole, loop = (Trainer(stack, 6, torch.Generator().manual_seed(2), lr, engine="fused") for _ in range(2))
+    g = torch.Generator().manual_seed(0)
+    apart = False  # members stopped at different epochs (some before the cap) in some fit
+    for _ in range(4):
+        x = torch.randn(100, 6, generator=g)
+        y = torch.randn(100, 3, generator=g) * 0.3 + x[:, :3]
+        rw = whole.fit(x, y, batch_size=bs, max_epochs=60, patience=patience)
+        rl = loop.fit(x, y, batch_size=bs, max_epochs=60, patience=patience, on_epoch=lambda k: None)
+        assert rw.epochs.tolist() == rl.epochs.tolist()
+        apart |= len(set(rw.epochs.tolist())) > 1
+        np.testing.assert_array_equal(rw.loss, rl.loss)
+        for a, b in zip((whole.theta, whole.m, whole.v, whole.steps), (loop.theta, loop.m, loop.v, loop.steps)):
+            assert torch.equal(a, b)
+        assert torch.equal(whole.gen.get_state(), loop.gen.get_state())
+    assert apart
+
+
+@needs_cc
+def test_a_whole_fit_rolls_back_a_diverging_member_like_the_loop():
+    stack = stack_from(6, 3, (8,))
+    whole, loop = (Trainer(stack, 3, torch.Generator().manual_seed(2), 1e-2, engine="fused") for _ in range(2))
+    x, y = torch.randn(20, 6), torch.randn(20, 3)
+    y[3, 0] = float("inf")  # every member meets it in its first epoch
+    rw = whole.fit(x, y, batch_size=5, max_epochs=10, patience=3)
+    rl = loop.fit(x, y, batch_size=5, max_epochs=10, patience=3, on_epoch=lambda k: None)
+    assert rw.rollbacks == rl.rollbacks == 3 and rw.epochs.tolist() == rl.epochs.tolist() == [1, 1, 1]
+    assert torch.equal(whole.theta, loop.theta) and torch.equal(whole.steps, loop.steps)
+    assert torch.isfinite(whole.theta).all()
+
+
+@needs_cc
 def test_warm_fits_with_early_stopping_stay_together():
     """Warm-started fits whose members stop at different epochs: each member stops where the torch
     engine's does and the weights stay within float32 noise of each other."""

@@ -376,6 +376,95 @@ int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, flo
     return 0;
 }
 
+/* -- a whole fit: the epochs, their shuffles and Keras's early stopping in one call ------------------
+ * The shuffle draws are torch.rand's on the CPU: the trainer's generator is a 32-bit Mersenne twister
+ * (at::mt19937, state as torch.Generator.get_state() holds it) and a float32 uniform draw is
+ * (next() & (2^24 - 1)) 2^-24, one per element of the [E, N] draw in row-major order. The caller
+ * passes the generator's state in and writes it back after, so the generator ends where torch's own
+ * loop would leave it. */
+typedef struct {
+    uint32_t *state; /* [624] */
+    int32_t left;
+    uint64_t next;
+} twister;
+
+static inline uint32_t twist(uint32_t u, uint32_t v) {
+    return (((u & 0x80000000u) | (v & 0x7fffffffu)) >> 1) ^ ((v & 1u) ? 0x9908b0dfu : 0u);
+}
+
+static uint32_t mt_next(twister *g) {
+    enum { MT_N = 624, MT_M = 397 };
+    if (--g->left == 0) {
+        uint32_t *p = g->state;
+        g->left = MT_N;
+        g->next = 0;
+        for (int j = MT_N - MT_M + 1; --j; p++) *p = p[MT_M] ^ twist(p[0], p[1]);
+        for (int j = MT_M; --j; p++) *p = p[MT_M - MT_N] ^ twist(p[0], p[1]);
+        *p = p[MT_M - MT_N] ^ twist(p[0], g->state[0]);
+    }
+    uint32_t y = g->state[g->next++];
+    y ^= (y >> 11);
+    y ^= (y << 7) & 0x9d2c5680u;
+    y ^= (y << 15) & 0xefc60000u;
+    y ^= (y >> 18);
+    return y;
+}
+
+/* n draws of torch.rand (float32) */
+int auv_mt_uniform(uint32_t *state, int32_t *left, uint64_t *next, int64_t n, float *out) {
+    twister g = {state, *left, *next};
+    for (int64_t i = 0; i < n; i++) out[i] = (float)((double)(mt_next(&g) & 0xffffffu) * (1.0 / 16777216.0));
+    *left = g.left;
+    *next = g.next;
+    return 0;
+}
+
+/* Up to max_epochs epochs (auv_fused_epoch's arguments, keys drawn here) with early stopping per
+ * member, exactly Trainer._fit's loop: after each epoch every running member counts the epoch, a
+ * non-finite loss marks it diverged[e] = 1 and stops it (the caller rolls it back), a loss below its
+ * best resets its wait, else the wait grows and it stops at ``patience``; the fit ends when no
+ * member runs. steps[e] grows by the epoch's batches for the members that trained. best, wait,
+ * epochs, last_loss, running: the early-stopping state, in and out. Returns 0, or the epoch's error. */
+int auv_fused_fit(int64_t E, int64_t L, const int64_t *dims, float *theta, float *m, float *v, const float *x,
+                  const float *y, int64_t group, int64_t N, int64_t bs, double *steps, double lr, double beta1,
+                  double beta2, float eps, int64_t max_epochs, int64_t patience, uint32_t *mt_state, int32_t *mt_left,
+                  uint64_t *mt_next_index, double *best, int64_t *wait, int64_t *epochs, double *last_loss,
+                  uint8_t *running, uint8_t *diverged, float *keys, double *loss) {
+    twister g = {mt_state, *mt_left, *mt_next_index};
+    const int64_t nb = N / bs + (N % bs > 0);
+    int rc = 0;
+    for (int64_t ep = 0; ep < max_epochs; ep++) {
+        for (int64_t q = 0; q < E * N; q++) keys[q] = (float)((double)(mt_next(&g) & 0xffffffu) * (1.0 / 16777216.0));
+        rc = auv_fused_epoch(E, L, dims, theta, m, v, x, y, group, N, bs, keys, steps, lr, beta1, beta2, running, eps,
+                             loss);
+        if (rc != 0) break;
+        int any = 0;
+        for (int64_t e = 0; e < E; e++) {
+            if (!running[e]) continue;
+            steps[e] += (double)nb;
+            epochs[e] += 1;
+            const double l = loss[e];
+            if (!isfinite(l)) { /* loss[e] keeps the value (inactive members' entries are not written) */
+                diverged[e] = 1;
+                running[e] = 0;
+            } else if (l < best[e]) {
+                best[e] = l;
+                wait[e] = 0;
+                last_loss[e] = l;
+            } else {
+                wait[e] += 1;
+                last_loss[e] = l;
+                if (wait[e] >= patience) running[e] = 0;
+            }
+            any |= running[e];
+        }
+        if (!any) break;
+    }
+    *mt_left = g.left;
+    *mt_next_index = g.next;
+    return rc;
+}
+
 /* The ensemble's prediction for x [N, dims[0]]: mean[n, c] = (sum_e out_e[n, c]) / E (members in
  * increasing order) and std[n, c] = sqrt(sum_e (out_e[n, c] - mean[n, c])^2 / E) (the population
  * spread), out_e member e's output, all in float32; rows go through in blocks that stay in the

@@ -88,6 +88,11 @@ def load() -> ctypes.CDLL:
     lib.auv_fused_epoch.restype = ctypes.c_int
     lib.auv_fused_predict.argtypes = [i64, i64, p, p, p, i64, p, p]
     lib.auv_fused_predict.restype = ctypes.c_int
+    lib.auv_fused_fit.argtypes = [i64, i64, p, p, p, p, p, p, i64, i64, i64, p, f64, f64, f64, f32, i64, i64]
+    lib.auv_fused_fit.argtypes += [p] * 11
+    lib.auv_fused_fit.restype = ctypes.c_int
+    lib.auv_mt_uniform.argtypes = [p, p, p, i64, p]
+    lib.auv_mt_uniform.restype = ctypes.c_int
     _lib = lib
     return lib
 
@@ -160,6 +165,67 @@ class Epochs:
         if rc != 0:
             raise RuntimeError(f"fused epoch failed (code {rc})")
         return self.loss
+
+
+# torch.Generator.get_state() of a CPU generator: the seed (8 bytes), left (int32), seeded (int32),
+# next (uint64), then the 624 words of the Mersenne twister, one per uint64, then the normal sampler's
+# cache (untouched here)
+_MT_LEFT, _MT_NEXT, _MT_STATE, _MT_N = slice(8, 12), slice(16, 24), slice(24, 24 + 624 * 8), 624
+
+
+class Twister:
+    """A torch CPU generator's Mersenne twister, taken out to draw in C and put back after: the
+    generator then stands where torch.rand's own draws would have left it."""
+
+    def __init__(self, gen: torch.Generator) -> None:
+        self.gen = gen
+        self.raw = gen.get_state().numpy().copy()
+        if len(self.raw) < _MT_STATE.stop:
+            raise ValueError(f"fused engine: unexpected generator state of {len(self.raw)} bytes")
+        self.state = self.raw[_MT_STATE].view(np.uint64).astype(np.uint32)
+        self.left = np.frombuffer(self.raw[_MT_LEFT].tobytes(), dtype=np.int32).copy()
+        self.next = np.frombuffer(self.raw[_MT_NEXT].tobytes(), dtype=np.uint64).copy()
+
+    def uniform(self, n: int) -> np.ndarray:
+        """n float32 draws, as torch.rand(n, generator=gen) gives them (for tests)."""
+        out = np.empty(n, dtype=np.float32)
+        load().auv_mt_uniform(self.state.ctypes.data, self.left.ctypes.data, self.next.ctypes.data, n, out.ctypes.data)
+        return out
+
+    def put_back(self) -> None:
+        self.raw[_MT_STATE] = self.state.astype(np.uint64).view(np.uint8)
+        self.raw[_MT_LEFT] = self.left.view(np.uint8)
+        self.raw[_MT_NEXT] = self.next.view(np.uint8)
+        self.gen.set_state(torch.from_numpy(self.raw))
+
+
+def fit(
+    run: Epochs, gen: torch.Generator, max_epochs: int, patience: int, running: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A whole fit of the members ``running`` (bool [E]) in one call: the epochs of ``run`` (its
+    buffers, in place) with their shuffles drawn from ``gen`` as torch.rand would, until Keras's
+    early stopping (patience ``patience``) has stopped every member or ``max_epochs`` are done.
+    Returns (epochs [E] int64, last loss [E] float64, diverged [E] bool, each diverged member's
+    loss [E] float64): the members that diverged are frozen from that epoch and the caller rolls
+    them back; the generator ends as after the same torch.rand calls."""
+    e, n = run.members, run.n
+    tw = Twister(gen)
+    best = np.full(e, np.inf)
+    wait = np.zeros(e, dtype=np.int64)
+    epochs = np.zeros(e, dtype=np.int64)
+    last = np.full(e, np.nan)
+    run_mask = np.asarray(running, dtype=np.uint8).copy()
+    diverged = np.zeros(e, dtype=np.uint8)
+    keys = np.empty(e * n, dtype=np.float32)
+    run.loss[:] = 0.0
+    ptrs = [a.ctypes.data for a in (tw.state, tw.left, tw.next, best, wait, epochs, last, run_mask, diverged, keys)]
+    rc = run.lib.auv_fused_fit(
+        *run._head, *run._mid, run._steps, *run._rates, run._eps, int(max_epochs), int(patience), *ptrs, run._loss_ptr
+    )
+    tw.put_back()
+    if rc != 0:
+        raise RuntimeError(f"fused fit failed (code {rc})")
+    return epochs, last, diverged.astype(bool), run.loss.copy()
 
 
 def epoch(

@@ -244,6 +244,11 @@ class Trainer:
         xc, yc = (x.float().contiguous(), y.float().contiguous()) if use_fused else (x, y)
         betas = (self.beta1, self.beta2)
         run = fused.Epochs(dims, e, theta, m, v, xc, yc, bs, self.steps, self.lr, betas, eps) if use_fused else None
+        if run is not None and on_epoch is None:  # the whole fit in one call: the loop below, in C
+            epochs, last_loss, diverged, losses = fused.fit(run, self.gen, max_epochs, patience, active > 0)
+            for i in np.flatnonzero(diverged):
+                rollbacks += self._roll_back(int(i), saved, float(losses[i]))
+            max_epochs = 0  # nothing left for the loop
         for epoch in range(max_epochs):
             if run is not None:  # the epoch, its shuffle and its loss in one call (the same draws as below)
                 keys = torch.rand(e, n, generator=self.gen)
