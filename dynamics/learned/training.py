@@ -245,9 +245,9 @@ class Trainer:
         betas = (self.beta1, self.beta2)
         run = fused.Epochs(dims, e, theta, m, v, xc, yc, bs, self.steps, self.lr, betas, eps) if use_fused else None
         if run is not None and on_epoch is None:  # the whole fit in one call: the loop below, in C
-            epochs, last_loss, diverged, losses = fused.fit(run, self.gen, max_epochs, patience, active > 0)
-            for i in np.flatnonzero(diverged):
-                rollbacks += self._roll_back(int(i), saved, float(losses[i]))
+            epochs, last_loss, diverged, losses = fused.fit(run, self.gen, max_epochs, patience, (active > 0).numpy())
+            for j in np.flatnonzero(diverged).tolist():
+                rollbacks += self._roll_back(j, saved, float(losses[j]))
             max_epochs = 0  # nothing left for the loop
         for epoch in range(max_epochs):
             if run is not None:  # the epoch, its shuffle and its loss in one call (the same draws as below)
