@@ -55,6 +55,20 @@ def test_bench_fused_runs(tmp_path, capsys, monkeypatch):
 
 
 @needs_cc
+def test_bench_fused_against_another_build_of_the_epoch(tmp_path, capsys, monkeypatch):
+    """--against compiles another version of _fused.c and times its epoch beside this one's; the
+    same source gives the same bits (an older version with other arithmetic would say "differ")."""
+    mod = load("bench_fused")
+    monkeypatch.setattr(mod, "CASES", [((4,), 8, 20)])
+    out = tmp_path / "fused.json"
+    source = Path(__file__).resolve().parents[1] / "dynamics" / "learned" / "_fused.c"
+    assert mod.main(["--repeats", "1", "--out", str(out), "--against", str(source)]) == 0
+    (case,) = json.loads(out.read_text())["against"]["cases"]
+    assert case["same_bits"] is True and case["other_s_per_step"] > 0 and case["this_s_per_step"] > 0
+    assert "same" in capsys.readouterr().out
+
+
+@needs_cc
 def test_bench_sweep_runs_every_path(tmp_path, dagon_csv, capsys):
     out = tmp_path / "sweep.json"
     args = ["--data", str(dagon_csv), "--strategies", "fifo", "--seeds", "0", "--limit", "4", "--workers", "0"]

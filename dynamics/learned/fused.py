@@ -60,6 +60,43 @@ def library_path() -> Path:
     return root / f"fused-{key}.so"
 
 
+def compile_library(source: Path, dest: Path) -> None:
+    """Compile a version of ``_fused.c`` into the shared library ``dest`` (atomically: concurrent
+    workers building the same library are safe)."""
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=dest.parent)
+    os.close(fd)
+    try:
+        done = subprocess.run(
+            [_compiler(), *_FLAGS, str(source), "-o", tmp, "-lm"], capture_output=True, text=True, check=False
+        )
+        if done.returncode != 0:
+            last = (done.stderr.strip().splitlines() or ["no message"])[-1]
+            raise FusedUnavailable(f"the fused engine did not compile: {last}")
+        os.replace(tmp, dest)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def open_library(path: Path) -> ctypes.CDLL:
+    """A compiled library with its functions' signatures (an older version may lack the newer ones)."""
+    lib = ctypes.CDLL(str(path))
+    p, i64, f64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
+    f32 = ctypes.c_float
+    lib.auv_fused_epoch.argtypes = [i64, i64, p, p, p, p, p, p, i64, i64, i64, p, p, f64, f64, f64, p, f32, p]
+    lib.auv_fused_epoch.restype = ctypes.c_int
+    if hasattr(lib, "auv_fused_fit"):
+        lib.auv_fused_predict.argtypes = [i64, i64, p, p, p, i64, p, p]
+        lib.auv_fused_predict.restype = ctypes.c_int
+        lib.auv_fused_fit.argtypes = [i64, i64, p, p, p, p, p, p, i64, i64, i64, p, f64, f64, f64, f32, i64, i64]
+        lib.auv_fused_fit.argtypes += [p] * 11
+        lib.auv_fused_fit.restype = ctypes.c_int
+        lib.auv_mt_uniform.argtypes = [p, p, p, i64, p]
+        lib.auv_mt_uniform.restype = ctypes.c_int
+    return lib
+
+
 def load() -> ctypes.CDLL:
     """The compiled library (built once per machine and source, atomically: concurrent workers are safe)."""
     global _lib
@@ -67,34 +104,9 @@ def load() -> ctypes.CDLL:
         return _lib
     path = library_path()
     if not path.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
-        os.close(fd)
-        try:
-            done = subprocess.run(
-                [_compiler(), *_FLAGS, str(_SOURCE), "-o", tmp, "-lm"], capture_output=True, text=True, check=False
-            )
-            if done.returncode != 0:
-                last = (done.stderr.strip().splitlines() or ["no message"])[-1]
-                raise FusedUnavailable(f"the fused engine did not compile: {last}")
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-    lib = ctypes.CDLL(str(path))
-    p, i64, f64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
-    f32 = ctypes.c_float
-    lib.auv_fused_epoch.argtypes = [i64, i64, p, p, p, p, p, p, i64, i64, i64, p, p, f64, f64, f64, p, f32, p]
-    lib.auv_fused_epoch.restype = ctypes.c_int
-    lib.auv_fused_predict.argtypes = [i64, i64, p, p, p, i64, p, p]
-    lib.auv_fused_predict.restype = ctypes.c_int
-    lib.auv_fused_fit.argtypes = [i64, i64, p, p, p, p, p, p, i64, i64, i64, p, f64, f64, f64, f32, i64, i64]
-    lib.auv_fused_fit.argtypes += [p] * 11
-    lib.auv_fused_fit.restype = ctypes.c_int
-    lib.auv_mt_uniform.argtypes = [p, p, p, i64, p]
-    lib.auv_mt_uniform.restype = ctypes.c_int
-    _lib = lib
-    return lib
+        compile_library(_SOURCE, path)
+    _lib = open_library(path)
+    return _lib
 
 
 def check(engine: str) -> None:
@@ -131,8 +143,9 @@ class Epochs:
         betas: tuple[float, float],
         eps: float,
         group: int | None = None,
+        lib: ctypes.CDLL | None = None,
     ) -> None:
-        self.lib = load()
+        self.lib = load() if lib is None else lib  # lib: another build of _fused.c (bench/bench_fused.py)
         n = x.shape[-2]
         blocks = 0 if x.ndim == 2 else (int(group) if group is not None else 1)
         if blocks and x.shape[0] * blocks != members:
