@@ -71,6 +71,11 @@ def test_the_fused_prediction_is_the_torch_engines_to_float32_rounding(hidden):
         np.testing.assert_allclose(sf, st, rtol=0, atol=2e-6 * np.abs(mt).max())
         np.testing.assert_allclose(f.uncertainty(Xt), st.mean(axis=1), rtol=1e-4)
     assert np.abs(sf).max() > 1e-3  # the members disagree: the spread is measured, not zero
+    bad = rng.normal(size=(3, 6))
+    bad[1, 2] = np.nan  # a broken row stays broken (the evaluation keeps the last good metrics on NaN)
+    for model in (t, f):
+        mean, std = model.predict(bad)
+        assert np.isnan(mean[1]).all() and np.isnan(std[1]).all() and np.isfinite(mean[[0, 2]]).all()
 
 
 @needs_cc

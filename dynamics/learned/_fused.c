@@ -37,8 +37,9 @@
  * output gradient) and the input gradient (x: the output gradient, M: the weights transposed) are
  * all this loop. Every element is the same sequence of roundings whatever the tile: the tiles only
  * keep R x V vectors of sums in registers and share each loaded row of M between R rows.
- * Stored: the ReLU of the sum (relu), or the sum where mask[i mr + c] > 0 and zero elsewhere
- * (mask != NULL), or the sum. */
+ * Stored: the ReLU of the sum (relu 1: NaN to zero, as the training has always done; relu 2: NaN
+ * kept, as torch's), or the sum where mask[i mr + c] > 0 and zero elsewhere (mask != NULL), or the
+ * sum. */
 typedef float v8 __attribute__((vector_size(32)));
 typedef int32_t v8i __attribute__((vector_size(32)));
 
@@ -53,6 +54,13 @@ static inline void st8(float *p, v8 r) { memcpy(p, &r, sizeof r); }
 static inline v8 keep_positive(v8 value, v8 test) {
     const v8 zero = {0};
     return (v8)((v8i)value & (v8i)(test > zero));
+}
+
+/* torch's relu: the positive values and NaN kept, the rest zero (the prediction's, so that a NaN
+ * reaches the output and the caller sees a broken prediction; training keeps keep_positive) */
+static inline v8 keep_positive_or_nan(v8 value) {
+    const v8 zero = {0};
+    return (v8)((v8i)value & ((v8i)(value > zero) | (v8i)(value != value)));
 }
 
 #define DEF_TILE(R, V)                                                                                         \
@@ -77,7 +85,8 @@ static inline v8 keep_positive(v8 value, v8 test) {
         for (int i = 0; i < R; i++)                                                                            \
             for (int j = 0; j < V; j++) {                                                                      \
                 v8 r = acc[i][j];                                                                              \
-                if (relu) r = keep_positive(r, r);                                                             \
+                if (relu == 1) r = keep_positive(r, r);                                                        \
+                if (relu == 2) r = keep_positive_or_nan(r);                                                    \
                 if (mask) r = keep_positive(r, ld8(mask + i * mr + 8 * j));                                    \
                 st8(z + i * zs + 8 * j, r);                                                                    \
             }                                                                                                  \
@@ -118,7 +127,7 @@ static void tail(const float *restrict x, int64_t xr, int64_t xt, int64_t n, int
         for (int64_t i = 0; i < rows; i++)
             for (int64_t c = 0; c < nc; c++) {
                 float val = init ? init[c] : 0.0f;
-                if (relu && !(val > 0.0f)) val = 0.0f;
+                if (relu && !(val > 0.0f) && (relu == 1 || val == val)) val = 0.0f;
                 if (mask && !(mask[i * mr + c] > 0.0f)) val = 0.0f;
                 z[i * zs + c] = val;
             }
@@ -152,7 +161,7 @@ static void tail(const float *restrict x, int64_t xr, int64_t xt, int64_t n, int
             st8(out, acc[i]);
             for (int64_t c = 0; c < nc; c++) {
                 float val = out[c];
-                if (relu && !(val > 0.0f)) val = 0.0f;
+                if (relu && !(val > 0.0f) && (relu == 1 || val == val)) val = 0.0f;
                 if (mask && !(mask[(i0 + i) * mr + c] > 0.0f)) val = 0.0f;
                 z[(i0 + i) * zs + c] = val;
             }
@@ -465,10 +474,11 @@ int auv_fused_fit(int64_t E, int64_t L, const int64_t *dims, float *theta, float
     return rc;
 }
 
-/* The ensemble's prediction for x [N, dims[0]]: mean[n, c] = (sum_e out_e[n, c]) / E (members in
- * increasing order) and std[n, c] = sqrt(sum_e (out_e[n, c] - mean[n, c])^2 / E) (the population
- * spread), out_e member e's output, all in float32; rows go through in blocks that stay in the
- * cache, every member's layers one after the other. */
+/* The ensemble's prediction for x [N, dims[0]]: mean[n, c] = (sum_e out_e[n, c]) * (1 / E)
+ * (members in increasing order) and std[n, c] = sqrt((sum_e (out_e[n, c] - mean[n, c])^2) * (1 / E))
+ * (the population spread), out_e member e's output, all in float32 (torch divides by E: an ulp
+ * apart for some elements); hidden layers' ReLU keeps NaN, as torch's. Rows go through in blocks
+ * that stay in the cache, every member's layers one after the other. */
 int auv_fused_predict(int64_t E, int64_t L, const int64_t *dims, const float *theta, const float *x, int64_t N,
                       float *mean, float *std) {
     if (L < 1 || L > MAXL || E < 1 || N < 0) return 1;
@@ -498,8 +508,8 @@ int auv_fused_predict(int64_t E, int64_t L, const int64_t *dims, const float *th
             for (int64_t i = 0; i < L; i++) {
                 int64_t a = dims[i], b = dims[i + 1];
                 float *z = i + 1 < L ? (h == h1 ? h2 : h1) : outs + e * BLOCK * dl;
-                product(h, a, 1, a, rows, theta + offw[i] + e * a * b, b, theta + offb[i] + e * b, z, b, b, i + 1 < L,
-                        NULL, 0);
+                product(h, a, 1, a, rows, theta + offw[i] + e * a * b, b, theta + offb[i] + e * b, z, b, b,
+                        i + 1 < L ? 2 : 0, NULL, 0);
                 h = z;
             }
         }

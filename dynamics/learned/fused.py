@@ -117,6 +117,11 @@ def check(engine: str) -> None:
         load()
 
 
+def _params(dims: list[int]) -> int:
+    """Parameters of one member: each layer's weights and biases."""
+    return sum(a * b + b for a, b in zip(dims[:-1], dims[1:]))
+
+
 def _ptr(t: torch.Tensor, dtype: torch.dtype = torch.float32) -> int:
     if t.dtype != dtype or not t.is_contiguous():
         raise ValueError(f"fused epoch: expected a contiguous {dtype} tensor, got {t.dtype} {tuple(t.shape)}")
@@ -152,6 +157,11 @@ class Epochs:
             raise ValueError(f"fused epoch: {x.shape[0]} data blocks for {members} members in groups of {blocks}")
         if steps.shape != (members,):
             raise ValueError(f"fused epoch: steps [{members}] expected")
+        size = members * _params(dims)
+        if any(t.numel() != size for t in (theta, m, v)):
+            raise ValueError(f"fused epoch: theta, m and v need {size} elements for {members} members of {dims}")
+        if x.shape[-1] != dims[0] or y.shape[-1] != dims[-1] or y.shape[:-1] != x.shape[:-1]:
+            raise ValueError(f"fused epoch: x [..., N, {dims[0]}] and y [..., N, {dims[-1]}] of the same N expected")
         self.members, self.n = members, n
         self._keep = (theta, m, v, x, y, steps)  # the buffers the pointers point into stay alive
         self._dims = np.asarray(dims, dtype=np.int64)
@@ -279,6 +289,8 @@ def predict(dims: list[int], members: int, theta: torch.Tensor, x: np.ndarray) -
     xc = np.ascontiguousarray(x, dtype=np.float32)
     if xc.ndim != 2 or xc.shape[1] != dims[0]:
         raise ValueError(f"fused predict: x must be [N, {dims[0]}], got {list(xc.shape)}")
+    if theta.numel() != members * _params(dims):
+        raise ValueError(f"fused predict: theta needs {members * _params(dims)} elements for {members} members")
     n, d_out = xc.shape[0], dims[-1]
     mean = np.empty((n, d_out), dtype=np.float32)
     std = np.empty((n, d_out), dtype=np.float32)
