@@ -10,9 +10,20 @@ A difference beyond the tolerance fails with the largest one named. Two kinds of
   to ~10% with no change of logic. Their summary figures are compared to 30% (a 2x regression fails).
 After an intended change, regenerate with ``AUV_UPDATE_GOLDEN=1 python -m pytest tests/test_golden.py``
 and say in the commit why the numbers moved.
+
+The replay and the learned filter are deterministic on one CPU but not across CPUs: their early
+stopping decides on the last bits, and MKL's float32 kernels round differently on another CPU (an
+AMD EPYC's against the machine the default files were made on; tests/test_lockstep.py has one
+such case). So a machine whose arithmetic differs may keep its own files in
+``golden/arith-<fingerprint>/`` (``AUV_UPDATE_GOLDEN=arith`` writes them), where the fingerprint is a
+hash of the bits of a short, fixed torch training run (:func:`fingerprint`). A machine with such a
+folder is compared, to the same tolerances, with its own files; every other machine with the
+default files.
 """
 
 import csv
+import functools
+import hashlib
 import json
 import math
 import os
@@ -23,8 +34,37 @@ import pytest
 from experiments.cli import main
 
 GOLDEN = Path(__file__).with_name("golden")
-UPDATE = os.environ.get("AUV_UPDATE_GOLDEN") == "1"
+UPDATE = os.environ.get("AUV_UPDATE_GOLDEN", "")  # "1": the default files; "arith": this machine's own
 RTOL, ATOL = 1e-4, 1e-9
+
+
+@functools.cache
+def fingerprint() -> str:
+    """The bits of a short, fixed training run on the torch engine (a 5-member 16x16 ensemble, three
+    epochs of batch 16, one thread): equal on machines whose float32 kernels round alike."""
+    import torch
+
+    from dynamics.learned.nn import stack_from
+    from dynamics.learned.training import Trainer
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        g = torch.Generator().manual_seed(0)
+        x, y = torch.randn(100, 6, generator=g), torch.randn(100, 3, generator=g)
+        t = Trainer(stack_from(6, 3, (16, 16)), 5, torch.Generator().manual_seed(1), 1e-2)
+        t.fit(x, y, batch_size=16, max_epochs=3, patience=3)
+        return hashlib.sha256(t.theta.numpy().tobytes()).hexdigest()[:16]
+    finally:
+        torch.set_num_threads(threads)
+
+
+def golden_path(name: str) -> Path:
+    """This machine's own file if it has one (``golden/arith-<fingerprint>/``), else the default."""
+    own = GOLDEN / f"arith-{fingerprint()}" / f"{name}.json"
+    if UPDATE == "arith" or (UPDATE != "1" and own.exists()):
+        return own
+    return GOLDEN / f"{name}.json"
 
 
 def flatten(x, prefix=""):
@@ -42,8 +82,9 @@ def flatten(x, prefix=""):
 
 
 def check(name: str, got: dict, rtol: float = RTOL) -> None:
-    path = GOLDEN / f"{name}.json"
+    path = golden_path(name)
     if UPDATE:
+        path.parent.mkdir(exist_ok=True)
         path.write_text(json.dumps(got, indent=1, sort_keys=True) + "\n")
         pytest.skip(f"wrote {path}")
     want = json.loads(path.read_text())
@@ -64,7 +105,7 @@ def check(name: str, got: dict, rtol: float = RTOL) -> None:
         k, a, b = where
         raise AssertionError(
             f"{name}: the largest difference is at {k}: {b!r} against the golden {a!r} "
-            f"(relative {abs(b - a) / max(abs(a), 1e-300):.2e}, tolerance {RTOL:g})"
+            f"(relative {abs(b - a) / max(abs(a), 1e-300):.2e}, tolerance {rtol:g}; {path})"
         )
 
 
