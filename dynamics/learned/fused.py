@@ -193,7 +193,7 @@ class Epochs:
 # torch.Generator.get_state() of a CPU generator: the seed (8 bytes), left (int32), seeded (int32),
 # next (uint64), then the 624 words of the Mersenne twister, one per uint64, then the normal sampler's
 # cache (untouched here)
-_MT_LEFT, _MT_NEXT, _MT_STATE, _MT_N = slice(8, 12), slice(16, 24), slice(24, 24 + 624 * 8), 624
+_MT_LEFT, _MT_NEXT, _MT_STATE = slice(8, 12), slice(16, 24), slice(24, 24 + 624 * 8)
 
 
 class Twister:
