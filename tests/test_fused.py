@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from dynamics import metrics
 from dynamics.data import load_dagon
 from dynamics.learned import fused
 from dynamics.learned.buffers import make_strategy
@@ -212,6 +213,34 @@ def _learner(strategy, seed, config):
 
 
 @needs_cc
+@needs_cc
+@pytest.mark.parametrize("hidden", [(32, 32), (8,), (64, 64, 64)])
+def test_the_fused_test_set_score_is_predict_then_metrics_bit_for_bit(hidden):
+    """The C score after each retrain (--engine fused): the MSE and R² that dynamics.metrics gives
+    for the same prediction, to the bit (numpy's pairwise sum rebuilt in C), for test sets below,
+    at and above numpy's 128-element block; NaN, NaN for a broken prediction, as online.evaluate."""
+    rng = np.random.default_rng(1)
+    X, Y = rng.normal(size=(120, 6)), rng.normal(size=(120, 3)) * [0.1, 0.05, 0.3]
+    f = make_model("ensemble", 6, 3, ModelConfig(hidden=hidden, members=4, max_epochs=2, engine="fused"), seed=2)
+    f.fit(X, Y)
+    for rows in (1, 7, 128, 129, 2314):
+        Xt, Yt = rng.normal(size=(rows, 6)), rng.normal(size=(rows, 3)) * [0.1, 0.05, 0.3]
+        score = f.scorer(Xt, Yt)
+        pred = f.predict(Xt)[0]
+        assert score() == (metrics.mse(pred, Yt), metrics.r2(pred, Yt))
+        f.fit(X, Y)  # the scorer reads the weights at each call
+        pred = f.predict(Xt)[0]
+        assert score() == (metrics.mse(pred, Yt), metrics.r2(pred, Yt))
+    Xt = rng.normal(size=(5, 6))
+    Xt[3, 1] = np.nan
+    assert all(np.isnan(f.scorer(Xt, np.zeros((5, 3)))()))
+    with pytest.raises(ValueError, match=r"y must be \[5, 3\]"):
+        fused.Scorer([6, *hidden, 3], 4, f.trainer.theta, Xt, np.zeros((4, 3)), np.zeros(3), np.ones(3))
+    t = make_model("ensemble", 6, 3, ModelConfig(hidden=hidden, members=4, max_epochs=2), seed=2)
+    t.fit(X, Y)
+    assert t.scorer(Xt, np.zeros((5, 3))) is None  # the torch engine: the caller predicts and scores
+
+
 def test_runs_in_lockstep_give_the_fused_bits_of_the_runs_alone(dagon_csv):
     stream = make_stream(load_dagon(dagon_csv), buffer=40, limit=60)
     config = ModelConfig(hidden=(16, 16), members=5, engine="fused")

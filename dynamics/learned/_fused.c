@@ -92,9 +92,6 @@ static inline v8 keep_positive_or_nan(v8 value) {
             }                                                                                                  \
     }
 
-DEF_TILE(1, 4)
-DEF_TILE(2, 4)
-DEF_TILE(3, 4)
 DEF_TILE(1, 2)
 DEF_TILE(2, 2)
 DEF_TILE(3, 2)
@@ -112,7 +109,6 @@ DEF_TILE(8, 1)
 
 typedef void (*tile_fn)(const float *, int64_t, int64_t, int64_t, const float *, int64_t, const float *, float *,
                         int64_t, int, const float *, int64_t);
-static const tile_fn TILES4[] = {tile_1_4, tile_2_4, tile_3_4};
 static const tile_fn TILES2[] = {tile_1_2, tile_2_2, tile_3_2, tile_4_2, tile_5_2, tile_6_2};
 static const tile_fn TILES1[] = {tile_1_1, tile_2_1, tile_3_1, tile_4_1, tile_5_1, tile_6_1, tile_7_1, tile_8_1};
 
@@ -170,13 +166,16 @@ static void tail(const float *restrict x, int64_t xr, int64_t xt, int64_t n, int
 }
 
 /* z [rows, b] (row stride zs) = init + X M over all rows and the b columns (M [n, b] with row
- * stride ms; init: b floats or NULL), in tiles of 32, 16 and 8 columns and a scalar tail */
+ * stride ms; init: b floats or NULL), in tiles of 6 rows x 16 columns, then 8 x 8, then the
+ * lane-masked tail. (6 x 16 keeps 12 sums, the two vectors of M and the broadcast in 15 of the 16
+ * AVX registers; the 3 x 32 tile it replaced reloaded M from memory for every row and was 10-25%
+ * slower on 32- and 64-wide layers, with the same bits.) */
 static void product(const float *x, int64_t xr, int64_t xt, int64_t n, int64_t rows, const float *M, int64_t ms,
                     const float *init, float *z, int64_t zs, int64_t b, int relu, const float *mask, int64_t mr) {
     int64_t c0 = 0;
     while (b - c0 >= 8) {
-        int64_t left = b - c0, V = left >= 32 ? 4 : (left >= 16 ? 2 : 1), R = V == 4 ? 3 : (V == 2 ? 6 : 8);
-        const tile_fn *tiles = V == 4 ? TILES4 : (V == 2 ? TILES2 : TILES1);
+        int64_t V = b - c0 >= 16 ? 2 : 1, R = V == 2 ? 6 : 8;
+        const tile_fn *tiles = V == 2 ? TILES2 : TILES1;
         const float *ini = init ? init + c0 : NULL;
         const float *mk = mask ? mask + c0 : NULL;
         for (int64_t i = 0; i < rows; i += R) {
@@ -291,11 +290,14 @@ int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, flo
     float *d = malloc(sizeof(float) * (size_t)(bs * dl));
     uint32_t *kb = malloc(sizeof(uint32_t) * (size_t)(2 * N));
     int32_t *order = malloc(sizeof(int32_t) * (size_t)(2 * N));
-    if (!acts || !ga || !gb || !grad || !wt || !xs || !ys || !d || !kb || !order) {
+    float *rates = malloc(sizeof(float) * (size_t)nb); /* Adam's step size of each batch */
+    if (!acts || !ga || !gb || !grad || !wt || !xs || !ys || !d || !kb || !order || !rates) {
         free(acts); free(ga); free(gb); free(grad); free(wt);
-        free(xs); free(ys); free(d); free(kb); free(order);
+        free(xs); free(ys); free(d); free(kb); free(order); free(rates);
         return 2;
     }
+    double rate_base = NAN; /* the step count the rates were computed for (NaN: none yet) */
+    int64_t rate_done = 0;  /* how many of them */
     const float a1 = (float)(1.0 - beta1), a2 = (float)(1.0 - beta2);
     unsigned int csr = _mm_getcsr();
     _mm_setcsr(csr | 0x8040); /* flush denormals to zero (as Trainer.fit) */
@@ -311,6 +313,10 @@ int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, flo
             for (int64_t c = 0; c < dl; c++) ys[i * dl + c] = yr[c];
         }
         double sq = 0.0;
+        if (!(steps[e] == rate_base)) { /* another step count than the last member's: new step sizes */
+            rate_base = steps[e];
+            rate_done = 0;
+        }
         for (int64_t j = 0; j < nb; j++) {
             int64_t rows = j < full ? bs : rest;
             const float *xb = xs + j * bs * d0;
@@ -356,9 +362,14 @@ int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, flo
                 }
                 float *t = ga; ga = gb; gb = t;
             }
-            /* Adam, PyTorch's lerp form of the moments; the member's step size of this batch */
-            const double t = steps[e] + (double)(j + 1);
-            const float step = (float)(lr * sqrt(1.0 - pow(beta2, t)) / (1.0 - pow(beta1, t)));
+            /* Adam, PyTorch's lerp form of the moments; the member's step size of this batch (the
+             * same for every member of the same step count: computed for the first, then reused) */
+            if (j >= rate_done) {
+                const double t = steps[e] + (double)(j + 1);
+                rates[j] = (float)(lr * sqrt(1.0 - pow(beta2, t)) / (1.0 - pow(beta1, t)));
+                rate_done = j + 1;
+            }
+            const float step = rates[j];
             for (int64_t i = 0; i < L; i++) {
                 int64_t a = dims[i], b = dims[i + 1];
                 for (int part = 0; part < 2; part++) {
@@ -381,7 +392,7 @@ int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, flo
     _mm_setcsr(csr);
     /* ga and gb may have swapped: both still owned */
     free(acts); free(ga); free(gb); free(grad); free(wt);
-    free(xs); free(ys); free(d); free(kb); free(order);
+    free(xs); free(ys); free(d); free(kb); free(order); free(rates);
     return 0;
 }
 
@@ -478,9 +489,14 @@ int auv_fused_fit(int64_t E, int64_t L, const int64_t *dims, float *theta, float
  * (members in increasing order) and std[n, c] = sqrt((sum_e (out_e[n, c] - mean[n, c])^2) * (1 / E))
  * (the population spread), out_e member e's output, all in float32 (torch divides by E: an ulp
  * apart for some elements); hidden layers' ReLU keeps NaN, as torch's. Rows go through in blocks
- * that stay in the cache, every member's layers one after the other. */
-int auv_fused_predict(int64_t E, int64_t L, const int64_t *dims, const float *theta, const float *x, int64_t N,
-                      float *mean, float *std) {
+ * that stay in the cache, every member's layers one after the other.
+ * Either written out (mean, std: [N, dims[L]]; std may be NULL), or scored (y != NULL): the mean in
+ * the targets' units, (double) mean * ystd[c] + ymean[c], against y [N, dims[L]] (double), adding
+ * each output's squared errors into sse[c] (in row order). Returns 0; 3 when scoring met a mean
+ * that is not finite (sse is then not meaningful); 1 for bad sizes, 2 out of memory. */
+static int ensemble_pass(int64_t E, int64_t L, const int64_t *dims, const float *theta, const float *x, int64_t N,
+                         float *mean, float *std, const double *y, const double *ymean, const double *ystd,
+                         double *sse, double *rowsum) {
     if (L < 1 || L > MAXL || E < 1 || N < 0) return 1;
     enum { BLOCK = 64 };
     int64_t offw[MAXL], offb[MAXL], o = 0, width = 0;
@@ -501,7 +517,8 @@ int auv_fused_predict(int64_t E, int64_t L, const int64_t *dims, const float *th
     unsigned int csr = _mm_getcsr();
     _mm_setcsr(csr | 0x8040);
     const float inv = 1.0f / (float)E;
-    for (int64_t n0 = 0; n0 < N; n0 += BLOCK) {
+    int rc = 0;
+    for (int64_t n0 = 0; n0 < N && rc == 0; n0 += BLOCK) {
         int64_t rows = N - n0 < BLOCK ? N - n0 : BLOCK;
         for (int64_t e = 0; e < E; e++) {
             const float *h = x + n0 * d0;
@@ -517,16 +534,72 @@ int auv_fused_predict(int64_t E, int64_t L, const int64_t *dims, const float *th
             float s = 0.0f;
             for (int64_t e = 0; e < E; e++) s += outs[e * BLOCK * dl + q];
             const float mu = s * inv;
+            if (y) {
+                const int64_t c = q % dl;
+                if (!isfinite(mu)) {
+                    rc = 3;
+                    break;
+                }
+                const double err = ((double)mu * ystd[c] + ymean[c]) - y[n0 * dl + q];
+                sse[c] += err * err;
+                rowsum[n0 + q / dl] = c == 0 ? err * err : rowsum[n0 + q / dl] + err * err;
+                continue;
+            }
+            mean[n0 * dl + q] = mu;
+            if (!std) continue;
             float s2 = 0.0f;
             for (int64_t e = 0; e < E; e++) {
                 const float dv = outs[e * BLOCK * dl + q] - mu;
                 s2 += dv * dv;
             }
-            mean[n0 * dl + q] = mu;
             std[n0 * dl + q] = sqrtf(s2 * inv);
         }
     }
     _mm_setcsr(csr);
     free(h1); free(h2); free(outs);
-    return 0;
+    return rc;
+}
+
+int auv_fused_predict(int64_t E, int64_t L, const int64_t *dims, const float *theta, const float *x, int64_t N,
+                      float *mean, float *std) {
+    return ensemble_pass(E, L, dims, theta, x, N, mean, std, NULL, NULL, NULL, NULL, NULL);
+}
+
+/* numpy's sum of a contiguous float64 array (pairwise: blocks of at most 128 summed in eight
+ * interleaved partial sums), so that the mean squared error below is numpy's to the bit */
+static double pairwise_sum(const double *a, int64_t n) {
+    if (n < 8) {
+        double r = 0.0; /* numpy starts from -0.0 only for an empty reduction of no consequence here */
+        for (int64_t i = 0; i < n; i++) r += a[i];
+        return r;
+    }
+    if (n <= 128) {
+        double r[8];
+        for (int k = 0; k < 8; k++) r[k] = a[k];
+        int64_t i = 8;
+        for (; i < n - (n % 8); i += 8)
+            for (int k = 0; k < 8; k++) r[k] += a[i + k];
+        double res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for (; i < n; i++) res += a[i];
+        return res;
+    }
+    int64_t n2 = n / 2;
+    n2 -= n2 % 8;
+    return pairwise_sum(a, n2) + pairwise_sum(a + n2, n - n2);
+}
+
+/* The ensemble mean's score on x [N, dims[0]] against y [N, dims[L]] (ensemble_pass's scoring):
+ * sse[c] = sum over rows of output c's squared error (in row order), *mse = the mean over rows of
+ * each row's sum over outputs (numpy's np.mean(np.sum(err ** 2, axis=1)), bit for bit). Returns
+ * ensemble_pass's code (3: a mean that is not finite). */
+int auv_fused_score(int64_t E, int64_t L, const int64_t *dims, const float *theta, const float *x, int64_t N,
+                    const double *y, const double *ymean, const double *ystd, double *sse, double *mse) {
+    if (L < 1 || L > MAXL || N < 1) return 1;
+    for (int64_t c = 0; c < dims[L]; c++) sse[c] = 0.0;
+    double *rowsum = malloc(sizeof(double) * (size_t)N);
+    if (!rowsum) return 2;
+    int rc = ensemble_pass(E, L, dims, theta, x, N, NULL, NULL, y, ymean, ystd, sse, rowsum);
+    *mse = rc == 0 ? pairwise_sum(rowsum, N) / (double)N : NAN;
+    free(rowsum);
+    return rc;
 }

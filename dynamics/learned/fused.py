@@ -93,6 +93,9 @@ def open_library(path: Path) -> ctypes.CDLL:
         lib.auv_fused_fit.argtypes += [p] * 11
         lib.auv_fused_fit.restype = ctypes.c_int
         lib.auv_mt_uniform.argtypes = [p, p, p, i64, p]
+    if hasattr(lib, "auv_fused_score"):
+        lib.auv_fused_score.argtypes = [i64, i64, p, p, p, i64, p, p, p, p, p]
+        lib.auv_fused_score.restype = ctypes.c_int
         lib.auv_mt_uniform.restype = ctypes.c_int
     return lib
 
@@ -301,3 +304,53 @@ def predict(dims: list[int], members: int, theta: torch.Tensor, x: np.ndarray) -
     if rc != 0:
         raise RuntimeError(f"fused predict failed (code {rc})")
     return mean, std
+
+
+class Scorer:
+    """The test-set score of an ensemble's mean prediction, one C call each time: bound once to the
+    rows ``x`` [N, in] (already in the nets' input units) and targets ``y`` [N, out] (the data's
+    units), the nets' output scaling (``y_mean + y_std * out``) and the parameter buffer ``theta``
+    (read at each call, so the weights may change in place between calls). Returns (MSE, R²) as
+    dynamics.metrics computes them from the same prediction, bit for bit, or (NaN, NaN) when a
+    prediction is not finite."""
+
+    def __init__(
+        self,
+        dims: list[int],
+        members: int,
+        theta: torch.Tensor,
+        x: np.ndarray,
+        y: np.ndarray,
+        y_mean: np.ndarray,
+        y_std: np.ndarray,
+    ) -> None:
+        self.lib = load()
+        self.x = np.ascontiguousarray(x, dtype=np.float32)
+        self.y = np.ascontiguousarray(y, dtype=np.float64)
+        d_out = dims[-1]
+        if self.x.ndim != 2 or self.x.shape[1] != dims[0] or len(self.x) < 1:
+            raise ValueError(f"fused score: x must be [N >= 1, {dims[0]}], got {list(self.x.shape)}")
+        if self.y.shape != (len(self.x), d_out):
+            raise ValueError(f"fused score: y must be [{len(self.x)}, {d_out}], got {list(self.y.shape)}")
+        if theta.numel() != members * _params(dims):
+            raise ValueError(f"fused score: theta needs {members * _params(dims)} elements for {members} members")
+        self.y_mean = np.ascontiguousarray(np.broadcast_to(y_mean, (d_out,)), dtype=np.float64)
+        self.y_std = np.ascontiguousarray(np.broadcast_to(y_std, (d_out,)), dtype=np.float64)
+        ss_tot = np.sum((self.y - self.y.mean(axis=0)) ** 2, axis=0)  # as metrics.r2_per_output
+        self.ss_tot = np.where(ss_tot > 0, ss_tot, 1.0)
+        self.theta = theta
+        self.sse = np.zeros(d_out)
+        self.mse = np.zeros(1)
+        self.members, self._dims = members, np.asarray(dims, dtype=np.int64)
+
+    def __call__(self) -> tuple[float, float]:
+        rc = self.lib.auv_fused_score(
+            self.members, len(self._dims) - 1, self._dims.ctypes.data, _ptr(self.theta), self.x.ctypes.data,
+            len(self.x), self.y.ctypes.data, self.y_mean.ctypes.data, self.y_std.ctypes.data, self.sse.ctypes.data,
+            self.mse.ctypes.data,
+        )  # fmt: skip
+        if rc == 3:
+            return float("nan"), float("nan")
+        if rc != 0:
+            raise RuntimeError(f"fused score failed (code {rc})")
+        return float(self.mse[0]), float(np.mean(1.0 - self.sse / self.ss_tot))

@@ -285,6 +285,20 @@ class _NetModel:
             std.double().numpy() * self._y.std,
         )
 
+    def scorer(self, X: np.ndarray, Y: np.ndarray) -> Callable[[], tuple[float, float]] | None:
+        """(MSE, R²) of the mean prediction on X [N, d_in], Y [N, d_out] at each call, as
+        dynamics.metrics computes them (NaN, NaN when a prediction is not finite), bound to X and Y
+        once: on the fused engine one C call (dynamics/learned/fused.py) with the same bits; None
+        (the caller predicts and scores) otherwise. The model must be fitted: the scaling is frozen."""
+        if not self._fused_predict:
+            return None
+        if self.x_scaler is None:
+            raise RuntimeError("the model has not been fitted yet")
+        X, Y = self._check(X, "X", self.d_in), self._check(Y, "Y", self.d_out)
+        xn = (X - self.x_scaler.mean) / self.x_scaler.std
+        dims = [self.d_in, *self.stack.spec.hidden, self.d_out]
+        return fused.Scorer(dims, self.train_copies, self.trainer.theta, xn, Y, self._y.mean, self._y.std)
+
     def uncertainty(self, X: np.ndarray) -> np.ndarray:
         """Mean over the outputs of the predictive std: [N]."""
         return self.predict(X)[1].mean(axis=1)

@@ -177,12 +177,22 @@ def evaluate(model: UncertaintyModel, stream: Stream) -> tuple[float, float]:
     return metrics.mse(pred, stream.test_Y), metrics.r2(pred, stream.test_Y)
 
 
+def scorer(model: UncertaintyModel, stream: Stream) -> Callable[[], tuple[float, float]]:
+    """:func:`evaluate` of ``model`` on ``stream`` as a function of no arguments, called after each
+    retrain: a model with a ``scorer(X, Y)`` of its own (the fused ensemble: one C call, the same
+    numbers) binds the test set once; any other is evaluated as above."""
+    own = getattr(model, "scorer", None)
+    bound = own(stream.test_X, stream.test_Y) if callable(own) else None
+    return bound if bound is not None else lambda: evaluate(model, stream)
+
+
 class Record:
     """One run's metrics as the stream goes: the test MSE and R² carried forward between retrains."""
 
     def __init__(self, learner: OnlineLearner, stream: Stream) -> None:
         self.learner, self.stream = learner, stream
-        self.mse, self.r2 = evaluate(learner.model, stream)
+        self.score = scorer(learner.model, stream)
+        self.mse, self.r2 = self.score()
         self.initial_mse = self.mse
         self.T = len(stream.X)
         self.out = {c: np.zeros(self.T) for c in METRIC_COLUMNS}
@@ -191,7 +201,7 @@ class Record:
     def add(self, i: int, d: Decision) -> None:
         """Point i was offered with decision ``d`` (and the model retrained when ``d.retrained``)."""
         if d.retrained:
-            new_mse, new_r2 = evaluate(self.learner.model, self.stream)
+            new_mse, new_r2 = self.score()
             if np.isfinite(new_mse):  # a non-finite prediction keeps the last good metrics
                 self.mse, self.r2 = new_mse, new_r2
         self.cum += self.mse
@@ -243,10 +253,13 @@ def run_offline(
     X = np.concatenate([stream.init_X, stream.X])
     Y = np.concatenate([stream.init_Y, stream.Y])
     rows: list[tuple[int, float, float]] = []
+    score: list[Callable[[], tuple[float, float]]] = []  # bound at the first evaluation (the fit scales first)
 
     def on_epoch(k: int) -> None:
         if (k + 1) % eval_every == 0:
-            rows.append((k + 1, *evaluate(model, stream)))
+            if not score:
+                score.append(scorer(model, stream))
+            rows.append((k + 1, *score[0]()))
         if progress is not None:
             progress(k + 1, max_epochs)
 

@@ -162,11 +162,33 @@ class Trainer:
 
     def _member_finite(self) -> list[bool]:
         """Whether every parameter of each member is finite: [E] (NaN/inf propagate into the sums)."""
+        if bool(torch.isfinite(self.theta).all()):  # the usual case, in one pass over the flat buffer
+            return [True] * self.members
         total = torch.zeros(self.members)
         for layer in self.params:
             for p in layer:
                 total += p.sum(dim=tuple(range(1, p.ndim)))
         return torch.isfinite(total).tolist()
+
+    def _fused_fit(self, x: torch.Tensor, y: torch.Tensor, bs: int, max_epochs: int, patience: int) -> FitReport:
+        """:meth:`_fit` without an epoch hook on the fused engine: the whole loop in one C call
+        (``fused.fit``: the same draws, steps, early stopping and rollbacks, bit for bit), without
+        the torch path's buffers."""
+        e, theta = self.members, self.theta
+        saved = (theta.clone(), self.m.clone(), self.v.clone(), self.steps.clone())  # the last good state
+        dims = [x.shape[-1], *self.stack.spec.hidden, y.shape[-1]]
+        xc, yc = x.float().contiguous(), y.float().contiguous()
+        betas = (self.beta1, self.beta2)
+        run = fused.Epochs(dims, e, theta, self.m, self.v, xc, yc, bs, self.steps, self.lr, betas, self.eps)
+        epochs, last_loss, diverged, losses = fused.fit(run, self.gen, max_epochs, patience, np.ones(e, dtype=bool))
+        rollbacks = 0
+        for j in np.flatnonzero(diverged).tolist():
+            rollbacks += self._roll_back(j, saved, float(losses[j]))
+        for i, ok in enumerate(self._member_finite()):  # a last step may have overflowed
+            if not ok:
+                rollbacks += self._roll_back(i, saved, "non-finite weights")
+        self.rollbacks += rollbacks
+        return FitReport(epochs=epochs, loss=last_loss, rollbacks=rollbacks)
 
     def _roll_back(self, i: int, saved: tuple[torch.Tensor, ...], why) -> int:
         """Restore member i to the state at the start of the fit; returns 1 (one rollback)."""
@@ -218,6 +240,9 @@ class Trainer:
         stack, params, grads = self.stack, self.params, self._grads
         theta, m, v, grad = self.theta, self.m, self.v, self.grad
         bs = max(1, min(int(batch_size), n))
+        use_fused = self.engine == "fused" and stack.dense and self.anchor is None
+        if use_fused and on_epoch is None:
+            return self._fused_fit(x, y, bs, max_epochs, patience)
         full, rest = divmod(n, bs)
         n_batches = full + (rest > 0)
         kl_weight = 1.0 / n_batches
@@ -239,16 +264,10 @@ class Trainer:
         anchor, anchor_rate = self.anchor, self.anchor_rate
         saved = (theta.clone(), m.clone(), v.clone(), self.steps.clone())  # the last good state
         changed = True
-        use_fused = self.engine == "fused" and stack.dense and anchor is None
         dims = [d_in, *stack.spec.hidden, d_out]
         xc, yc = (x.float().contiguous(), y.float().contiguous()) if use_fused else (x, y)
         betas = (self.beta1, self.beta2)
         run = fused.Epochs(dims, e, theta, m, v, xc, yc, bs, self.steps, self.lr, betas, eps) if use_fused else None
-        if run is not None and on_epoch is None:  # the whole fit in one call: the loop below, in C
-            epochs, last_loss, diverged, losses = fused.fit(run, self.gen, max_epochs, patience, (active > 0).numpy())
-            for j in np.flatnonzero(diverged).tolist():
-                rollbacks += self._roll_back(j, saved, float(losses[j]))
-            max_epochs = 0  # nothing left for the loop
         for epoch in range(max_epochs):
             if run is not None:  # the epoch, its shuffle and its loss in one call (the same draws as below)
                 keys = torch.rand(e, n, generator=self.gen)
