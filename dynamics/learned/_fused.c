@@ -165,6 +165,81 @@ static void tail(const float *restrict x, int64_t xr, int64_t xt, int64_t n, int
     }
 }
 
+/* The same sums for nc < 8 columns with the rows in the lanes instead (tail keeps 8 rows x 8
+ * lanes of which nc count, and broadcasts every X(i, t): for 3 outputs 3 of 8 lanes work). Here
+ * xs[t rp + i] = X(i, t), the rows a whole number of RV-vector groups: for each t each column's
+ * M[t, c] is broadcast against RV vectors of rows, three columns at a time. Every element is the
+ * same sequence of roundings as tail's (a product is the same whichever operand comes first). */
+#define DEF_LANES(RV)                                                                                          \
+    static void lanes_##RV(const float *restrict xs, int64_t rp, int64_t n, int64_t rows,                     \
+                           const float *restrict M, int64_t ms, int64_t nc, const float *restrict init,        \
+                           float *restrict z, int64_t zs, int relu, const float *restrict mask, int64_t mr) { \
+        for (int64_t i0 = 0; i0 < rows; i0 += 8 * RV)                                                          \
+            for (int64_t c0 = 0; c0 < nc; c0 += 3) {                                                           \
+                const int64_t cn = nc - c0 < 3 ? nc - c0 : 3;                                                  \
+                v8 acc[3][RV];                                                                                 \
+                for (int j = 0; j < 3; j++) {                                                                  \
+                    const float a = init && j < cn ? init[c0 + j] : 0.0f;                                      \
+                    for (int k = 0; k < RV; k++) acc[j][k] = (v8){a, a, a, a, a, a, a, a};                     \
+                }                                                                                              \
+                for (int64_t t = 0; t < n; t++) {                                                              \
+                    v8 xv[RV];                                                                                 \
+                    for (int k = 0; k < RV; k++) xv[k] = ld8(xs + t * rp + i0 + 8 * k);                        \
+                    for (int j = 0; j < 3; j++) {                                                              \
+                        const float w = j < cn ? M[t * ms + c0 + j] : 0.0f;                                    \
+                        const v8 wv = {w, w, w, w, w, w, w, w};                                                \
+                        for (int k = 0; k < RV; k++) acc[j][k] = acc[j][k] + xv[k] * wv;                       \
+                    }                                                                                          \
+                }                                                                                              \
+                for (int j = 0; j < cn; j++)                                                                   \
+                    for (int k = 0; k < RV; k++) {                                                             \
+                        float out[8];                                                                          \
+                        st8(out, acc[j][k]);                                                                   \
+                        for (int l = 0; l < 8; l++) {                                                          \
+                            const int64_t i = i0 + 8 * k + l;                                                  \
+                            if (i >= rows) break;                                                              \
+                            float val = out[l];                                                                \
+                            if (relu && !(val > 0.0f) && (relu == 1 || val == val)) val = 0.0f;                \
+                            if (mask && !(mask[i * mr + c0 + j] > 0.0f)) val = 0.0f;                           \
+                            z[i * zs + c0 + j] = val;                                                          \
+                        }                                                                                      \
+                    }                                                                                          \
+            }                                                                                                  \
+    }
+DEF_LANES(1)
+DEF_LANES(2)
+DEF_LANES(4)
+
+/* tail's sums through lanes_RV: in place where X's rows are already in the lanes, X(i, t) =
+ * x[i + t xt] (xr == 1: the weight gradient h^T g, whose rows are the layer's inputs; 2-3x
+ * faster than tail); else, for a contiguous block of at least 32 rows X(i, t) = x[i xr + t]
+ * (xr == n: a layer's forward, as in the prediction's blocks of 64 rows), through a t-major copy
+ * made by the 8 x 8 transposes (10-25% faster). 0 when neither applies: the caller uses tail. */
+#define LANES_COPY 4096 /* floats of the t-major copy, on the stack */
+static void transpose(const float *restrict M, int64_t a, int64_t b, float *restrict out);
+static int tail_lanes(const float *restrict x, int64_t xr, int64_t xt, int64_t n, int64_t rows,
+                      const float *restrict M, int64_t ms, int64_t nc, const float *restrict init, float *restrict z,
+                      int64_t zs, int relu, const float *restrict mask, int64_t mr) {
+    if (n < 1 || rows < 1) return 0;
+    const float *xs = x;
+    int64_t rp = xt;
+    float copy[LANES_COPY] __attribute__((aligned(32)));
+    if (xr == 1 && xt == rows && rows % 8 == 0) {
+        /* in place */
+    } else if (xt == 1 && xr == n && rows % 8 == 0 && rows >= 32 && n * rows <= LANES_COPY) {
+        transpose(x, rows, n, copy); /* below 32 rows the copy costs what the lanes save */
+        rp = rows;
+        xs = copy;
+    } else {
+        return 0;
+    }
+    const int64_t groups = rp / 8; /* whole vectors of rows; lanes_RV needs rows in groups of RV */
+    if (groups % 4 == 0) lanes_4(xs, rp, n, rows, M, ms, nc, init, z, zs, relu, mask, mr);
+    else if (groups % 2 == 0) lanes_2(xs, rp, n, rows, M, ms, nc, init, z, zs, relu, mask, mr);
+    else lanes_1(xs, rp, n, rows, M, ms, nc, init, z, zs, relu, mask, mr);
+    return 1;
+}
+
 /* z [rows, b] (row stride zs) = init + X M over all rows and the b columns (M [n, b] with row
  * stride ms; init: b floats or NULL), in tiles of 6 rows x 16 columns, then 8 x 8, then the
  * lane-masked tail. (6 x 16 keeps 12 sums, the two vectors of M and the broadcast in 15 of the 16
@@ -185,7 +260,8 @@ static void product(const float *x, int64_t xr, int64_t xt, int64_t n, int64_t r
         }
         c0 += 8 * V;
     }
-    if (b > c0)
+    if (b > c0 && !tail_lanes(x, xr, xt, n, rows, M + c0, ms, b - c0, init ? init + c0 : NULL, z + c0, zs, relu,
+                              mask ? mask + c0 : NULL, mr))
         tail(x, xr, xt, n, rows, M + c0, ms, b - c0, init ? init + c0 : NULL, z + c0, zs, relu, mask ? mask + c0 : NULL,
              mr);
 }

@@ -162,7 +162,7 @@ class Trainer:
 
     def _member_finite(self) -> list[bool]:
         """Whether every parameter of each member is finite: [E] (NaN/inf propagate into the sums)."""
-        if bool(torch.isfinite(self.theta).all()):  # the usual case, in one pass over the flat buffer
+        if np.isfinite(self.theta.numpy()).all():  # the usual case, one pass over the flat buffer (numpy: 7x torch)
             return [True] * self.members
         total = torch.zeros(self.members)
         for layer in self.params:
