@@ -8,6 +8,7 @@ skipped, so a killed sweep resumes where it stopped; ``force`` redoes it.
 from __future__ import annotations
 
 import hashlib
+import os
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynamics.data import load_dagon
+from dynamics.data import Dataset, load_dagon
 from dynamics.io import RunMismatch, atomic_write_csv, atomic_write_json, load_finished
 from dynamics.learned.buffers import make_strategy
 from dynamics.learned.lockstep import groups, run_offline_many, run_streams
@@ -81,8 +82,26 @@ def run_dir(out: Path, spec: RunSpec) -> Path:
     return out / spec.key
 
 
+_LOADED: dict[tuple, Dataset] = {}  # a worker's last log: the runs of a sweep share one file
+
+
+def _load(path: str, sha256: str) -> Dataset:
+    """The log at ``path``, parsed once per worker process and reused while the file's size and
+    modification time stay what they were (parsing and checking 11,567 rows takes 0.2-0.4 s, a
+    tenth of a 400-point run on the fused engine)."""
+    st = os.stat(path)
+    key = (path, sha256, st.st_size, st.st_mtime_ns)
+    if key not in _LOADED:
+        _LOADED.clear()
+        data = load_dagon(path)
+        for a in (data.X, data.Y):
+            a.flags.writeable = False  # shared by the worker's runs: none may change it
+        _LOADED[key] = data
+    return _LOADED[key]
+
+
 def _stream_and_model(spec: RunSpec):
-    data = load_dagon(spec.data)
+    data = _load(spec.data, spec.data_sha256)
     stream = make_stream(
         data, buffer=spec.buffer, split=spec.split, limit=spec.limit, evaluate_on=spec.eval_split, scaling=spec.scaling
     )

@@ -67,7 +67,7 @@ class ReplayConfig:
     )
     engine: str = opt(
         "torch",
-        "training engine: torch (kernels per mini-batch) or fused (one compiled C call per epoch, "
+        "training engine: torch (kernels per mini-batch) or fused (one compiled C call per fit, "
         "several times faster; equal to float32 rounding, not bit for bit; needs a C compiler)",
         choices=("torch", "fused"),
     )

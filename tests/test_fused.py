@@ -1,4 +1,4 @@
-"""The fused engine (one compiled C call per epoch): the torch engine's arithmetic to float32
+"""The fused engine (one compiled C call per fit): the torch engine's arithmetic to float32
 rounding, a run's bits the same batched or alone, and its errors."""
 
 import json

@@ -1,8 +1,9 @@
-"""The fused training engine: one C call per epoch instead of ~20 torch kernels per mini-batch.
+"""The fused training engine: one C call per fit instead of ~20 torch kernels per mini-batch.
 
 A training step of these nets (2x32, batch 16; batch 1 in much of the paper's search) is small enough
-that torch's per-kernel cost dominates it. ``_fused.c`` runs a whole epoch of a dense ReLU ensemble
-(forward, residual, backward, Adam) member by member in plain loops. It is compiled on first use with
+that torch's per-kernel cost dominates it. ``_fused.c`` runs a whole fit of a dense ReLU ensemble
+(each epoch's shuffle, forward, residual, backward and Adam, and early stopping) member by member in
+register-tiled loops, and scores the ensemble's mean on a test set (``Scorer``). It is compiled on first use with
 the system's C compiler (``$CC``, else ``cc``) and cached under ``$AUV_CACHE_DIR`` (default
 ``~/.cache/auv-online-mpc``), keyed by the source, the compiler and the CPU.
 

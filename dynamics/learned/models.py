@@ -39,7 +39,7 @@ class ModelConfig:
     # standardise inputs and targets inside the model (False: learn in the data's own units, as the
     # paper's code did: its ensemble saw m/s and rad/s^2 as they are)
     standardise: bool = True
-    # "torch" (kernels per mini-batch) or "fused" (one compiled C call per epoch: dynamics/learned/fused.py;
+    # "torch" (kernels per mini-batch) or "fused" (one compiled C call per fit: dynamics/learned/fused.py;
     # the same arithmetic in another summation order, so equal to float32 rounding, not bit for bit)
     engine: str = "torch"
 
