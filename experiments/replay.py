@@ -89,7 +89,10 @@ def _load(path: str, sha256: str) -> Dataset:
     """The log at ``path``, parsed once per worker process and reused while the file's size and
     modification time stay what they were (parsing and checking 11,567 rows takes 0.2-0.4 s, a
     tenth of a 400-point run on the fused engine)."""
-    st = os.stat(path)
+    try:
+        st = os.stat(path)
+    except OSError:
+        return load_dagon(path)  # its one-line DataError
     key = (path, sha256, st.st_size, st.st_mtime_ns)
     if key not in _LOADED:
         _LOADED.clear()

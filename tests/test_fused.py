@@ -241,6 +241,30 @@ def test_the_fused_test_set_score_is_predict_then_metrics_bit_for_bit(hidden):
     assert t.scorer(Xt, np.zeros((5, 3))) is None  # the torch engine: the caller predicts and scores
 
 
+@needs_cc
+@pytest.mark.parametrize("d_out", [1, 2, 5])
+def test_the_c_score_is_numpys_for_any_number_of_outputs(d_out):
+    """numpy sums a single output's column pairwise and several in row order: the C score follows."""
+    rng = np.random.default_rng(d_out)
+    dims, members = [6, 8, d_out], 3
+    theta = torch.randn(members * fused._params(dims), generator=torch.Generator().manual_seed(d_out)) * 0.5
+    for rows in (3, 200, 2314):
+        x, y = rng.normal(size=(rows, 6)), rng.normal(size=(rows, d_out))
+        ym, ys = rng.normal(size=d_out), rng.uniform(0.1, 2.0, size=d_out)
+        pred = fused.predict(dims, members, theta, x)[0] * ys + ym
+        got = fused.Scorer(dims, members, theta, x, y, ym, ys)()
+        assert got == (metrics.mse(pred, y), metrics.r2(pred, y))
+
+
+def test_member_finiteness_is_per_element():
+    """A member is rolled back for a non-finite weight, not for finite weights whose sum overflows."""
+    t = Trainer(stack_from(6, 3, (4,)), 3, torch.Generator().manual_seed(0), 1e-3)
+    assert t._member_finite() == [True, True, True]
+    t.params[0][0][0].fill_(3e38)  # member 0: huge but finite (their sum is inf)
+    t.params[1][0][2, 1, 0] = float("nan")  # member 2: one NaN in the output layer
+    assert t._member_finite() == [True, True, False]
+
+
 def test_runs_in_lockstep_give_the_fused_bits_of_the_runs_alone(dagon_csv):
     stream = make_stream(load_dagon(dagon_csv), buffer=40, limit=60)
     config = ModelConfig(hidden=(16, 16), members=5, engine="fused")

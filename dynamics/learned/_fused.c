@@ -169,7 +169,8 @@ static void tail(const float *restrict x, int64_t xr, int64_t xt, int64_t n, int
  * lanes of which nc count, and broadcasts every X(i, t): for 3 outputs 3 of 8 lanes work). Here
  * xs[t rp + i] = X(i, t), the rows a whole number of RV-vector groups: for each t each column's
  * M[t, c] is broadcast against RV vectors of rows, three columns at a time. Every element is the
- * same sequence of roundings as tail's (a product is the same whichever operand comes first). */
+ * same sequence of roundings as tail's (a product is the same whichever operand comes first), so the
+ * same bits; only a NaN's sign may differ (x NaN times M -NaN), which no ReLU or check tells apart. */
 #define DEF_LANES(RV)                                                                                          \
     static void lanes_##RV(const float *restrict xs, int64_t rp, int64_t n, int64_t rows,                     \
                            const float *restrict M, int64_t ms, int64_t nc, const float *restrict init,        \
@@ -665,8 +666,9 @@ static double pairwise_sum(const double *a, int64_t n) {
 }
 
 /* The ensemble mean's score on x [N, dims[0]] against y [N, dims[L]] (ensemble_pass's scoring):
- * sse[c] = sum over rows of output c's squared error (in row order), *mse = the mean over rows of
- * each row's sum over outputs (numpy's np.mean(np.sum(err ** 2, axis=1)), bit for bit). Returns
+ * sse[c] = sum over rows of output c's squared error (numpy's np.sum(err ** 2, axis=0): in row
+ * order, pairwise for a single output), *mse = the mean over rows of each row's sum over outputs
+ * (numpy's np.mean(np.sum(err ** 2, axis=1))), both bit for bit. Returns
  * ensemble_pass's code (3: a mean that is not finite). */
 int auv_fused_score(int64_t E, int64_t L, const int64_t *dims, const float *theta, const float *x, int64_t N,
                     const double *y, const double *ymean, const double *ystd, double *sse, double *mse) {
@@ -676,6 +678,7 @@ int auv_fused_score(int64_t E, int64_t L, const int64_t *dims, const float *thet
     if (!rowsum) return 2;
     int rc = ensemble_pass(E, L, dims, theta, x, N, NULL, NULL, y, ymean, ystd, sse, rowsum);
     *mse = rc == 0 ? pairwise_sum(rowsum, N) / (double)N : NAN;
+    if (dims[L] == 1) sse[0] = pairwise_sum(rowsum, N); /* numpy sums one contiguous column pairwise */
     free(rowsum);
     return rc;
 }

@@ -94,10 +94,10 @@ def open_library(path: Path) -> ctypes.CDLL:
         lib.auv_fused_fit.argtypes += [p] * 11
         lib.auv_fused_fit.restype = ctypes.c_int
         lib.auv_mt_uniform.argtypes = [p, p, p, i64, p]
+        lib.auv_mt_uniform.restype = ctypes.c_int
     if hasattr(lib, "auv_fused_score"):
         lib.auv_fused_score.argtypes = [i64, i64, p, p, p, i64, p, p, p, p, p]
         lib.auv_fused_score.restype = ctypes.c_int
-        lib.auv_mt_uniform.restype = ctypes.c_int
     return lib
 
 
@@ -313,7 +313,7 @@ class Scorer:
     units), the nets' output scaling (``y_mean + y_std * out``) and the parameter buffer ``theta``
     (read at each call, so the weights may change in place between calls). Returns (MSE, R²) as
     dynamics.metrics computes them from the same prediction, bit for bit, or (NaN, NaN) when a
-    prediction is not finite."""
+    prediction is not finite (any number of outputs: numpy sums a single one pairwise, the C code too)."""
 
     def __init__(
         self,

@@ -161,14 +161,14 @@ class Trainer:
         return self._per_element(_lr_rows(self.lr, self.steps, active, n_batches, torch.tensor(False)))
 
     def _member_finite(self) -> list[bool]:
-        """Whether every parameter of each member is finite: [E] (NaN/inf propagate into the sums)."""
-        if np.isfinite(self.theta.numpy()).all():  # the usual case, one pass over the flat buffer (numpy: 7x torch)
-            return [True] * self.members
-        total = torch.zeros(self.members)
-        for layer in self.params:
-            for p in layer:
-                total += p.sum(dim=tuple(range(1, p.ndim)))
-        return torch.isfinite(total).tolist()
+        """Whether every parameter of each member is finite: [E]. One numpy pass over the flat buffer
+        (7x faster than torch's isfinite here); the members of the bad elements only when there are any."""
+        bad = ~np.isfinite(self.theta.numpy())
+        ok = [True] * self.members
+        if bad.any():
+            for i in np.unique(self._member.numpy()[bad]).tolist():
+                ok[i] = False
+        return ok
 
     def _fused_fit(self, x: torch.Tensor, y: torch.Tensor, bs: int, max_epochs: int, patience: int) -> FitReport:
         """:meth:`_fit` without an epoch hook on the fused engine: the whole loop in one C call
