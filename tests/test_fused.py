@@ -173,11 +173,22 @@ def test_frozen_members_are_not_touched():
         assert torch.equal(t.m[sel], m[sel]) != bool(active[j])
 
 
+def _fused_trainers(stack, anchored):
+    out = [Trainer(stack, 5, torch.Generator().manual_seed(k), 1e-2, engine="fused") for k in range(4)]
+    g = torch.Generator().manual_seed(9)
+    for k, t in enumerate(out):
+        if anchored:  # each its own anchor (a first fit of its own) and pull
+            x, y = torch.randn(20, 6, generator=g), torch.randn(20, 3, generator=g)
+            t.fit(x, y, batch_size=8, max_epochs=2, patience=3)
+            t.set_anchor(5.0 + k, 1.0)
+    return out
+
+
 @needs_cc
-def test_batched_fits_give_each_trainers_bits_alone():
+@pytest.mark.parametrize("anchored", [False, True])
+def test_batched_fits_give_each_trainers_bits_alone(anchored):
     stack = stack_from(6, 3, (16, 16))
-    make = lambda: [Trainer(stack, 5, torch.Generator().manual_seed(k), 1e-2, engine="fused") for k in range(4)]  # noqa: E731
-    alone, batched = make(), make()
+    alone, batched = _fused_trainers(stack, anchored), _fused_trainers(stack, anchored)
     g = torch.Generator().manual_seed(0)
     for _ in range(3):
         xs = [torch.randn(37, 6, generator=g) for _ in alone]
@@ -192,18 +203,72 @@ def test_batched_fits_give_each_trainers_bits_alone():
 
 
 @needs_cc
-def test_other_stacks_and_anchored_fits_keep_the_torch_arithmetic():
-    """Dropout stacks and anchored fits have no fused epoch: the engine falls back, bit for bit."""
-    for kind in ("dropout", "anchor"):
-        stack = stack_from(6, 3, (8,), dropout=0.2 if kind == "dropout" else 0.0)
-        t, f = (Trainer(stack, 3, torch.Generator().manual_seed(0), 1e-2, engine=e) for e in ("torch", "fused"))
-        if kind == "anchor":
-            t.set_anchor(5.0)
-            f.set_anchor(5.0)
-        x, y = torch.randn(20, 6), torch.randn(20, 3)
-        t.fit(x, y, batch_size=4, max_epochs=5, patience=2)
-        f.fit(x, y, batch_size=4, max_epochs=5, patience=2)
-        assert torch.equal(t.theta, f.theta), kind
+def test_other_stacks_keep_the_torch_arithmetic():
+    """Dropout stacks have no fused epoch: the engine falls back, bit for bit."""
+    stack = stack_from(6, 3, (8,), dropout=0.2)
+    t, f = (Trainer(stack, 3, torch.Generator().manual_seed(0), 1e-2, engine=e) for e in ("torch", "fused"))
+    x, y = torch.randn(20, 6), torch.randn(20, 3)
+    t.fit(x, y, batch_size=4, max_epochs=5, patience=2)
+    f.fit(x, y, batch_size=4, max_epochs=5, patience=2)
+    assert torch.equal(t.theta, f.theta)
+
+
+def _anchored(engine, decay, bias_decay=0.0, seed=0):
+    """A 5-member 16x16 trainer fitted once, then anchored there (the closed loop's learners)."""
+    t = Trainer(stack_from(6, 3, (16, 16)), 5, torch.Generator().manual_seed(seed), 1e-2, engine=engine)
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(40, 6, generator=g)
+    t.fit(x, x[:, :3] * 0.5, batch_size=8, max_epochs=3, patience=3)
+    t.set_anchor(decay, bias_decay)
+    return t
+
+
+@needs_cc
+@pytest.mark.parametrize("decay,bias_decay", [(10.0, 0.0), (30.0, 5.0), (1e4, 0.0)])
+def test_an_anchored_fit_is_the_torch_engines_to_float32_rounding(decay, bias_decay):
+    """The closed loop's fits pull the weights back toward an anchor after each Adam step (L2-SP,
+    Trainer.set_anchor): on the fused engine as on torch's, to float32 rounding, and the pull is
+    really applied (1e4: a step of 1e-2 clamps the pull to all the way back, the weight matrices
+    stay at the anchor)."""
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(37, 6, generator=g)
+    y = torch.randn(37, 3, generator=g) * 0.3 - x[:, 3:]
+    t = _anchored("torch", decay, bias_decay)
+    f, free = _anchored("fused", decay, bias_decay), _anchored("fused", 0.0)  # free: no anchor
+    for other in (f, free):  # both start from the torch trainer's state exactly
+        for a, b in zip((other.theta, other.m, other.v, other.steps), (t.theta, t.m, t.v, t.steps)):
+            a.copy_(b)
+        other.gen.set_state(t.gen.get_state())
+    f.anchor.copy_(t.anchor)  # type: ignore[union-attr]
+    assert free.anchor is None and torch.equal(f.anchor_rate, t.anchor_rate)  # type: ignore[arg-type]
+    start = t.theta.clone()
+    rt = t.fit(x, y, batch_size=8, max_epochs=1, patience=3)
+    rf = f.fit(x, y, batch_size=8, max_epochs=1, patience=3)
+    free.fit(x, y, batch_size=8, max_epochs=1, patience=3)
+    assert torch.allclose(f.theta, t.theta, rtol=0, atol=2e-6)
+    np.testing.assert_allclose(rf.loss, rt.loss, rtol=1e-5)
+    pulled = (free.theta - f.theta).abs().max()
+    assert pulled > 100 * (f.theta - t.theta).abs().max()  # the anchor moved the weights, far beyond rounding
+    if decay >= 1e4:  # weight matrices back at the anchor (biases free), to rounding
+        w = t.anchor_rate > 0  # type: ignore[operator]
+        assert torch.allclose(f.theta[w], t.anchor[w], rtol=0, atol=1e-6)  # type: ignore[index]
+        assert not torch.allclose(f.theta[~w], start[~w], rtol=0, atol=1e-6)
+
+
+@needs_cc
+def test_an_anchored_whole_fit_is_the_epoch_loops_bits():
+    """The anchored fit in one C call gives the bits of the per-epoch loop (warm fits, early stopping)."""
+    whole, loop = _anchored("fused", 10.0, 1.0), _anchored("fused", 10.0, 1.0)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        x = torch.randn(50, 6, generator=g)
+        y = torch.randn(50, 3, generator=g) * 0.3 + x[:, :3]
+        rw = whole.fit(x, y, batch_size=16, max_epochs=30, patience=3)
+        rl = loop.fit(x, y, batch_size=16, max_epochs=30, patience=3, on_epoch=lambda k: None)
+        assert rw.epochs.tolist() == rl.epochs.tolist()
+        np.testing.assert_array_equal(rw.loss, rl.loss)
+        for a, b in zip((whole.theta, whole.m, whole.v, whole.steps), (loop.theta, loop.m, loop.v, loop.steps)):
+            assert torch.equal(a, b)
 
 
 def _learner(strategy, seed, config):
@@ -337,3 +402,29 @@ def test_tune_with_the_fused_engine_writes_it_into_best_toml(tmp_path, dagon_csv
     assert main([*base, "--out", str(tmp_path / "r")]) == 0
     summary = json.loads((tmp_path / "r" / "ensemble" / "fifo" / "seed0" / "summary.json").read_text())
     assert summary["config"]["model"]["engine"] == "fused"
+
+
+@needs_cc
+def test_track_trains_its_anchored_learner_on_the_fused_engine(tmp_path, monkeypatch):
+    """auv track --engine fused: every retrain of the closed loop's anchored residual is one C call
+    with its anchor (none on the default torch engine), and the closed loop tracks as on torch's."""
+    calls: list[bool] = []
+    real = fused.fit
+
+    def spy(run, *a, **k):
+        calls.append(bool(run._anchor))
+        return real(run, *a, **k)
+
+    monkeypatch.setattr(fused, "fit", spy)
+    args = ["track", "--duration", "35", "--warmup", "30", "--horizon", "6", "--buffer", "40", "--no-progress"]
+    assert main([*args, "--engine", "fused", "--out", str(tmp_path / "f")]) == 0
+    fits = len(calls)
+    assert fits > 50 and all(calls)
+    calls.clear()
+    assert main([*args, "--out", str(tmp_path / "t")]) == 0
+    assert not calls
+    f, t = (json.loads((tmp_path / d / "summary.json").read_text()) for d in "ft")
+    assert (f["config"]["engine"], t["config"]["engine"]) == ("fused", "torch")
+    assert f["retrains"] == t["retrains"] and f["retrains"] <= fits <= f["retrains"] + 2  # plus the first fits
+    for key in ("rmse_total", "estimate_rmse_total"):
+        assert f[key] == pytest.approx(t[key], rel=0.1), key

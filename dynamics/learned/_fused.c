@@ -339,9 +339,10 @@ static void argsort_keys(const float *keys, int64_t N, uint32_t *bits, uint32_t 
     /* four passes: the sorted keys are back in the caller's first arrays */
 }
 
-int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, float *m, float *v, const float *x,
-                    const float *y, int64_t group, int64_t N, int64_t bs, const float *keys, const double *steps,
-                    double lr, double beta1, double beta2, const uint8_t *active, float eps, double *loss) {
+static int epoch_impl(int64_t E, int64_t L, const int64_t *dims, float *theta, float *m, float *v, const float *x,
+                      const float *y, int64_t group, int64_t N, int64_t bs, const float *keys, const double *steps,
+                      double lr, double beta1, double beta2, const uint8_t *active, float eps, double *loss,
+                      const float *anchor, const float *anchor_rate) {
     if (L < 1 || L > MAXL || bs < 1 || N < 1 || N > INT32_MAX) return 1;
     int64_t offw[MAXL], offb[MAXL], pw[MAXL], pb[MAXL]; /* block offsets; a member's offsets in its grad */
     int64_t o = 0, P = 0, width = 0;
@@ -461,6 +462,14 @@ int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, flo
                         vv[q] = vq;
                         th[q] = th[q] - (mq * step) / (sqrtf(vq) + eps);
                     }
+                    if (anchor) { /* the pull toward the anchor, at most all the way back */
+                        const float *an = anchor + off, *ar = anchor_rate + off;
+                        for (int64_t q = 0; q < n; q++) {
+                            float k = step * ar[q];
+                            if (k > 1.0f) k = 1.0f; /* torch's clamp(max=1): NaN stays NaN */
+                            th[q] = th[q] - (th[q] - an[q]) * k;
+                        }
+                    }
                 }
             }
         }
@@ -471,6 +480,24 @@ int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, flo
     free(acts); free(ga); free(gb); free(grad); free(wt);
     free(xs); free(ys); free(d); free(kb); free(order); free(rates);
     return 0;
+}
+
+int auv_fused_epoch(int64_t E, int64_t L, const int64_t *dims, float *theta, float *m, float *v, const float *x,
+                    const float *y, int64_t group, int64_t N, int64_t bs, const float *keys, const double *steps,
+                    double lr, double beta1, double beta2, const uint8_t *active, float eps, double *loss) {
+    return epoch_impl(E, L, dims, theta, m, v, x, y, group, N, bs, keys, steps, lr, beta1, beta2, active, eps, loss,
+                      NULL, NULL);
+}
+
+/* The epoch with each Adam step followed by a pull toward anchor [E P] (theta's layout), as
+ * Trainer.set_anchor: theta -= min(1, rate * anchor_rate) (theta - anchor), rate the batch's Adam
+ * step size (an L2-SP pull, decoupled as AdamW's weight decay). */
+int auv_fused_epoch_anchored(int64_t E, int64_t L, const int64_t *dims, float *theta, float *m, float *v,
+                             const float *x, const float *y, int64_t group, int64_t N, int64_t bs, const float *keys,
+                             const double *steps, double lr, double beta1, double beta2, const uint8_t *active,
+                             float eps, double *loss, const float *anchor, const float *anchor_rate) {
+    return epoch_impl(E, L, dims, theta, m, v, x, y, group, N, bs, keys, steps, lr, beta1, beta2, active, eps, loss,
+                      anchor, anchor_rate);
 }
 
 /* -- a whole fit: the epochs, their shuffles and Keras's early stopping in one call ------------------
@@ -522,18 +549,19 @@ int auv_mt_uniform(uint32_t *state, int32_t *left, uint64_t *next, int64_t n, fl
  * best resets its wait, else the wait grows and it stops at ``patience``; the fit ends when no
  * member runs. steps[e] grows by the epoch's batches for the members that trained. best, wait,
  * epochs, last_loss, running: the early-stopping state, in and out. Returns 0, or the epoch's error. */
-int auv_fused_fit(int64_t E, int64_t L, const int64_t *dims, float *theta, float *m, float *v, const float *x,
-                  const float *y, int64_t group, int64_t N, int64_t bs, double *steps, double lr, double beta1,
-                  double beta2, float eps, int64_t max_epochs, int64_t patience, uint32_t *mt_state, int32_t *mt_left,
-                  uint64_t *mt_next_index, double *best, int64_t *wait, int64_t *epochs, double *last_loss,
-                  uint8_t *running, uint8_t *diverged, float *keys, double *loss) {
+static int fit_impl(int64_t E, int64_t L, const int64_t *dims, float *theta, float *m, float *v, const float *x,
+                    const float *y, int64_t group, int64_t N, int64_t bs, double *steps, double lr, double beta1,
+                    double beta2, float eps, int64_t max_epochs, int64_t patience, uint32_t *mt_state,
+                    int32_t *mt_left, uint64_t *mt_next_index, double *best, int64_t *wait, int64_t *epochs,
+                    double *last_loss, uint8_t *running, uint8_t *diverged, float *keys, double *loss,
+                    const float *anchor, const float *anchor_rate) {
     twister g = {mt_state, *mt_left, *mt_next_index};
     const int64_t nb = N / bs + (N % bs > 0);
     int rc = 0;
     for (int64_t ep = 0; ep < max_epochs; ep++) {
         for (int64_t q = 0; q < E * N; q++) keys[q] = (float)((double)(mt_next(&g) & 0xffffffu) * (1.0 / 16777216.0));
-        rc = auv_fused_epoch(E, L, dims, theta, m, v, x, y, group, N, bs, keys, steps, lr, beta1, beta2, running, eps,
-                             loss);
+        rc = epoch_impl(E, L, dims, theta, m, v, x, y, group, N, bs, keys, steps, lr, beta1, beta2, running, eps, loss,
+                        anchor, anchor_rate);
         if (rc != 0) break;
         int any = 0;
         for (int64_t e = 0; e < E; e++) {
@@ -560,6 +588,28 @@ int auv_fused_fit(int64_t E, int64_t L, const int64_t *dims, float *theta, float
     *mt_left = g.left;
     *mt_next_index = g.next;
     return rc;
+}
+
+int auv_fused_fit(int64_t E, int64_t L, const int64_t *dims, float *theta, float *m, float *v, const float *x,
+                  const float *y, int64_t group, int64_t N, int64_t bs, double *steps, double lr, double beta1,
+                  double beta2, float eps, int64_t max_epochs, int64_t patience, uint32_t *mt_state, int32_t *mt_left,
+                  uint64_t *mt_next_index, double *best, int64_t *wait, int64_t *epochs, double *last_loss,
+                  uint8_t *running, uint8_t *diverged, float *keys, double *loss) {
+    return fit_impl(E, L, dims, theta, m, v, x, y, group, N, bs, steps, lr, beta1, beta2, eps, max_epochs, patience,
+                    mt_state, mt_left, mt_next_index, best, wait, epochs, last_loss, running, diverged, keys, loss, NULL,
+                    NULL);
+}
+
+/* The fit with auv_fused_epoch_anchored's pull toward anchor after every step. */
+int auv_fused_fit_anchored(int64_t E, int64_t L, const int64_t *dims, float *theta, float *m, float *v, const float *x,
+                           const float *y, int64_t group, int64_t N, int64_t bs, double *steps, double lr,
+                           double beta1, double beta2, float eps, int64_t max_epochs, int64_t patience,
+                           uint32_t *mt_state, int32_t *mt_left, uint64_t *mt_next_index, double *best, int64_t *wait,
+                           int64_t *epochs, double *last_loss, uint8_t *running, uint8_t *diverged, float *keys,
+                           double *loss, const float *anchor, const float *anchor_rate) {
+    return fit_impl(E, L, dims, theta, m, v, x, y, group, N, bs, steps, lr, beta1, beta2, eps, max_epochs, patience,
+                    mt_state, mt_left, mt_next_index, best, wait, epochs, last_loss, running, diverged, keys, loss,
+                    anchor, anchor_rate);
 }
 
 /* The ensemble's prediction for x [N, dims[0]]: mean[n, c] = (sum_e out_e[n, c]) * (1 / E)

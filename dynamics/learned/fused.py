@@ -85,16 +85,22 @@ def open_library(path: Path) -> ctypes.CDLL:
     lib = ctypes.CDLL(str(path))
     p, i64, f64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
     f32 = ctypes.c_float
-    lib.auv_fused_epoch.argtypes = [i64, i64, p, p, p, p, p, p, i64, i64, i64, p, p, f64, f64, f64, p, f32, p]
+    epoch_args: list = [i64, i64, p, p, p, p, p, p, i64, i64, i64, p, p, f64, f64, f64, p, f32, p]
+    fit_args: list = [i64, i64, p, p, p, p, p, p, i64, i64, i64, p, f64, f64, f64, f32, i64, i64] + [p] * 11
+    lib.auv_fused_epoch.argtypes = epoch_args
     lib.auv_fused_epoch.restype = ctypes.c_int
     if hasattr(lib, "auv_fused_fit"):
         lib.auv_fused_predict.argtypes = [i64, i64, p, p, p, i64, p, p]
         lib.auv_fused_predict.restype = ctypes.c_int
-        lib.auv_fused_fit.argtypes = [i64, i64, p, p, p, p, p, p, i64, i64, i64, p, f64, f64, f64, f32, i64, i64]
-        lib.auv_fused_fit.argtypes += [p] * 11
+        lib.auv_fused_fit.argtypes = fit_args
         lib.auv_fused_fit.restype = ctypes.c_int
         lib.auv_mt_uniform.argtypes = [p, p, p, i64, p]
         lib.auv_mt_uniform.restype = ctypes.c_int
+    if hasattr(lib, "auv_fused_fit_anchored"):
+        lib.auv_fused_epoch_anchored.argtypes = [*epoch_args, p, p]
+        lib.auv_fused_epoch_anchored.restype = ctypes.c_int
+        lib.auv_fused_fit_anchored.argtypes = [*fit_args, p, p]
+        lib.auv_fused_fit_anchored.restype = ctypes.c_int
     if hasattr(lib, "auv_fused_score"):
         lib.auv_fused_score.argtypes = [i64, i64, p, p, p, i64, p, p, p, p, p]
         lib.auv_fused_score.restype = ctypes.c_int
@@ -135,7 +141,9 @@ def _ptr(t: torch.Tensor, dtype: torch.dtype = torch.float32) -> int:
 class Epochs:
     """The fused epoch bound to one fit's buffers: the pointers, sizes and rates are converted once,
     each call passes only the epoch's shuffle draws and which members train (the buffers must stay
-    where they are, and are updated in place). Arguments as :func:`epoch`'s."""
+    where they are, and are updated in place). Arguments as :func:`epoch`'s; ``anchor`` and
+    ``anchor_rate`` (both or neither, theta's layout): after each Adam step theta -= min(1, rate *
+    anchor_rate) (theta - anchor), rate the step's Adam step size (``Trainer.set_anchor``)."""
 
     def __init__(
         self,
@@ -153,6 +161,8 @@ class Epochs:
         eps: float,
         group: int | None = None,
         lib: ctypes.CDLL | None = None,
+        anchor: torch.Tensor | None = None,
+        anchor_rate: torch.Tensor | None = None,
     ) -> None:
         self.lib = load() if lib is None else lib  # lib: another build of _fused.c (bench/bench_fused.py)
         n = x.shape[-2]
@@ -166,8 +176,17 @@ class Epochs:
             raise ValueError(f"fused epoch: theta, m and v need {size} elements for {members} members of {dims}")
         if x.shape[-1] != dims[0] or y.shape[-1] != dims[-1] or y.shape[:-1] != x.shape[:-1]:
             raise ValueError(f"fused epoch: x [..., N, {dims[0]}] and y [..., N, {dims[-1]}] of the same N expected")
+        if (anchor is None) != (anchor_rate is None):
+            raise ValueError("fused epoch: anchor and anchor_rate go together")
+        if anchor is not None and any(t.numel() != size for t in (anchor, anchor_rate)):  # type: ignore[union-attr]
+            raise ValueError(f"fused epoch: anchor and anchor_rate need {size} elements")
         self.members, self.n = members, n
-        self._keep = (theta, m, v, x, y, steps)  # the buffers the pointers point into stay alive
+        self._keep = (theta, m, v, x, y, steps, anchor, anchor_rate)  # the buffers pointed into stay alive
+        # () without an anchor: the plain entry points (an older build of the library has only those)
+        self._anchor = () if anchor is None else (_ptr(anchor), _ptr(anchor_rate))  # type: ignore[arg-type]
+        if self._anchor and not hasattr(self.lib, "auv_fused_fit_anchored"):
+            raise ValueError("fused epoch: this build of the library has no anchored epoch")
+        self._epoch = self.lib.auv_fused_epoch_anchored if self._anchor else self.lib.auv_fused_epoch
         self._dims = np.asarray(dims, dtype=np.int64)
         self.loss = np.zeros(members, dtype=np.float64)
         self.active = np.zeros(members, dtype=np.uint8)
@@ -186,8 +205,16 @@ class Epochs:
             active = active.numpy()
         self.active[:] = active != 0
         self.loss[:] = 0.0
-        rc = self.lib.auv_fused_epoch(
-            *self._head, *self._mid, _ptr(keys), self._steps, *self._rates, self._active_ptr, self._eps, self._loss_ptr
+        rc = self._epoch(
+            *self._head,
+            *self._mid,
+            _ptr(keys),
+            self._steps,
+            *self._rates,
+            self._active_ptr,
+            self._eps,
+            self._loss_ptr,
+            *self._anchor,
         )
         if rc != 0:
             raise RuntimeError(f"fused epoch failed (code {rc})")
@@ -246,8 +273,18 @@ def fit(
     keys = np.empty(e * n, dtype=np.float32)
     run.loss[:] = 0.0
     ptrs = [a.ctypes.data for a in (tw.state, tw.left, tw.next, best, wait, epochs, last, run_mask, diverged, keys)]
-    rc = run.lib.auv_fused_fit(
-        *run._head, *run._mid, run._steps, *run._rates, run._eps, int(max_epochs), int(patience), *ptrs, run._loss_ptr
+    call = run.lib.auv_fused_fit_anchored if run._anchor else run.lib.auv_fused_fit
+    rc = call(
+        *run._head,
+        *run._mid,
+        run._steps,
+        *run._rates,
+        run._eps,
+        int(max_epochs),
+        int(patience),
+        *ptrs,
+        run._loss_ptr,
+        *run._anchor,
     )
     tw.put_back()
     if rc != 0:

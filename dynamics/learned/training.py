@@ -135,6 +135,12 @@ class Trainer:
         ]
         self.anchor_rate = torch.cat(rates)  # [E * P]
 
+    def _anchors(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """(anchor, anchor_rate) as the fused engine takes them: contiguous float32, or (None, None)."""
+        if self.anchor is None or self.anchor_rate is None:
+            return None, None
+        return self.anchor.float().contiguous(), self.anchor_rate.float().contiguous()
+
     def _per_element(self, per_member: torch.Tensor) -> torch.Tensor:
         """Broadcast [..., E] per-member values to the flat parameter layout [..., E * P]."""
         lead = per_member.shape[:-1]
@@ -179,7 +185,23 @@ class Trainer:
         dims = [x.shape[-1], *self.stack.spec.hidden, y.shape[-1]]
         xc, yc = x.float().contiguous(), y.float().contiguous()
         betas = (self.beta1, self.beta2)
-        run = fused.Epochs(dims, e, theta, self.m, self.v, xc, yc, bs, self.steps, self.lr, betas, self.eps)
+        anchor, rate = self._anchors()
+        run = fused.Epochs(
+            dims,
+            e,
+            theta,
+            self.m,
+            self.v,
+            xc,
+            yc,
+            bs,
+            self.steps,
+            self.lr,
+            betas,
+            self.eps,
+            anchor=anchor,
+            anchor_rate=rate,
+        )
         epochs, last_loss, diverged, losses = fused.fit(run, self.gen, max_epochs, patience, np.ones(e, dtype=bool))
         rollbacks = 0
         for j in np.flatnonzero(diverged).tolist():
@@ -240,7 +262,7 @@ class Trainer:
         stack, params, grads = self.stack, self.params, self._grads
         theta, m, v, grad = self.theta, self.m, self.v, self.grad
         bs = max(1, min(int(batch_size), n))
-        use_fused = self.engine == "fused" and stack.dense and self.anchor is None
+        use_fused = self.engine == "fused" and stack.dense
         if use_fused and on_epoch is None:
             return self._fused_fit(x, y, bs, max_epochs, patience)
         full, rest = divmod(n, bs)
@@ -267,7 +289,14 @@ class Trainer:
         dims = [d_in, *stack.spec.hidden, d_out]
         xc, yc = (x.float().contiguous(), y.float().contiguous()) if use_fused else (x, y)
         betas = (self.beta1, self.beta2)
-        run = fused.Epochs(dims, e, theta, m, v, xc, yc, bs, self.steps, self.lr, betas, eps) if use_fused else None
+        pull, rate = self._anchors()
+        run = (
+            fused.Epochs(
+                dims, e, theta, m, v, xc, yc, bs, self.steps, self.lr, betas, eps, anchor=pull, anchor_rate=rate
+            )
+            if use_fused
+            else None
+        )
         for epoch in range(max_epochs):
             if run is not None:  # the epoch, its shuffle and its loss in one call (the same draws as below)
                 keys = torch.rand(e, n, generator=self.gen)
@@ -532,7 +561,7 @@ class SharedFits:
 
     @torch.inference_mode()
     def _epoch(self) -> list[tuple[int, FitReport]]:
-        if self.trainers[0].engine == "fused" and not self.home.anchored:
+        if self.trainers[0].engine == "fused":
             return self._fused_epoch()
         e, n, home = self.e, self.n, self.home
         assert self.X is not None and self.Y is not None
@@ -593,9 +622,11 @@ class SharedFits:
             dims = [t0.stack.spec.n_in, *t0.stack.spec.hidden, t0.stack.spec.n_out]
             theta, m, v = home.flat["theta"], home.flat["m"], home.flat["v"]
             betas = (Trainer.beta1, Trainer.beta2)
+            pull = (home.flat["anchor"], home.flat["anchor_rate"]) if home.anchored else (None, None)
             self._run = fused.Epochs(
-                dims, len(active), theta, m, v, self.X, self.Y, self.bs, home.steps, t0.lr, betas, t0.eps, group=e
-            )
+                dims, len(active), theta, m, v, self.X, self.Y, self.bs, home.steps, t0.lr, betas, t0.eps, group=e,
+                anchor=pull[0], anchor_rate=pull[1],
+            )  # fmt: skip
         loss = self._run(self._keys, active).tolist()
         home.steps[active] += self.n_batches
         members = [(k, j) for k in order for j in range(e) if self.fits[k].running[j]]
