@@ -25,7 +25,7 @@ from dynamics.learned.buffers import online_strategies
 from mpc.base import CONTROLLERS
 
 from . import benchmark as bm
-from .cli import CLIError, check_out_dir, command_settings
+from .cli import CLIError, check_engine, check_out_dir, command_settings
 from .closed_loop import SCHEMA, TrackConfig, run_track
 from .config import ConfigError, add_options, check_fields, from_text, ge, gt, hints, opt, run_options, to_toml
 from .executors import Reporter, make_pool, run_jobs
@@ -238,6 +238,8 @@ def run(args) -> int:
         from .config import flag
 
         raise CLIError(f"{flag(exc.key) + ': ' if exc.key else ''}{exc.message}") from None
+    for engine in {tc.engine for *_, tc in runs}:  # a row's own engine=... too
+        check_engine(engine)
     labels = [row_label(r, s) for r, s in rows]
     if cfg.list:
         print(

@@ -47,7 +47,7 @@ from mpc.references import make_reference, window
 
 from .config import ConfigError, check_fields, each, ge, gt, identity, opt, within
 
-SCHEMA = 2  # of a run's summary.json; a summary of another schema is not reused
+SCHEMA = 3  # of a run's summary.json; a summary of another schema is not reused (3: the engine in the config)
 
 
 @dataclass(frozen=True)
@@ -130,6 +130,12 @@ class TrackConfig:
     )
     buffer: int = opt(100, "rehearsal buffer size", check=ge(2))
     max_epochs: int = opt(20, "cap on epochs per retrain (the real-time budget)", check=ge(1))
+    engine: str = opt(
+        "torch",
+        "training engine of the online-learned model: torch, or fused (one compiled C call per fit, as auv "
+        "replay --engine; equal to float32 rounding, not bit for bit; needs a C compiler)",
+        choices=("torch", "fused"),
+    )
     warmup: float = opt(60.0, "seconds left out of the RMSE", check=ge(0))
     estimator: str = opt("ukf-learned-q", "the state the controller acts on", choices=ESTIMATORS.names)
     excitation: float = opt(
@@ -319,7 +325,15 @@ class ClosedLoop:
         if cfg.learned or ESTIMATORS.get(cfg.estimator).needs_model:
             anchor = default_anchor(cfg.prior) if cfg.anchor is None else cfg.anchor
             learner = build_learner(
-                cfg.uq, cfg.strategy, cfg.buffer, cfg.seed, cfg.max_epochs, cfg.prior, cfg.data, anchor=anchor
+                cfg.uq,
+                cfg.strategy,
+                cfg.buffer,
+                cfg.seed,
+                cfg.max_epochs,
+                cfg.prior,
+                cfg.data,
+                anchor=anchor,
+                engine=cfg.engine,
             )
             learning = MeasuredLearning(learner, dt, warm=not learner.fitted, anchor=anchor)
         model = learner.model if learner is not None else None

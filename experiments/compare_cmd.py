@@ -25,7 +25,7 @@ from dynamics.learned.buffers import online_strategies
 from dynamics.plant import scenarios
 from mpc.base import CONTROLLERS, learned_controllers
 
-from .cli import CLIError, check_out_dir, command_settings
+from .cli import CLIError, check_engine, check_out_dir, command_settings
 from .closed_loop import SCHEMA, TrackConfig, run_track
 from .config import ConfigError, add_options, check_fields, hints, nonempty, opt, run_options, to_toml
 from .executors import Reporter, make_pool, run_jobs
@@ -192,6 +192,8 @@ def run(args) -> int:
         from .config import flag
 
         raise CLIError(f"{flag(exc.key) if exc.key else ''}: {exc.message}".lstrip(": ")) from None
+    for engine in {tc.engine for tc in runs}:
+        check_engine(engine)
     out = check_out_dir(Path(cfg.out), "--out")
     keys = tuple(swept(cfg))
     done: dict[Path, dict] = {}

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from dynamics.io import atomic_write_csv, atomic_write_json, atomic_write_text
 
-from .cli import check_out_dir, command_settings
+from .cli import check_engine, check_out_dir, command_settings
 from .closed_loop import TrackConfig, run_track, unreachable_share
 from .config import add_options, to_toml
 from .tables import render_table
@@ -32,6 +32,7 @@ def run(args) -> int:
 
     torch.set_num_threads(1)
     cfg = command_settings(TrackConfig, args)
+    check_engine(cfg.engine)
     out = check_out_dir(Path(cfg.out), "--out")
     bar = None
 

@@ -75,3 +75,15 @@ def test_bench_sweep_runs_every_path(tmp_path, dagon_csv, capsys):
     assert load("bench_sweep").main([*args, "--paths", "per-run,batched,fused", "--out", str(out)]) == 0
     res = json.loads(out.read_text())
     assert set(res["wall_s"]) == {"per-run", "batched", "fused"} and res["max_rel_diff_cumulative_mse"]["batched"] == 0
+
+
+@needs_cc
+def test_bench_closed_loop_runs_both_engines(tmp_path, capsys):
+    out = tmp_path / "closed_loop.json"
+    args = ["--quick", "--workers", "0", "--out", str(out), "--"]
+    args += ["--controllers", "pid", "--duration", "51", "--warmup", "45", "--references", "zigzag"]
+    args += ["--scenarios", "nominal"]  # one PID run: its filter's model is learned
+    assert load("bench_closed_loop").main(args) == 0
+    res = json.loads(out.read_text())
+    assert set(res["wall_s"]) == {"torch", "fused"} and res["runs"] == 1
+    assert 0 <= res["rel_diff"]["estimate_rmse_total"]["max"] < 0.5

@@ -322,19 +322,20 @@ def build_learner(
     data: str | None = None,
     train_rows: np.ndarray | None = None,
     anchor: float = 0.0,
+    engine: str = "torch",
 ) -> OnlineLearner:
     """An :class:`OnlineLearner` on a fresh ``uq`` model with the presets of ``strategy``
     (``dynamics.learned.presets``). ``prior``: ``none`` (random weights), ``dagon`` (fitted first, 30
     epochs, on the real log's rows ``train_rows``, default the paper's train split; with ``anchor`` > 0
     later fits are anchored there), ``physics`` (the calibrated plant plus a ``uq`` residual learned
-    online: ``dynamics.learned.physics``)."""
+    online: ``dynamics.learned.physics``). ``engine``: the training engine (``ModelConfig.engine``)."""
     from .buffers import make_strategy
     from .models import ModelConfig, make_model
     from .presets import default_params, model_preset
 
     if prior not in PRIORS:
         raise ValueError(f"prior must be one of {', '.join(PRIORS)}, got {prior!r}")
-    config = ModelConfig(**model_preset(uq, strategy))
+    config = ModelConfig(**{**model_preset(uq, strategy), "engine": engine})
     if prior == "physics":
         model = make_model("physics", 6, 3, config, seed=seed, base=uq)
         # the first fit is pulled toward a zero output layer (the closed loop's MeasuredLearning then
