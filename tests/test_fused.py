@@ -373,15 +373,23 @@ def test_replay_engine_option_and_its_errors(tmp_path, dagon_csv, capsys):
         ModelConfig(engine="cuda")
 
 
-def test_no_compiler_is_one_line_and_exit_2(tmp_path, dagon_csv):
-    env = {**os.environ, "CC": "no-such-cc", "AUV_CACHE_DIR": str(tmp_path / "cache")}
-    cmd = [sys.executable, "-c", "import sys; from experiments.cli import main; sys.exit(main())", "replay"]
-    cmd += ["--data", str(dagon_csv), "--engine", "fused"]
-    cmd += ["--limit", "5", "--out", str(tmp_path / "o")]
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["replay", "--engine", "fused", "--limit", "5"],
+        ["track", "--engine", "fused", "--duration", "5", "--warmup", "1"],
+        ["benchmark", "--quick", "--controllers", "pid(engine=fused)"],  # a row's own engine
+    ],
+)
+def test_no_compiler_is_one_line_and_exit_2(tmp_path, dagon_csv, argv):
+    env = {**os.environ, "CC": "no-such-cc", "AUV_CACHE_DIR": str(tmp_path / "cache"), "AUV_DAGON_CSV": str(dagon_csv)}
+    cmd = [sys.executable, "-c", "import sys; from experiments.cli import main; sys.exit(main())", *argv]
+    cmd += ["--out", str(tmp_path / "o")]
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     assert done.returncode == 2
     err = done.stderr.strip().splitlines()
     assert len(err) == 1 and "--engine fused" in err[0] and "no-such-cc" in err[0] and "Traceback" not in done.stderr
+    assert not (tmp_path / "o").exists()  # nothing started
 
 
 @needs_cc
