@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from dynamics.learned.buffers import online_strategies
+from dynamics.learned.fused import ENGINES
 from dynamics.learned.models import base_models
 from dynamics.learned.online import PRIORS, OnlineLearner, build_learner, default_anchor
 from dynamics.learned.targets import MeasuredLearning
@@ -134,7 +135,7 @@ class TrackConfig:
         "torch",
         "training engine of the online-learned model: torch, or fused (one compiled C call per fit, as auv "
         "replay --engine; equal to float32 rounding, not bit for bit; needs a C compiler)",
-        choices=("torch", "fused"),
+        choices=ENGINES,
     )
     warmup: float = opt(60.0, "seconds left out of the RMSE", check=ge(0))
     estimator: str = opt("ukf-learned-q", "the state the controller acts on", choices=ESTIMATORS.names)

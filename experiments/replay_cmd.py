@@ -10,6 +10,7 @@ from pathlib import Path
 from dynamics.data import DataError, load_dagon, resolve_path
 from dynamics.io import atomic_write_csv, atomic_write_text
 from dynamics.learned.buffers import STRATEGIES
+from dynamics.learned.fused import ENGINES
 from dynamics.learned.models import MODELS, ModelConfig
 from dynamics.learned.online import SCALINGS, make_stream
 from dynamics.learned.presets import default_params, model_preset
@@ -69,7 +70,7 @@ class ReplayConfig:
         "torch",
         "training engine: torch (kernels per mini-batch) or fused (one compiled C call per fit, "
         "several times faster; equal to float32 rounding, not bit for bit; needs a C compiler)",
-        choices=("torch", "fused"),
+        choices=ENGINES,
     )
     offline_epochs: int = opt(OfflineConfig.max_epochs, "Offline: epochs at most", check=ge(1))
     offline_patience: int = opt(OfflineConfig.patience, "Offline: early-stopping patience", check=ge(1))

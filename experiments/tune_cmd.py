@@ -31,6 +31,7 @@ from pathlib import Path
 
 from dynamics.io import atomic_write_csv, atomic_write_text
 from dynamics.learned.buffers import online_strategies
+from dynamics.learned.fused import ENGINES
 from dynamics.learned.models import MODELS
 
 from .cli import CLIError, check_engine, check_out_dir, command_settings
@@ -76,7 +77,7 @@ class TuneConfig:
     units: str = opt(
         "standardised", "what the networks learn in (as auv replay --units)", choices=("standardised", "raw")
     )
-    engine: str = opt("torch", "training engine (as auv replay --engine)", choices=("torch", "fused"))
+    engine: str = opt("torch", "training engine (as auv replay --engine)", choices=ENGINES)
     workers: int | None = opt(None, "trials run at once (default: CPU cores; 0 = in this process)", check=ge(0))
     scheduler: str | None = opt(None, "Dask scheduler address: run the trials' runs on that cluster", run=False)
     heartbeat: float = opt(10.0, "seconds between a running trial's heartbeats", check=gt(0), run=False)
