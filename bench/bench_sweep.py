@@ -7,7 +7,7 @@ engine (``--engine fused``: each retrain one compiled C call; its runs always go
 
 Every path runs the same runs on the same pool size, one torch thread per worker process. The
 script reports the wall times, the throughput in runs per minute, each path's ratio to the per-run
-path and the largest relative difference of a run's cumulative MSE from the per-run path's (zero
+path and the largest relative difference of a run's cumulative MSE from the per-run path's, and whose (zero
 for the batched engine, which is bit-equal: tests/test_lockstep.py; float32 rounding grown over the
 stream for the fused one). The machine's speed drifts, so the paths run back to back and
 ``--reverse`` runs them in the opposite order.
@@ -66,6 +66,7 @@ def main(argv=None) -> int:
             if res.failed:
                 raise SystemExit(f"{name}: runs failed: {res.failed}")
             summaries[name] = [res.summaries[sp.key] for sp in specs]  # build_specs' order: run by run
+            keys = [sp.key for sp in specs]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -73,18 +74,23 @@ def main(argv=None) -> int:
         return s["cumulative_mse"] if s["cumulative_mse"] is not None else s["final_mse"]
 
     base = summaries["per-run"]
-    worst = {
-        name: max(abs(figure(mine) - figure(s)) / abs(figure(s)) for mine, s in zip(summaries[name], base))
+    diffs = {
+        name: [abs(figure(mine) - figure(s)) / abs(figure(s)) for mine, s in zip(summaries[name], base)]
         for name in paths
     }
+    worst = {name: max(d) for name, d in diffs.items()}
+    worst_run = {name: keys[max(range(len(d)), key=d.__getitem__)] for name, d in diffs.items()}
     n = len(base)
     print(
         f"{n} runs ({', '.join(strategies)}; seeds {args.seeds}; {args.limit or 'all'} points), {args.workers} workers"
     )
-    print(f"  {'path':<13}  {'wall s':>8}  {'runs/min':>9}  {'vs per-run':>10}  {'max rel. diff':>13}")
+    print(f"  {'path':<13}  {'wall s':>8}  {'runs/min':>9}  {'vs per-run':>10}  {'max rel. diff':>13}  its run")
     for name in paths:
         ratio = walls["per-run"] / walls[name]
-        print(f"  {name:<13}  {walls[name]:8.1f}  {60 * n / walls[name]:9.2f}  {ratio:9.2f}x  {worst[name]:13.1e}")
+        print(
+            f"  {name:<13}  {walls[name]:8.1f}  {60 * n / walls[name]:9.2f}  {ratio:9.2f}x  {worst[name]:13.1e}"
+            f"  {worst_run[name] if worst[name] > 0 else '-'}"
+        )
     p = Path(args.out)
     p.parent.mkdir(parents=True, exist_ok=True)
     record = {
@@ -97,6 +103,7 @@ def main(argv=None) -> int:
         "wall_s": walls,
         "speedup": {name: walls["per-run"] / walls[name] for name in paths},
         "max_rel_diff_cumulative_mse": worst,
+        "max_rel_diff_run": worst_run,
         "machine": platform.platform(),
     }
     p.write_text(json.dumps(record, indent=2) + "\n")

@@ -75,6 +75,7 @@ def test_bench_sweep_runs_every_path(tmp_path, dagon_csv, capsys):
     assert load("bench_sweep").main([*args, "--paths", "per-run,batched,fused", "--out", str(out)]) == 0
     res = json.loads(out.read_text())
     assert set(res["wall_s"]) == {"per-run", "batched", "fused"} and res["max_rel_diff_cumulative_mse"]["batched"] == 0
+    assert res["max_rel_diff_run"]["fused"] == "ensemble/fifo/seed0"
 
 
 @needs_cc
