@@ -88,3 +88,16 @@ def test_bench_closed_loop_runs_both_engines(tmp_path, capsys):
     res = json.loads(out.read_text())
     assert set(res["wall_s"]) == {"torch", "fused"} and res["runs"] == 1
     assert 0 <= res["rel_diff"]["estimate_rmse_total"]["max"] < 0.5
+
+
+@needs_cc
+def test_bench_products_times_every_product_against_the_ceiling(tmp_path, capsys):
+    mod = load("bench_products")
+    out = tmp_path / "products.json"
+    assert mod.main(["--quick", "--repeats", "1", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["ceiling_macs_per_s"] > 0
+    assert [c["product"] for c in res["cases"]] == [c[0] for c in mod.CASES]
+    # each case's count of multiply-adds is its shape's (n terms x rows x columns)
+    assert [c["macs"] for c in res["cases"]] == [n * rows * b for _, _, _, n, rows, b, _, _ in mod.CASES]
+    assert all(c["seconds"] > 0 for c in res["cases"])
