@@ -10,7 +10,8 @@ script reports the wall times, the throughput in runs per minute, each path's ra
 path and the largest relative difference of a run's cumulative MSE from the per-run path's, and whose (zero
 for the batched engine, which is bit-equal: tests/test_lockstep.py; float32 rounding grown over the
 stream for the fused one). The machine's speed drifts, so the paths run back to back and
-``--reverse`` runs them in the opposite order.
+``--reverse`` runs them in the opposite order. The JSON record keeps every run's own time
+(``run_wall_s``).
 """
 
 from __future__ import annotations
@@ -104,6 +105,7 @@ def main(argv=None) -> int:
         "speedup": {name: walls["per-run"] / walls[name] for name in paths},
         "max_rel_diff_cumulative_mse": worst,
         "max_rel_diff_run": worst_run,
+        "run_wall_s": {name: {k: summ["wall_s"] for k, summ in zip(keys, summaries[name])} for name in paths},
         "machine": platform.platform(),
     }
     p.write_text(json.dumps(record, indent=2) + "\n")

@@ -76,6 +76,8 @@ def test_bench_sweep_runs_every_path(tmp_path, dagon_csv, capsys):
     res = json.loads(out.read_text())
     assert set(res["wall_s"]) == {"per-run", "batched", "fused"} and res["max_rel_diff_cumulative_mse"]["batched"] == 0
     assert res["max_rel_diff_run"]["fused"] == "ensemble/fifo/seed0"
+    walls = res["run_wall_s"]["fused"]
+    assert set(walls) == {"ensemble/fifo/seed0"} and walls["ensemble/fifo/seed0"] > 0
 
 
 @needs_cc
