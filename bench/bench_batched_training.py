@@ -13,7 +13,6 @@ time is kernel launches that R runs can share.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -23,6 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.record import write_record  # noqa: E402
 from dynamics.learned.nn import stack_from  # noqa: E402
 from dynamics.learned.training import Trainer, _Chunk, _Home  # noqa: E402
 
@@ -89,12 +89,9 @@ def main(argv=None) -> int:
         dt = (time.perf_counter() - t0) / 300
         steps.append({"members": c.size, "ms_per_step": dt * 1e3, "us_per_member": dt / c.size * 1e6})
         print(f"  {c.size:>7}  {dt * 1e3:8.3f}  {dt / c.size * 1e6:13.2f}")
-    p = Path(args.out)
-    p.parent.mkdir(parents=True, exist_ok=True)
     meta = {"members": E, "points": N, "epochs": args.epochs, "threads": args.threads, "torch": torch.__version__}
     record = {"rows": rows, "chunk_steps": steps, "config": meta, "machine": platform.platform()}
-    p.write_text(json.dumps(record, indent=2) + "\n")
-    print(f"wrote {p}")
+    write_record(args.out, record)
     return 0
 
 

@@ -30,6 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.record import write_record  # noqa: E402
 from experiments.cli import main as auv  # noqa: E402
 
 FIGURES = ("rmse_total", "estimate_rmse_total")
@@ -80,8 +81,6 @@ def main(argv=None) -> int:
     for k in FIGURES:
         med, top = statistics.median(diffs[k]), max(diffs[k])
         print(f"  {k}: fused vs torch, relative difference median {med:.1%}, largest {top:.1%}")
-    p = Path(args.out)
-    p.parent.mkdir(parents=True, exist_ok=True)
     record = {
         "split": args.split,
         "quick": args.quick,
@@ -94,8 +93,7 @@ def main(argv=None) -> int:
         "rel_diff": {k: {"median": statistics.median(v), "max": max(v)} for k, v in diffs.items()},
         "machine": platform.platform(),
     }
-    p.write_text(json.dumps(record, indent=2) + "\n")
-    print(f"wrote {p}")
+    write_record(args.out, record)
     return 0
 
 

@@ -15,7 +15,6 @@ Reports median and 95th percentile per step, and the speed of ours as a ratio to
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -26,6 +25,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.bench_mpc import trained_ensemble  # noqa: E402
+from bench.record import write_record  # noqa: E402
 from dynamics.plant.equations import Plant  # noqa: E402
 from dynamics.plant.params import dagon  # noqa: E402
 from estimation.estimators import EstimatorContext, make_estimator  # noqa: E402
@@ -90,10 +90,7 @@ def main(argv=None) -> int:
         med = float(np.median(t))
         out[name] = {"median_ms": med, "p95_ms": float(np.percentile(t, 95)), "speedup_vs_stock": base / med}
         print(f"{name:<42} {med:>10.3f} {np.percentile(t, 95):>8.3f} {base / med:>17.2f}x")
-    p = Path(a.out)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {p}")
+    write_record(a.out, out)
     return 0
 
 

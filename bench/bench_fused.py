@@ -17,7 +17,6 @@ two give the same bits.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import tempfile
@@ -28,6 +27,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.record import write_record  # noqa: E402
 from dynamics.learned import fused  # noqa: E402
 from dynamics.learned.nn import stack_from  # noqa: E402
 from dynamics.learned.training import Trainer  # noqa: E402
@@ -137,10 +137,7 @@ def main(argv=None) -> int:
     result: dict = {"cases": rows, "machine": platform.platform()}
     if args.against:
         result["against"] = {"source": args.against, "cases": against(args.against, args.repeats)}
-    p = Path(args.out)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {p}")
+    write_record(args.out, result)
     return 0
 
 

@@ -16,7 +16,6 @@ Reports median and 95th percentile per step; speeds as ratios against the run's 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -26,6 +25,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.record import write_record  # noqa: E402
 from dynamics.learned.models import ModelConfig, make_model  # noqa: E402
 from dynamics.plant import scenarios  # noqa: E402
 from dynamics.plant.equations import Plant  # noqa: E402
@@ -162,10 +162,7 @@ def main(argv=None) -> None:
         ratio = np.median(res["pytorch-mppi"]) / np.median(res["mppi (rate weight 0)"])
         out["pytorch_mppi_over_ours"] = float(ratio)
         print(f"  pytorch-mppi / ours (same cost): {ratio:.2f}x")
-    p = Path(args.out)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {p}")
+    write_record(args.out, out)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ this core's multiply-add rate a product reaches, with no memory traffic, no Pyth
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import subprocess
 import sys
@@ -23,6 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.record import write_record  # noqa: E402
 from dynamics.learned import fused  # noqa: E402
 
 # (name, xr, xt, n, rows, b, relu, masked): z [rows, b] = init + X M, X(i, t) = x[i xr + t xt], n terms.
@@ -142,10 +142,7 @@ def main(argv=None) -> int:
         rate = macs / seconds
         print(f"  {name:<32} {seconds * 1e6:8.3f} {rate / 1e9:8.2f} {rate / ceiling:9.0%}")
         result["cases"].append({"product": name, "seconds": seconds, "macs": macs, "macs_per_s": rate})
-    p = Path(args.out)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {p}")
+    write_record(args.out, result)
     return 0
 
 

@@ -17,7 +17,6 @@ stream for the fused one). The machine's speed drifts, so the paths run back to 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import shutil
 import sys
@@ -28,6 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.record import write_record  # noqa: E402
 from experiments.replay import sweep  # noqa: E402
 from experiments.replay_cmd import ReplayConfig, build_specs  # noqa: E402
 
@@ -92,8 +92,6 @@ def main(argv=None) -> int:
             f"  {name:<13}  {walls[name]:8.1f}  {60 * n / walls[name]:9.2f}  {ratio:9.2f}x  {worst[name]:13.1e}"
             f"  {worst_run[name] if worst[name] > 0 else '-'}"
         )
-    p = Path(args.out)
-    p.parent.mkdir(parents=True, exist_ok=True)
     record = {
         "runs": n,
         "strategies": strategies,
@@ -108,8 +106,7 @@ def main(argv=None) -> int:
         "run_wall_s": {name: {k: summ["wall_s"] for k, summ in zip(keys, summaries[name])} for name in paths},
         "machine": platform.platform(),
     }
-    p.write_text(json.dumps(record, indent=2) + "\n")
-    print(f"wrote {p}")
+    write_record(args.out, record)
     return 0
 
 

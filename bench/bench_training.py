@@ -13,7 +13,6 @@ retrain, test evaluation); the baseline's includes only its training.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -24,6 +23,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.record import write_record  # noqa: E402
 from dynamics.data import load_dagon  # noqa: E402
 from dynamics.learned.buffers import make_strategy  # noqa: E402
 from dynamics.learned.models import ModelConfig, make_model  # noqa: E402
@@ -125,10 +125,7 @@ def main(argv=None) -> None:
     print(f"  plus the replay's test MSE:   {ours_eval * 1e3:8.1f} ms per stream point")
     print(f"per-member torch loop:          {baseline * 1e3:8.1f} ms per stream point")
     print(f"speed-up:                       {result['speedup']:8.1f}x")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {out}")
+    write_record(args.out, result)
 
 
 if __name__ == "__main__":
