@@ -135,11 +135,18 @@ class Trainer:
         ]
         self.anchor_rate = torch.cat(rates)  # [E * P]
 
-    def _anchors(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """(anchor, anchor_rate) as the fused engine takes them: contiguous float32, or (None, None)."""
-        if self.anchor is None or self.anchor_rate is None:
-            return None, None
-        return self.anchor.float().contiguous(), self.anchor_rate.float().contiguous()
+    def _fused_epochs(self, x: torch.Tensor, y: torch.Tensor, bs: int) -> fused.Epochs:
+        """The fused epoch bound to this trainer's buffers and to the points x [(E,) N, in], y
+        (contiguous float32 copies, kept alive by the binding), with its anchor if it has one."""
+        anchor = None if self.anchor is None else self.anchor.float().contiguous()
+        rate = None if self.anchor_rate is None else self.anchor_rate.float().contiguous()
+        dims = [x.shape[-1], *self.stack.spec.hidden, y.shape[-1]]
+        xc, yc = x.float().contiguous(), y.float().contiguous()
+        betas = (self.beta1, self.beta2)
+        return fused.Epochs(
+            dims, self.members, self.theta, self.m, self.v, xc, yc, bs, self.steps, self.lr, betas, self.eps,
+            anchor=anchor, anchor_rate=rate,
+        )  # fmt: skip
 
     def _per_element(self, per_member: torch.Tensor) -> torch.Tensor:
         """Broadcast [..., E] per-member values to the flat parameter layout [..., E * P]."""
@@ -182,26 +189,7 @@ class Trainer:
         the torch path's buffers."""
         e, theta = self.members, self.theta
         saved = (theta.clone(), self.m.clone(), self.v.clone(), self.steps.clone())  # the last good state
-        dims = [x.shape[-1], *self.stack.spec.hidden, y.shape[-1]]
-        xc, yc = x.float().contiguous(), y.float().contiguous()
-        betas = (self.beta1, self.beta2)
-        anchor, rate = self._anchors()
-        run = fused.Epochs(
-            dims,
-            e,
-            theta,
-            self.m,
-            self.v,
-            xc,
-            yc,
-            bs,
-            self.steps,
-            self.lr,
-            betas,
-            self.eps,
-            anchor=anchor,
-            anchor_rate=rate,
-        )
+        run = self._fused_epochs(x, y, bs)
         epochs, last_loss, diverged, losses = fused.fit(run, self.gen, max_epochs, patience, np.ones(e, dtype=bool))
         rollbacks = 0
         for j in np.flatnonzero(diverged).tolist():
@@ -286,17 +274,7 @@ class Trainer:
         anchor, anchor_rate = self.anchor, self.anchor_rate
         saved = (theta.clone(), m.clone(), v.clone(), self.steps.clone())  # the last good state
         changed = True
-        dims = [d_in, *stack.spec.hidden, d_out]
-        xc, yc = (x.float().contiguous(), y.float().contiguous()) if use_fused else (x, y)
-        betas = (self.beta1, self.beta2)
-        pull, rate = self._anchors()
-        run = (
-            fused.Epochs(
-                dims, e, theta, m, v, xc, yc, bs, self.steps, self.lr, betas, eps, anchor=pull, anchor_rate=rate
-            )
-            if use_fused
-            else None
-        )
+        run = self._fused_epochs(x, y, bs) if use_fused else None
         for epoch in range(max_epochs):
             if run is not None:  # the epoch, its shuffle and its loss in one call (the same draws as below)
                 keys = torch.rand(e, n, generator=self.gen)
