@@ -15,6 +15,7 @@ from optuna.trial import TrialState
 from experiments.cli import main
 from experiments.tune_cmd import BATCHES, LAYERS, LRS, PATIENCES, UNITS, preset_table, suggest
 
+RIRO_PARAMS = {"layers", "units", "lr", "batch_size", "patience", "p"}
 SMALL = ["--buffer", "20", "--limit", "3", "--workers", "0", "--no-progress"]
 
 
@@ -89,11 +90,15 @@ def test_a_killed_tune_resumes_without_losing_or_repeating_a_trial(tmp_path, dag
                 running = _study(out, "ensemble-riro").get_trials(states=(TrialState.RUNNING,))
             except Exception:  # noqa: BLE001 - the study is being created
                 continue
-            if running:
+            # only once all its parameters are drawn: a kill between two suggest calls would leave
+            # the snapshot with fewer parameters than the retry (which draws the rest afresh)
+            if running and set(running[0].params) == RIRO_PARAMS:
                 os.kill(proc.pid, signal.SIGKILL)
                 killed = running[0]
     proc.wait(timeout=30)
     assert killed is not None, "no trial was seen running"
+    (killed,) = [t for t in _study(out, "ensemble-riro").get_trials() if t.number == killed.number]
+    assert set(killed.params) == RIRO_PARAMS  # as stored after the kill
     done = _tune(out, dagon_csv, 3)
     log, _ = done.communicate(timeout=300)
     assert done.returncode == 0, log
