@@ -120,9 +120,11 @@ def main(argv=None) -> None:
     refs = [window(ref, log.t[k], H, plant.dt) for k in ks]
     const_refs = [np.tile(r[0], (H, 1)) for r in refs]
     res = {}
-    ours = MPPI(LearnedPredictor(model, plant.dt), limits, horizon=H, samples=K)
+    ours = MPPI(LearnedPredictor(model, plant.dt), limits, horizon=H, samples=K, qp_seed=False)
     res["mppi"] = time_steps(ours.act, states, refs)
-    ours0 = MPPI(LearnedPredictor(model, plant.dt), limits, horizon=H, samples=K, weights=Weights(rd=0.0))
+    ours0 = MPPI(
+        LearnedPredictor(model, plant.dt), limits, horizon=H, samples=K, weights=Weights(rd=0.0), qp_seed=False
+    )
     res["mppi (rate weight 0)"] = time_steps(ours0.act, states, const_refs)
     try:
         theirs = pytorch_mppi_controller(model, plant, limits, K, H, Weights(rd=0.0), const_refs[0][0])
@@ -142,7 +144,7 @@ def main(argv=None) -> None:
     phl = LinearMPC(LearnedPredictor(phys, plant.dt), limits, horizon=H, weights=Weights(rd=20.0))
     res["linear, physics"] = time_steps(phl.act, states, refs)
     # the oracles: the same planners on the simulator's model (thruster lag, RK4 sub-steps)
-    oracle = MPPI(PlantPredictor(plant, None, truth=True), limits, horizon=H, samples=K)
+    oracle = MPPI(PlantPredictor(plant, None, truth=True), limits, horizon=H, samples=K, qp_seed=False)
     res["oracle (mppi on the plant)"] = time_steps(oracle.act, states, refs)
     oracle_lin = LinearMPC(PlantPredictor(plant, None, truth=True), limits, horizon=H, weights=Weights(rd=20.0))
     res["oracle-linear"] = time_steps(oracle_lin.act, states, refs)

@@ -44,6 +44,7 @@ from estimation.estimators import ESTIMATORS, EstimatorContext, make_estimator
 from mpc.base import CONTROLLERS, ControlInfo, Limits
 from mpc.baselines import PID
 from mpc.build import make_controller
+from mpc.mppi import CEM, MPPI
 from mpc.references import make_reference, window
 
 from .config import ConfigError, check_fields, each, ge, gt, identity, opt, within
@@ -77,8 +78,8 @@ class TrackConfig:
     )
     duration: float = opt(300.0, "simulated seconds", check=gt(0))
     seed: int = opt(0, "seed of every random draw of the run")
-    horizon: int = opt(20, "MPC horizon H (steps)", check=ge(1), planner=True)
-    samples: int = opt(256, "MPPI/CEM samples K", check=ge(2), planner=True)
+    horizon: int = opt(MPPI.default("horizon"), "MPC horizon H (steps)", check=ge(1), planner=True)
+    samples: int = opt(MPPI.default("samples"), "MPPI/CEM samples K", check=ge(2), planner=True)
     beta: float = opt(1.0, "weight of the predicted uncertainty in the sampling MPC's cost", check=ge(0), planner=True)
     rate_weight: float | None = opt(
         None,
@@ -95,14 +96,22 @@ class TrackConfig:
         planner=True,
     )
     propagation: str = opt(
-        "all", "sampling MPC: every member per sample, or one (TS1)", choices=("all", "ts1"), planner=True
+        MPPI.default("propagation"),
+        "sampling MPC: every member per sample, or one (TS1)",
+        choices=("all", "ts1"),
+        planner=True,
     )
     sigma: float = opt(
-        0.3, "sampling MPC: std of the sampling noise, per unit of each thruster's range", check=gt(0), planner=True
+        MPPI.default("sigma"),
+        "sampling MPC: std of the sampling noise, per unit of each thruster's range",
+        check=gt(0),
+        planner=True,
     )
-    temperature: float = opt(1.0, "MPPI: the softmax temperature lambda, in cost units", check=gt(0), planner=True)
+    temperature: float = opt(
+        MPPI.default("temperature"), "MPPI: the softmax temperature lambda, in cost units", check=gt(0), planner=True
+    )
     noise_beta: float = opt(
-        0.0,
+        MPPI.default("noise_beta"),
         "sampling MPC: colour of the sampling noise along the horizon, spectrum 1/f^beta "
         "(0: white; 2: smooth sequences, as iCEM)",
         check=ge(0),
@@ -110,12 +119,13 @@ class TrackConfig:
     )
     iterations: int | None = opt(
         None,
-        "sampling MPC: refinement rounds within the step's K samples (default: MPPI 1, CEM 4)",
+        f"sampling MPC: refinement rounds within the step's K samples (default: MPPI {MPPI.default('iterations')}, "
+        f"CEM {CEM.default('iterations')})",
         check=ge(1),
         planner=True,
     )
     qp_seed: bool = opt(
-        True,
+        MPPI.default("qp_seed"),
         "sampling MPC: sample around the linear MPC's plan on the same model (the shifted "
         "previous plan kept among the samples)",
         planner=True,

@@ -34,12 +34,25 @@ class SamplingMPC(ControllerFacts):
     default_error_scale = DEFAULT_ERROR_SCALE
     default_rate_weight = 0.5
 
+    @classmethod
+    def default(cls, name: str):
+        """The default of constructor argument ``name``, as this class (or the first base that takes
+        it) declares it: the one place a planner's defaults are written, which ``auv track``'s options
+        read."""
+        import inspect
+
+        for c in cls.__mro__:
+            p = inspect.signature(c.__init__).parameters.get(name) if "__init__" in vars(c) else None
+            if p is not None and p.default is not inspect.Parameter.empty:
+                return p.default
+        raise KeyError(f"{cls.__name__} takes no argument {name!r} with a default")
+
     def __init__(
         self,
         predictor,
         limits: Limits,
         horizon: int = 20,
-        samples: int = 1024,
+        samples: int = 256,
         weights: Weights = Weights(),
         sigma: float = 0.3,
         propagation: str = "all",
@@ -47,7 +60,7 @@ class SamplingMPC(ControllerFacts):
         offset_free: float = 0.05,
         error_scale=DEFAULT_ERROR_SCALE,
         noise_beta: float = 0.0,
-        qp_seed: bool = False,
+        qp_seed: bool = True,
     ) -> None:
         """``error_scale`` [3]: the u, v, r scales the predicted spread is divided by in the beta
         term (the scales the tracking weights q = 1 / scale^2 were made from). ``noise_beta``: the
@@ -225,7 +238,7 @@ class MPPI(SamplingMPC):
     planner = "mppi"
 
     def __init__(
-        self, predictor, limits: Limits, temperature: float = 3.0, iterations: int = 1, decay: float = 0.5, **kw
+        self, predictor, limits: Limits, temperature: float = 1.0, iterations: int = 1, decay: float = 0.5, **kw
     ) -> None:
         super().__init__(predictor, limits, **kw)
         if iterations < 1 or not 0 < decay <= 1:

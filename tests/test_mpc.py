@@ -321,6 +321,37 @@ def test_error_scales_per_controller_and_override(plant, model):
     np.testing.assert_allclose(mppi(error_scale=(0.1, 0.05, 0.01)).err_scale.numpy(), [0.1, 0.05, 0.01], rtol=1e-6)
 
 
+@pytest.mark.parametrize("name, cls", [("mppi", MPPI), ("cem", CEM)])
+def test_a_sampling_planner_built_by_auv_track_plans_as_its_class_does_by_default(plant, model, name, cls):
+    """The planner's defaults live on its class only: the controller ``auv track`` builds from its
+    default settings and the class built with nothing but the model and the weights act alike."""
+    from mpc.base import Weights
+    from mpc.build import make_controller
+
+    limits, cfg = Limits.from_plant(plant), TrackConfig(controller=name)
+    sampling = dict(sigma=cfg.sigma, temperature=cfg.temperature, noise_beta=cfg.noise_beta)
+    sampling.update(iterations=cfg.iterations, qp_seed=cfg.qp_seed)
+    kw = dict(beta=cfg.beta, rate_weight=cfg.rate_weight, error_scale=cfg.error_scale, seed=0)
+    track = make_controller(
+        name, plant, model, limits, horizon=cfg.horizon, samples=cfg.samples, propagation=cfg.propagation,
+        sampling=sampling, **kw,
+    )  # fmt: skip
+    w = Weights.from_scales(cls.default_error_scale, rd=cls.default_rate_weight, beta=cfg.beta)
+    plain = cls(LearnedPredictor(model, plant.dt), limits, weights=w, error_scale=cls.default_error_scale)
+    assert (track.K, track.H, plain.guide is not None) == (256, 20, True)  # the tuned defaults (docs/benchmark.md)
+    assert (plain.K, plain.H, track.guide is not None) == (256, 20, True)
+    if name == "mppi":
+        assert track.lam == plain.lam == 1.0 and track.iterations == plain.iterations == 1
+    else:
+        assert track.iterations == plain.iterations == 4
+    state, ref = np.array([0.1, 0.0, 0.05]), np.tile([0.3, 0.05, 0.1], (20, 1))
+    for _ in range(3):  # the whole plan, not just the first command (which the rate limit may clip alike)
+        a, _ = track.act(state, ref)
+        b, _ = plain.act(state, ref)
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(track.plan.numpy(), plain.plan.numpy())
+
+
 def test_linearisation_jacobians_match_finite_differences(model, plant):
     from mpc.linear import jacobians
 
