@@ -42,7 +42,8 @@ class SamplingMPC(ControllerFacts):
         import inspect
 
         for c in cls.__mro__:
-            p = inspect.signature(c.__init__).parameters.get(name) if "__init__" in vars(c) else None
+            init = vars(c).get("__init__")
+            p = inspect.signature(init).parameters.get(name) if init is not None else None
             if p is not None and p.default is not inspect.Parameter.empty:
                 return p.default
         raise KeyError(f"{cls.__name__} takes no argument {name!r} with a default")
