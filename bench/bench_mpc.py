@@ -120,11 +120,11 @@ def main(argv=None) -> None:
     refs = [window(ref, log.t[k], H, plant.dt) for k in ks]
     const_refs = [np.tile(r[0], (H, 1)) for r in refs]
     res = {}
-    ours = MPPI(LearnedPredictor(model, plant.dt), limits, horizon=H, samples=K, qp_seed=False)
+    # the unseeded sampler at pytorch-mppi's temperature (lambda 3), as the row beside it
+    same = dict(qp_seed=False, temperature=3.0)
+    ours = MPPI(LearnedPredictor(model, plant.dt), limits, horizon=H, samples=K, **same)
     res["mppi"] = time_steps(ours.act, states, refs)
-    ours0 = MPPI(
-        LearnedPredictor(model, plant.dt), limits, horizon=H, samples=K, weights=Weights(rd=0.0), qp_seed=False
-    )
+    ours0 = MPPI(LearnedPredictor(model, plant.dt), limits, horizon=H, samples=K, weights=Weights(rd=0.0), **same)
     res["mppi (rate weight 0)"] = time_steps(ours0.act, states, const_refs)
     try:
         theirs = pytorch_mppi_controller(model, plant, limits, K, H, Weights(rd=0.0), const_refs[0][0])

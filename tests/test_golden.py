@@ -19,10 +19,11 @@ such case). So a machine whose arithmetic differs may keep its own files in
 hash of the bits of a short, fixed torch training run (:func:`fingerprint`). A machine with such a
 folder is compared, to the same tolerances, with its own files; so is the machine the default files
 were made on, once its fingerprint is in ``golden/default-fingerprint.txt`` (``AUV_UPDATE_GOLDEN=1``
-writes it). On any other machine the arithmetic is unknown, and those bit-sensitive runs are compared
-with the default files as the learning loops are: their summary figures to 30%, their time series
-not at all (on this AMD the default replay's traces differ by up to 55%, its summaries by up to 13%),
-with a warning that says how to make the machine's own files. A 2x regression still fails there.
+writes it; none is recorded yet, as the default files predate the fingerprint). On any other
+machine the arithmetic is unknown, and those bit-sensitive runs are compared with the default files
+as the learning loops are: their summary figures to 30%, their time series not at all (on this AMD
+the default replay's traces differ by up to 55%, its summaries by up to 13%), with a warning that
+says how to make the machine's own files. A 2x regression still fails there.
 """
 
 import csv

@@ -50,7 +50,15 @@ def test_fused_rollout_equals_the_generic_one(model, plant):
     )
 
 
-@pytest.mark.parametrize("cls, kw", [(MPPI, {}), (CEM, {"iterations": 3}), (MPPI, {"propagation": "ts1"})])
+@pytest.mark.parametrize(
+    "cls, kw",
+    [
+        (MPPI, {"qp_seed": False}),  # the sampler alone, from the previous plan
+        (CEM, {"iterations": 3, "qp_seed": False}),
+        (MPPI, {"propagation": "ts1", "qp_seed": False}),
+        (MPPI, {}),  # the default: around the linear MPC's plan
+    ],
+)
 def test_sampling_mpc_lowers_the_cost_against_a_zero_plan_and_respects_limits(plant, model, cls, kw):
     limits = Limits.from_plant(plant)
     ctrl = cls(LearnedPredictor(model, plant.dt), limits, horizon=10, samples=256, seed=1, **kw)

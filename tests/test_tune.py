@@ -78,12 +78,13 @@ def _tune(out: Path, dagon_csv, trials: int, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def test_a_killed_tune_resumes_without_losing_or_repeating_a_trial(tmp_path, dagon_csv):
-    out = tmp_path / "t"
+def _kill_while_a_trial_runs(out: Path, dagon_csv):
+    """Start ``auv tune`` into ``out`` and kill -9 it while a trial runs; that trial as stored after the
+    kill, or None if it finished between the last look and the kill (a race of the test, not the tool)."""
     proc = _tune(out, dagon_csv, 3)
     deadline = time.time() + 120
-    killed = None
-    while time.time() < deadline and killed is None:  # kill -9 while a trial is running
+    seen = None
+    while time.time() < deadline and seen is None:
         time.sleep(0.3)
         if (out / "study.db").exists():
             try:
@@ -91,13 +92,23 @@ def test_a_killed_tune_resumes_without_losing_or_repeating_a_trial(tmp_path, dag
             except Exception:  # noqa: BLE001 - the study is being created
                 continue
             # only once all its parameters are drawn: a kill between two suggest calls would leave
-            # the snapshot with fewer parameters than the retry (which draws the rest afresh)
+            # the trial with fewer parameters than the retry (which draws the rest afresh)
             if running and set(running[0].params) == RIRO_PARAMS:
                 os.kill(proc.pid, signal.SIGKILL)
-                killed = running[0]
+                seen = running[0]
     proc.wait(timeout=30)
-    assert killed is not None, "no trial was seen running"
-    (killed,) = [t for t in _study(out, "ensemble-riro").get_trials() if t.number == killed.number]
+    assert seen is not None, "no trial was seen running"
+    (stored,) = [t for t in _study(out, "ensemble-riro").get_trials() if t.number == seen.number]
+    return stored if stored.state == TrialState.RUNNING else None
+
+
+def test_a_killed_tune_resumes_without_losing_or_repeating_a_trial(tmp_path, dagon_csv):
+    for attempt in range(3):  # a trial lasts about a second, the window between look and kill about 1 ms
+        out = tmp_path / f"t{attempt}"
+        killed = _kill_while_a_trial_runs(out, dagon_csv)
+        if killed is not None:
+            break
+    assert killed is not None, "three times the trial finished between the look and the kill"
     assert set(killed.params) == RIRO_PARAMS  # as stored after the kill
     done = _tune(out, dagon_csv, 3)
     log, _ = done.communicate(timeout=300)
