@@ -2,7 +2,7 @@
 each strategy at its own best, on one stream prefix (issue 14's attribution table).
 
     python bench/attribution.py --data ../shared/data/dagon_dataset.csv [--limit 1000] [--trials 16]
-        [--workers 1] [--engine fused] [--out runs/attribution]
+        [--workers 1] [--engine auto] [--out runs/attribution]
 
 For each of the paper's six strategies:
 1. ``auv tune --units raw``: the paper's random search (its space; ``--trials`` of its 60 trials) on
@@ -46,7 +46,7 @@ def main(argv=None) -> int:
     ap.add_argument("--limit", type=int, default=1000)
     ap.add_argument("--trials", type=int, default=16)
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--engine", default="fused")
+    ap.add_argument("--engine", default="auto")
     ap.add_argument("--strategies", default=",".join(STRATEGIES))
     ap.add_argument("--out", default="runs/attribution")
     a = ap.parse_args(argv)

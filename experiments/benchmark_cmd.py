@@ -15,7 +15,7 @@ import math
 import os
 import sys
 import typing
-from dataclasses import field, fields, make_dataclass
+from dataclasses import field, fields, make_dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -238,8 +238,8 @@ def run(args) -> int:
         from .config import flag
 
         raise CLIError(f"{flag(exc.key) + ': ' if exc.key else ''}{exc.message}") from None
-    for engine in {tc.engine for *_, tc in runs}:  # a row's own engine=... too
-        check_engine(engine)
+    engines = {e: check_engine(e) for e in {tc.engine for *_, tc in runs}}  # a row's own engine=... too
+    runs = [(c, r, s, replace(tc, engine=engines[tc.engine])) for c, r, s, tc in runs]
     labels = [row_label(r, s) for r, s in rows]
     if cfg.list:
         print(

@@ -22,17 +22,16 @@ class CLIError(Exception):
     """A user error: printed as one line, exit code 2."""
 
 
-def check_engine(engine: str) -> None:
-    """--engine fused: build (or find) the compiled epoch now, so a machine without a C compiler gets
-    one line before anything runs."""
-    if engine != "fused":
-        return
-    from dynamics.learned import fused
+def check_engine(engine: str) -> str:
+    """The training engine that will run (``auto``: C where it builds, else torch, with one line on
+    stderr saying so), found or built now, before anything runs; ``c`` where it cannot be built is a
+    one-line error."""
+    from dynamics.learned import engine as c_engine
 
     try:
-        fused.load()
-    except fused.FusedUnavailable as exc:
-        raise CLIError(f"--engine fused: {exc}") from None
+        return c_engine.resolve(engine)
+    except c_engine.EngineUnavailable as exc:
+        raise CLIError(f"--engine c: {exc}") from None
 
 
 class Parser(argparse.ArgumentParser):

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from dynamics.learned.buffers import online_strategies
-from dynamics.learned.fused import ENGINES
+from dynamics.learned.engine import ENGINES
 from dynamics.learned.models import base_models
 from dynamics.learned.online import PRIORS, OnlineLearner, build_learner, default_anchor
 from dynamics.learned.targets import MeasuredLearning
@@ -49,7 +49,7 @@ from mpc.references import make_reference, window
 
 from .config import ConfigError, check_fields, each, ge, gt, identity, opt, within
 
-SCHEMA = 3  # of a run's summary.json; a summary of another schema is not reused (3: the engine in the config)
+SCHEMA = 4  # of a run's summary.json; a summary of another schema is not reused (4: the engines auto, c, torch)
 
 
 @dataclass(frozen=True)
@@ -142,9 +142,9 @@ class TrackConfig:
     buffer: int = opt(100, "rehearsal buffer size", check=ge(2))
     max_epochs: int = opt(20, "cap on epochs per retrain (the real-time budget)", check=ge(1))
     engine: str = opt(
-        "torch",
-        "training engine of the online-learned model: torch, or fused (one compiled C call per fit, as auv "
-        "replay --engine; equal to float32 rounding, not bit for bit; needs a C compiler)",
+        "auto",
+        "training engine of the online-learned model: auto (c where a C compiler builds it, else torch), c "
+        "(one compiled call per fit) or torch (the reference)",
         choices=ENGINES,
     )
     warmup: float = opt(60.0, "seconds left out of the RMSE", check=ge(0))

@@ -15,7 +15,7 @@ from __future__ import annotations
 import itertools
 import sys
 import typing
-from dataclasses import field, fields, make_dataclass
+from dataclasses import field, fields, make_dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -192,8 +192,8 @@ def run(args) -> int:
         from .config import flag
 
         raise CLIError(f"{flag(exc.key) if exc.key else ''}: {exc.message}".lstrip(": ")) from None
-    for engine in {tc.engine for tc in runs}:
-        check_engine(engine)
+    engines = {e: check_engine(e) for e in {tc.engine for tc in runs}}
+    runs = [replace(tc, engine=engines[tc.engine]) for tc in runs]
     out = check_out_dir(Path(cfg.out), "--out")
     keys = tuple(swept(cfg))
     done: dict[Path, dict] = {}

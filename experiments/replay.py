@@ -19,7 +19,6 @@ import numpy as np
 from dynamics.data import Dataset, load_dagon
 from dynamics.io import RunMismatch, atomic_write_csv, atomic_write_json, load_finished
 from dynamics.learned.buffers import make_strategy
-from dynamics.learned.lockstep import groups, run_offline_many, run_streams
 from dynamics.learned.models import ModelConfig, make_model
 from dynamics.learned.online import METRIC_COLUMNS, OnlineLearner, RunResult, make_stream, run_offline, run_stream
 
@@ -88,7 +87,7 @@ _LOADED: dict[tuple, Dataset] = {}  # a worker's last log: the runs of a sweep s
 def _load(path: str, sha256: str) -> Dataset:
     """The log at ``path``, parsed once per worker process and reused while the file's size and
     modification time stay what they were (parsing and checking 11,567 rows takes 0.2-0.4 s, a
-    tenth of a 400-point run on the fused engine)."""
+    tenth of a 400-point run)."""
     try:
         st = os.stat(path)
     except OSError:
@@ -136,41 +135,8 @@ def execute(spec: RunSpec, report: Callable[[int, int], None] | None = None) -> 
     return _finish(spec, result)
 
 
-def batch_key(spec: RunSpec) -> tuple | None:
-    """What runs must share to be stepped together over one stream (None: it runs alone): the
-    ensemble's streaming runs of one model configuration on one stream. Runs on the fused engine go
-    alone: each of their fits is one C call, which stepping runs together epoch by epoch would cut
-    into one call per epoch (tests/test_fused.py: a run's bits are the same either way)."""
-    if spec.uq != "ensemble" or spec.model.get("engine", "torch") == "fused":
-        return None
-    model = tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in sorted(spec.model.items()))
-    stream = (spec.buffer, spec.data, spec.data_sha256, spec.split, spec.eval_split, spec.limit, spec.scaling)
-    if spec.strategy == "offline":  # seeds of the Offline bound: one long fit each, trained together
-        return ("offline", model, tuple(sorted(spec.offline.items())), *stream)
-    return (model, *stream)
-
-
-def execute_batch(specs: Sequence[RunSpec], report: Callable[[int, int], None] | None = None) -> list[RunResult]:
-    """Several runs sharing a :func:`batch_key`, stepped together (``dynamics.learned.lockstep``):
-    each gives the numbers it gives alone (tests/test_lockstep.py), in less time."""
-    if len(specs) == 1:
-        return [execute(specs[0], report)]
-    if len({batch_key(s) for s in specs}) != 1 or batch_key(specs[0]) is None:
-        raise ValueError("execute_batch: the runs must share a batch key")
-    built = [_stream_and_model(spec) for spec in specs]
-    stream = built[0][1]
-    if specs[0].strategy == "offline":
-        off = OfflineConfig(**specs[0].offline)
-        models = [m for _, _, m in built]
-        results = run_offline_many(models, stream, off.max_epochs, off.patience, off.batch_size, off.eval_every, report)
-    else:
-        learners = [_learner(spec, model, data) for spec, (data, _, model) in zip(specs, built)]
-        results = run_streams(learners, stream, report)
-    return [_finish(spec, r) for spec, r in zip(specs, results)]
-
-
-def _run_task(specs: list[RunSpec], reporter: Reporter | None) -> list[RunResult]:
-    return execute_batch(specs, reporter)
+def _run_task(spec: RunSpec, reporter: Reporter | None) -> RunResult:
+    return execute(spec, reporter)
 
 
 def write_result(out: Path, spec: RunSpec, result: RunResult) -> Path:
@@ -224,14 +190,9 @@ def sweep(
     force: bool = False,
     show_progress: bool = True,
     pool: Pool | None = None,
-    batch: int | None = None,
 ) -> SweepResult:
-    """Run every spec (skipping finished ones), writing each result as it completes.
-
-    Runs that share a :func:`batch_key` are stepped together in batches of at most ``batch`` runs
-    (default: enough batches of each key to keep every worker busy; 1: every run alone, the per-run
-    path); one batch is one job for the pool or the Dask cluster, and its runs are written when it
-    ends."""
+    """Run every spec (skipping finished ones), writing each result as it completes; the costliest
+    runs first (less idle time at the end)."""
     summaries: dict[str, dict] = {}
     skipped: list[str] = []
     todo: list[RunSpec] = []
@@ -245,7 +206,7 @@ def sweep(
     failed: dict[str, str] = {}
     if not todo:
         return SweepResult(summaries, failed, skipped)
-    jobs = plan_batches(todo, workers, batch)
+    jobs = sorted(todo, key=lambda s: -EXPECTED_COST.get(s.strategy, 0.5))
     bars = Bars(total_runs=len(todo), enabled=show_progress)
     try:
         if pool is None:
@@ -258,47 +219,12 @@ def sweep(
     return SweepResult(summaries, failed, skipped)
 
 
-def _cost(job: list[RunSpec]) -> float:
-    """A batch's rough cost: its runs' work over the speed-up of stepping them together."""
-    return sum(EXPECTED_COST.get(s.strategy, 0.5) for s in job) / len(job) ** 0.5
-
-
-def plan_batches(todo: Sequence[RunSpec], workers: int, batch: int | None) -> list[list[RunSpec]]:
-    """The jobs, costliest first (less idle tail): each key's runs (one model configuration on one
-    stream) sorted by cost and cut in order into batches of at most ``batch`` runs, by default into
-    one batch per worker, so the costly runs share a batch and every worker has one of each key.
-    (One batch per key and a split only for idle workers left the 18 runs of the paper's 2x32
-    presets on one core: 13.1 min for the 27-run table against 11.5.)"""
-    per_key: dict = {}
-    for s in todo:
-        per_key.setdefault(batch_key(s), []).append(s)
-    jobs: list[list[RunSpec]] = []
-    for key, runs in per_key.items():
-        runs = sorted(runs, key=lambda s: -EXPECTED_COST.get(s.strategy, 0.5))
-        if key is None:
-            jobs += [[r] for r in runs]
-            continue
-        size = max(1, int(batch)) if batch is not None else -(-len(runs) // max(1, workers))
-        jobs += groups(runs, batch_key, size)
-    jobs.sort(key=_cost, reverse=True)
-    return jobs
-
-
-def _job_key(specs: list[RunSpec]) -> str:
-    return specs[0].key if len(specs) == 1 else f"{specs[0].key} +{len(specs) - 1}"
-
-
 def _drive(pool: Pool, jobs, out, bars, summaries, failed) -> None:
-    def done(key, specs, results):
-        for spec, result in zip(specs, results):
-            write_result(out, spec, result)
-            summaries[spec.key] = result.summary
+    def done(key, spec, result):
+        write_result(out, spec, result)
+        summaries[spec.key] = result.summary
 
-    errors = run_jobs(pool, [(_job_key(g), g) for g in jobs], _run_task, bars, done, runs=len)
-    by_key = {_job_key(g): g for g in jobs}
-    for key, msg in errors.items():
-        for spec in by_key[key]:
-            failed[spec.key] = msg
+    failed.update(run_jobs(pool, [(s.key, s) for s in jobs], _run_task, bars, done))
     if failed:
         for key, msg in failed.items():
             print(f"auv replay: run {key} failed: {msg}", file=sys.stderr)

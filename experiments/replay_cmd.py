@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import os
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from dynamics.data import DataError, load_dagon, resolve_path
 from dynamics.io import atomic_write_csv, atomic_write_text
 from dynamics.learned.buffers import STRATEGIES
-from dynamics.learned.fused import ENGINES
+from dynamics.learned.engine import ENGINES
 from dynamics.learned.models import MODELS, ModelConfig
 from dynamics.learned.online import SCALINGS, make_stream
 from dynamics.learned.presets import default_params, model_preset
@@ -67,9 +67,9 @@ class ReplayConfig:
         choices=("standardised", "raw"),
     )
     engine: str = opt(
-        "torch",
-        "training engine: torch (kernels per mini-batch) or fused (one compiled C call per fit, "
-        "several times faster; equal to float32 rounding, not bit for bit; needs a C compiler)",
+        "auto",
+        "training engine: auto (c where a C compiler builds it, else torch), c (one compiled call per fit) or "
+        "torch (the reference; dropout and flipout always train on it)",
         choices=ENGINES,
     )
     offline_epochs: int = opt(OfflineConfig.max_epochs, "Offline: epochs at most", check=ge(1))
@@ -97,14 +97,6 @@ class ReplayConfig:
     workers: int | None = opt(None, "parallel runs (default: CPU cores; 0 = in this process)", check=ge(0), run=False)
     scheduler: str | None = opt(None, "Dask scheduler address (tcp://host:8786): run on that cluster", run=False)
     force: bool = opt(False, "redo runs that already have a summary", run=False)
-    batch: int | None = opt(
-        None,
-        "runs of one model configuration stepped together as one tensor program, at most (default: "
-        "each configuration's runs spread over the workers; 1: every run alone, the per-run path; the "
-        "numbers are the same)",
-        check=ge(1),
-        run=False,
-    )
     no_progress: bool = opt(False, "no progress bars", run=False)
 
     def __post_init__(self) -> None:
@@ -124,8 +116,7 @@ class ReplayConfig:
         out = {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
         if self.units == "raw":
             out["standardise"] = False
-        if self.engine != "torch":
-            out["engine"] = self.engine
+        out["engine"] = self.engine
         return out
 
 
@@ -240,7 +231,7 @@ def build_specs(cfg: ReplayConfig) -> list[RunSpec]:
 
 def run(args) -> int:
     cfg = command_settings(ReplayConfig, args)
-    check_engine(cfg.engine)
+    cfg = replace(cfg, engine=check_engine(cfg.engine))
     out = check_out_dir(Path(cfg.out), "--out")
     specs = build_specs(cfg)
     workers = cfg.workers if cfg.workers is not None else min(len(specs), os.cpu_count() or 1)
@@ -253,7 +244,6 @@ def run(args) -> int:
             scheduler=cfg.scheduler,
             force=cfg.force,
             show_progress=not cfg.no_progress,
-            batch=cfg.batch,
         )
     except ConfigMismatch as exc:
         raise CLIError(str(exc)) from None

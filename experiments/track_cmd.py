@@ -7,6 +7,7 @@ prints a summary table.
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from dynamics.io import atomic_write_csv, atomic_write_json, atomic_write_text
@@ -32,7 +33,7 @@ def run(args) -> int:
 
     torch.set_num_threads(1)
     cfg = command_settings(TrackConfig, args)
-    check_engine(cfg.engine)
+    cfg = replace(cfg, engine=check_engine(cfg.engine))
     out = check_out_dir(Path(cfg.out), "--out")
     bar = None
 

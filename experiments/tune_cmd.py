@@ -31,7 +31,7 @@ from pathlib import Path
 
 from dynamics.io import atomic_write_csv, atomic_write_text
 from dynamics.learned.buffers import online_strategies
-from dynamics.learned.fused import ENGINES
+from dynamics.learned.engine import ENGINES
 from dynamics.learned.models import MODELS
 
 from .cli import CLIError, check_engine, check_out_dir, command_settings
@@ -77,7 +77,7 @@ class TuneConfig:
     units: str = opt(
         "standardised", "what the networks learn in (as auv replay --units)", choices=("standardised", "raw")
     )
-    engine: str = opt("torch", "training engine (as auv replay --engine)", choices=ENGINES)
+    engine: str = opt("auto", "training engine (as auv replay --engine)", choices=ENGINES)
     workers: int | None = opt(None, "trials run at once (default: CPU cores; 0 = in this process)", check=ge(0))
     scheduler: str | None = opt(None, "Dask scheduler address: run the trials' runs on that cluster", run=False)
     heartbeat: float = opt(10.0, "seconds between a running trial's heartbeats", check=gt(0), run=False)
@@ -139,7 +139,7 @@ def suggest(trial, strategy: str) -> dict:
     return out
 
 
-def preset_table(params: dict, units: str = "standardised", engine: str = "torch") -> dict:
+def preset_table(params: dict, units: str = "standardised", engine: str = "auto") -> dict:
     """A trial's parameters as a presets table of ``auv replay --presets`` (with the units it learned in)."""
     table: dict = {"hidden": [int(params["units"])] * int(params["layers"])}
     for k in ("lr", "batch_size", "patience"):
@@ -149,7 +149,7 @@ def preset_table(params: dict, units: str = "standardised", engine: str = "torch
             table[k] = params[k]
     if units == "raw":
         table["standardise"] = False
-    if engine != "torch":
+    if engine != "auto":
         table["engine"] = engine
     return table
 
@@ -275,7 +275,7 @@ def run(args) -> int:
         from optuna.trial import TrialState
     except ImportError:  # pragma: no cover - a declared dependency
         raise CLIError("auv tune needs optuna (pip install optuna)") from None
-    check_engine(cfg.engine)
+    cfg = replace(cfg, engine=check_engine(cfg.engine))
     out = check_out_dir(Path(cfg.out), "--out")
     grace = cfg.grace if cfg.grace is not None else 6 * cfg.heartbeat
     if grace <= 2 * cfg.heartbeat:
@@ -291,7 +291,7 @@ def run(args) -> int:
         raise CLIError(f"--storage {url!r}: {type(exc).__name__}: {str(exc).splitlines()[0]}") from None
     mine = {"strategy": cfg.strategy, "uq": cfg.uq, "eval_split": cfg.eval_split, "limit": cfg.limit}
     mine |= {"seeds": list(cfg.seeds), "buffer": cfg.buffer, "split": cfg.split, "scaling": cfg.scaling}
-    mine |= {"units": cfg.units} | ({"engine": cfg.engine} if cfg.engine != "torch" else {})
+    mine |= {"units": cfg.units, "engine": cfg.engine}
     stored = study.user_attrs.get("objective")
     if stored is None:
         study.set_user_attr("objective", mine)

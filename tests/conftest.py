@@ -4,7 +4,6 @@ need it fail (not skip) when it is missing, so CI cannot pass without it."""
 from __future__ import annotations
 
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -13,11 +12,6 @@ import torch
 
 torch.set_num_threads(1)
 
-# the fused engine is compiled with the system's C compiler; on a machine without one its tests are
-# skipped (the engine is optional; the test that its absence is a one-line error still runs)
-needs_cc = pytest.mark.skipif(
-    shutil.which(os.environ.get("CC") or "cc") is None, reason="no C compiler: the fused engine cannot be built here"
-)
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DAGON = ROOT.parent / "shared" / "data" / "dagon_dataset.csv"

@@ -5,8 +5,6 @@ import importlib.util
 import json
 from pathlib import Path
 
-from .conftest import needs_cc
-
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -37,69 +35,18 @@ def test_bench_estimation_runs(tmp_path, capsys):
     assert json.loads(out.read_text())
 
 
-def test_bench_batched_training_runs(tmp_path, capsys):
-    out = tmp_path / "batched.json"
-    args = ["--runs", "1,2", "--epochs", "2", "--fits", "1", "--out", str(out)]
-    assert load("bench_batched_training").main(args) == 0
-    assert [r["runs"] for r in json.loads(out.read_text())["rows"]] == [1, 2]
+def test_bench_engines_runs_a_job_here_and_on_a_baseline(tmp_path, capsys, monkeypatch):
+    """The engines bench checks out a baseline revision and runs a job there and here (a tiny job:
+    the plain track command, shortened, against this very checkout's HEAD as the baseline)."""
+    mod = load("bench_engines")
+    monkeypatch.setitem(mod.JOBS, "track", ["track", "--duration", "8", "--warmup", "2", "--no-progress"])
+    monkeypatch.setattr(mod, "figures", lambda job, out: {"summary": (out / "summary.json").exists()})
+    out = tmp_path / "engines.json"
+    import subprocess
 
-
-@needs_cc
-def test_bench_fused_runs(tmp_path, capsys, monkeypatch):
-    mod = load("bench_fused")
-    monkeypatch.setattr(mod, "CASES", [((4,), 8, 20)])
-    out = tmp_path / "fused.json"
-    assert mod.main(["--repeats", "1", "--out", str(out)]) == 0
-    (case,) = json.loads(out.read_text())["cases"]
-    assert case["torch_s_per_step"] > 0 and case["fused_s_per_step"] > 0 and case["max_weight_diff"] < 1e-3
-
-
-@needs_cc
-def test_bench_fused_against_another_build_of_the_epoch(tmp_path, capsys, monkeypatch):
-    """--against compiles another version of _fused.c and times its epoch beside this one's; the
-    same source gives the same bits (an older version with other arithmetic would say "differ")."""
-    mod = load("bench_fused")
-    monkeypatch.setattr(mod, "CASES", [((4,), 8, 20)])
-    out = tmp_path / "fused.json"
-    source = Path(__file__).resolve().parents[1] / "dynamics" / "learned" / "_fused.c"
-    assert mod.main(["--repeats", "1", "--out", str(out), "--against", str(source)]) == 0
-    (case,) = json.loads(out.read_text())["against"]["cases"]
-    assert case["same_bits"] is True and case["other_s_per_step"] > 0 and case["this_s_per_step"] > 0
-    assert "same" in capsys.readouterr().out
-
-
-@needs_cc
-def test_bench_sweep_runs_every_path(tmp_path, dagon_csv, capsys):
-    out = tmp_path / "sweep.json"
-    args = ["--data", str(dagon_csv), "--strategies", "fifo", "--seeds", "0", "--limit", "4", "--workers", "0"]
-    assert load("bench_sweep").main([*args, "--paths", "per-run,batched,fused", "--out", str(out)]) == 0
-    res = json.loads(out.read_text())
-    assert set(res["wall_s"]) == {"per-run", "batched", "fused"} and res["max_rel_diff_cumulative_mse"]["batched"] == 0
-    assert res["max_rel_diff_run"]["fused"] == "ensemble/fifo/seed0"
-    walls = res["run_wall_s"]["fused"]
-    assert set(walls) == {"ensemble/fifo/seed0"} and walls["ensemble/fifo/seed0"] > 0
-
-
-@needs_cc
-def test_bench_closed_loop_runs_both_engines(tmp_path, capsys):
-    out = tmp_path / "closed_loop.json"
-    args = ["--quick", "--workers", "0", "--out", str(out), "--"]
-    args += ["--controllers", "pid", "--duration", "51", "--warmup", "45", "--references", "zigzag"]
-    args += ["--scenarios", "nominal"]  # one PID run: its filter's model is learned
-    assert load("bench_closed_loop").main(args) == 0
-    res = json.loads(out.read_text())
-    assert set(res["wall_s"]) == {"torch", "fused"} and res["runs"] == 1
-    assert 0 <= res["rel_diff"]["estimate_rmse_total"]["max"] < 0.5
-
-
-@needs_cc
-def test_bench_products_times_every_product_against_the_ceiling(tmp_path, capsys):
-    mod = load("bench_products")
-    out = tmp_path / "products.json"
-    assert mod.main(["--quick", "--repeats", "1", "--out", str(out)]) == 0
-    res = json.loads(out.read_text())
-    assert res["ceiling_macs_per_s"] > 0
-    assert [c["product"] for c in res["cases"]] == [c[0] for c in mod.CASES]
-    # each case's count of multiply-adds is its shape's (n terms x rows x columns)
-    assert [c["macs"] for c in res["cases"]] == [n * rows * b for _, _, _, n, rows, b, _, _ in mod.CASES]
-    assert all(c["seconds"] > 0 for c in res["cases"])
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True)
+    args = ["--baseline", head.stdout.strip(), "--jobs", "track", "--base-engines", ""]
+    assert mod.main([*args, "--out", str(out)]) == 0
+    res = json.loads(out.read_text())["jobs"]["track"]
+    assert set(res["wall_s"]) == {"this", "baseline"} and all(v > 0 for v in res["wall_s"].values())
+    assert res["figures"]["this"] == {"summary": True} and res["ratio"]["baseline"] > 0

@@ -30,8 +30,11 @@ def test_a_config_file_sets_the_run_and_options_override_it(tmp_path, capsys):
     # the resolved settings are written beside the results and read back as a config file
     again = resolve(TrackConfig, config=out / "config.toml")
     assert again.to_dict() == {
-        **TrackConfig(controller="pid", duration=62.0, warmup=30.0, seed=3, estimator="raw").to_dict()
+        **TrackConfig(
+            controller="pid", duration=62.0, warmup=30.0, seed=3, estimator="raw", engine=s["config"]["engine"]
+        ).to_dict()
     }
+    assert s["config"]["engine"] in ("c", "torch")  # the engine that ran, not "auto"
 
 
 @pytest.mark.parametrize(

@@ -92,11 +92,16 @@ def test_member_layout_views_are_contiguous_blocks():
     assert bool((member[idx] == 2).all())
 
 
-def test_trainer_adam_matches_torch_adam_on_one_member():
-    """One full-batch epoch of our Adam equals torch.optim.Adam with the Keras epsilon convention."""
+@pytest.mark.parametrize("engine", ["torch", "c"])
+def test_trainer_adam_matches_torch_adam_on_one_member(engine):
+    """Full-batch epochs of our Adam (either engine) equal autograd with Keras-style Adam."""
+    from dynamics.learned import engine as c_engine
+
+    if engine == "c" and c_engine.resolve("auto", quiet=True) != "c":
+        pytest.skip("no C compiler")
     stack = stack_from(3, 2, (5,))
     gen = torch.Generator().manual_seed(0)
-    tr = Trainer(stack, 1, gen, lr=1e-2)
+    tr = Trainer(stack, 1, gen, lr=1e-2, engine=engine)
     theta0 = tr.theta.clone()
     x, y = torch.randn(8, 3), torch.randn(8, 2)
     tr.fit(x, y, batch_size=8, max_epochs=3, patience=100)
@@ -114,48 +119,3 @@ def test_trainer_adam_matches_torch_adam_on_one_member():
             lr_t = 1e-2 * (1 - 0.999**k) ** 0.5 / (1 - 0.9**k)
             t -= lr_t * m / (v.sqrt() + 1e-7)
     torch.testing.assert_close(tr.theta.double(), t.detach(), rtol=1e-4, atol=1e-6)
-
-
-@pytest.mark.parametrize("hidden", [(8,), (16, 16), (4, 8, 4)])
-def test_unrolled_dense_step_equals_the_layer_path(hidden):
-    """The ensemble's fast training step gives the same residual and gradient as forward/backward."""
-    stack = stack_from(6, 3, hidden)
-    E, N = 4, 13
-    theta = stack.init(torch.Generator().manual_seed(0), E).double()
-    x, y = torch.randn(E, N, 6).double(), torch.randn(E, N, 3).double()
-    params = stack.bind(theta, E)
-    g_fast, g_ref = torch.zeros_like(theta), torch.zeros_like(theta)
-    d = torch.empty(E, N, 3).double()
-    stack.residual_step(params, stack.bind(g_fast, E), torch.Generator())(x, y, d, 0.5)
-    out, caches = stack.forward(params, x, torch.Generator())
-    stack.backward(params, caches, (out - y) * 0.5, stack.bind(g_ref, E))
-    torch.testing.assert_close(d, out - y)
-    torch.testing.assert_close(g_fast, g_ref, rtol=1e-12, atol=1e-14)
-
-
-def test_trainer_with_every_member_its_own_data():
-    """Per-member data x [E, N, in]: the same data for all is the shared-data fit bit for bit, and with
-    different data each member trains as it would alone (full batch: the order does not matter)."""
-    stack = stack_from(3, 2, (8,))
-    x, y = torch.randn(12, 3), torch.randn(12, 2)
-    a = Trainer(stack, 4, torch.Generator().manual_seed(1), lr=1e-2)
-    b = Trainer(stack, 4, torch.Generator().manual_seed(1), lr=1e-2)
-    a.fit(x, y, batch_size=5, max_epochs=4, patience=100)
-    b.fit(x.expand(4, -1, -1).contiguous(), y.expand(4, -1, -1).contiguous(), batch_size=5, max_epochs=4, patience=100)
-    assert torch.equal(a.theta, b.theta)
-    xs, ys = torch.randn(4, 12, 3), torch.randn(4, 12, 2)
-    batch = Trainer(stack, 4, torch.Generator().manual_seed(2), lr=1e-2)
-    init = [[t.clone() for t in layer] for layer in batch.params]
-    rep = batch.fit(xs, ys, batch_size=12, max_epochs=6, patience=100)
-    assert rep.epochs.tolist() == [6] * 4
-    for i in range(4):
-        alone = Trainer(stack, 1, torch.Generator().manual_seed(3), lr=1e-2)
-        for layer, layer0 in zip(alone.params, init):
-            for t, t0 in zip(layer, layer0):
-                t.copy_(t0[i : i + 1])
-        alone.fit(xs[i], ys[i], batch_size=12, max_epochs=6, patience=100)
-        for layer, layer_b in zip(alone.params, batch.params):
-            for t, tb in zip(layer, layer_b):
-                torch.testing.assert_close(t[0], tb[i], rtol=1e-5, atol=1e-6)
-    with pytest.raises(ValueError, match="per-member data"):
-        batch.fit(torch.randn(3, 12, 3), torch.randn(3, 12, 2), batch_size=4, max_epochs=1, patience=1)

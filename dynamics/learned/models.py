@@ -19,9 +19,9 @@ import numpy as np
 import torch
 
 from ..registry import Registry
-from . import fused
+from . import engine as c_engine
 from .nn import MLPStack, stack_from
-from .training import FitReport, Trainer, fit_many
+from .training import FitReport, Trainer
 
 
 @dataclass(frozen=True)
@@ -39,9 +39,8 @@ class ModelConfig:
     # standardise inputs and targets inside the model (False: learn in the data's own units, as the
     # paper's code did: its ensemble saw m/s and rad/s^2 as they are)
     standardise: bool = True
-    # "torch" (kernels per mini-batch) or "fused" (one compiled C call per fit: dynamics/learned/fused.py;
-    # the same arithmetic in another summation order, so equal to float32 rounding, not bit for bit)
-    engine: str = "torch"
+    # the training engine (dynamics/learned/engine.py): auto (C where it builds, else torch), c, torch
+    engine: str = "auto"
 
     def __post_init__(self) -> None:
         checks = {
@@ -53,7 +52,7 @@ class ModelConfig:
             "members": self.members >= 2,
             "samples": self.samples >= 2,
             "dropout": 0.0 <= self.dropout < 1.0,
-            "engine": self.engine in fused.ENGINES,
+            "engine": self.engine in c_engine.ENGINES,
         }
         for name, ok in checks.items():
             if not ok:
@@ -240,8 +239,6 @@ class _NetModel:
     # set of thousands of rows can go through in slices that stay in the cache; the stochastic models'
     # passes would draw their masks and weights differently sliced, so they keep one pass
     rows_per_pass: int | None = None
-    # whether predict goes through the fused engine's C forward (a dense ensemble on --engine fused)
-    _fused_predict: bool = False
 
     def _copies(self, X: np.ndarray) -> torch.Tensor:
         if self.x_scaler is None:
@@ -267,13 +264,12 @@ class _NetModel:
 
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(mean [N, d_out], std [N, d_out]) over the members / passes (population std), original units."""
-        if self._fused_predict:  # one C call (dynamics/learned/fused.py), no torch kernels
+        if self.trainer.engine == "c":  # one call of the C engine
             if self.x_scaler is None:
                 raise RuntimeError("the model has not been fitted yet")
-            X = self._check(X, "X", self.d_in)
-            xn = (X - self.x_scaler.mean) / self.x_scaler.std
+            xn = (self._check(X, "X", self.d_in) - self.x_scaler.mean) / self.x_scaler.std
             dims = [self.d_in, *self.stack.spec.hidden, self.d_out]
-            mean32, std32 = fused.predict(dims, self.train_copies, self.trainer.theta, xn)
+            mean32, std32 = c_engine.predict(dims, self.train_copies, self.trainer.theta, xn)
             return mean32 * self._y.std + self._y.mean, std32 * self._y.std
         with torch.inference_mode():
             out = self._copies(X)
@@ -284,20 +280,6 @@ class _NetModel:
             mean.double().numpy() * self._y.std + self._y.mean,
             std.double().numpy() * self._y.std,
         )
-
-    def scorer(self, X: np.ndarray, Y: np.ndarray) -> Callable[[], tuple[float, float]] | None:
-        """(MSE, R²) of the mean prediction on X [N, d_in], Y [N, d_out] at each call, as
-        dynamics.metrics computes them (NaN, NaN when a prediction is not finite), bound to X and Y
-        once: on the fused engine one C call (dynamics/learned/fused.py) with the same bits; None
-        (the caller predicts and scores) otherwise. The model must be fitted: the scaling is frozen."""
-        if not self._fused_predict:
-            return None
-        if self.x_scaler is None:
-            raise RuntimeError("the model has not been fitted yet")
-        X, Y = self._check(X, "X", self.d_in), self._check(Y, "Y", self.d_out)
-        xn = (X - self.x_scaler.mean) / self.x_scaler.std
-        dims = [self.d_in, *self.stack.spec.hidden, self.d_out]
-        return fused.Scorer(dims, self.train_copies, self.trainer.theta, xn, Y, self._y.mean, self._y.std)
 
     def uncertainty(self, X: np.ndarray) -> np.ndarray:
         """Mean over the outputs of the predictive std: [N]."""
@@ -348,7 +330,6 @@ class EnsembleModel(_NetModel):
     def __init__(self, d_in: int, d_out: int, config: ModelConfig | None = None, seed: int = 0) -> None:
         self.train_copies = (config or ModelConfig()).members
         super().__init__(d_in, d_out, config, seed)
-        self._fused_predict = self.config.engine == "fused" and self.stack.dense
 
     def _make_stack(self) -> MLPStack:
         return stack_from(self.d_in, self.d_out, self.config.hidden)
@@ -408,39 +389,3 @@ def make_model(
     if name == "physics":
         from . import physics  # noqa: F401  (registers it)
     return MODELS.create(name, d_in, d_out, config, seed, **kw)
-
-
-def batch_key(model: UncertaintyModel, max_epochs: int | None = None) -> tuple | None:
-    """What models must share to be fitted together by :func:`fit_together` (None: this one cannot
-    be: only plain dense ensembles, the paper's main model, are batched)."""
-    if type(model) is not EnsembleModel or not model.stack.dense:
-        return None
-    cfg = model.config
-    epochs = cfg.max_epochs if max_epochs is None else int(max_epochs)
-    return (cfg, model.d_in, model.d_out, epochs, model.trainer.anchor is None)
-
-
-def fit_together(
-    models: list[EnsembleModel], Xs: list[np.ndarray], Ys: list[np.ndarray], max_epochs: int | None = None
-) -> list[FitReport]:
-    """``models[k].fit(Xs[k], Ys[k], max_epochs)`` for every k, as one tensor program
-    (:func:`dynamics.learned.training.fit_many`): the same numbers, in less time. The models must
-    share a :func:`batch_key` and the number of rows."""
-    if not models:
-        return []
-    keys = {batch_key(m, max_epochs) for m in models}
-    if None in keys or len(keys) != 1:
-        raise ValueError("fit_together: the models must be dense ensembles of one configuration")
-    data = [m._training_data(X, Y) for m, X, Y in zip(models, Xs, Ys, strict=True)]
-    cfg = models[0].config
-    reports = fit_many(
-        [m.trainer for m in models],
-        [x for x, _ in data],
-        [y for _, y in data],
-        batch_size=cfg.batch_size,
-        max_epochs=cfg.max_epochs if max_epochs is None else int(max_epochs),
-        patience=cfg.patience,
-    )
-    for m, r in zip(models, reports):
-        m._count(r)
-    return reports

@@ -6,8 +6,8 @@ carry a leading "copy" axis C: C = E when training an ensemble; C = S stochastic
 network (E = 1, weights broadcast) for MC dropout and Flipout prediction.
 
 Why no autograd: these nets are tiny (6-32-32-3), so a training step is dominated by per-kernel
-overhead; the explicit backward needs about 12 kernels against about 30 for autograd's graph and runs
-several times faster on one CPU thread (bench/bench_training.py). tests/test_nn.py checks every
+overhead, and the explicit backward needs fewer kernels than autograd's graph. This is the torch
+engine (the reference, and the engine of dropout and flipout); tests/test_nn.py checks every
 gradient against autograd.
 """
 
@@ -207,45 +207,6 @@ class MLPStack:
         """Write the gradient of sum(y * gy) with respect to the parameters into ``grads`` (C == E)."""
         for i in range(len(self.layers) - 1, -1, -1):
             gy = self.layers[i].backward(params[i], caches[i], gy, grads[i], i > 0)
-
-    def residual_step(self, params: Params, grads: Params, gen: torch.Generator):
-        """A closure ``step(x [E, B, in], y [E, B, out], d [E, B, out], scale)`` that writes the
-        residual out - y into d and the gradient of scale * 0.5 * |d|^2 into ``grads``.
-
-        Dense-only stacks (the ensemble) get an unrolled path with the weight transposes bound once;
-        a training step is then ~20 kernels and little Python. Other stacks go through the layers.
-        """
-        if not self.dense:
-
-            def generic(x, y, d, scale):
-                out, caches = self.forward(params, x, gen)
-                torch.sub(out, y, out=d)
-                self.backward(params, caches, d * scale, grads)
-
-            return generic
-        ws = [p[0] for p in params]
-        bs = [p[1] for p in params]
-        wts = [w.transpose(1, 2) for w in ws]  # views: stay valid as w changes in place
-        gws = [g[0] for g in grads]
-        gbs = [g[1] for g in grads]
-        last = len(ws) - 1
-
-        def dense(x, y, d, scale):
-            acts = [x]
-            h = x
-            for i in range(last):
-                h = torch.baddbmm(bs[i], h, ws[i]).relu_()
-                acts.append(h)
-            torch.sub(torch.baddbmm(bs[last], h, ws[last]), y, out=d)
-            g = d * scale
-            for i in range(last, -1, -1):
-                a = acts[i]
-                torch.bmm(a.transpose(1, 2), g, out=gws[i])
-                torch.sum(g, dim=1, keepdim=True, out=gbs[i])
-                if i:
-                    g = _relu_backward(torch.bmm(g, wts[i]), a, 0)
-
-        return dense
 
     def penalty(self, params: Params, grads: Params, weight: float) -> torch.Tensor | None:
         """KL [E] of the variational layer (None when there is none); adds weight * dKL to grads."""

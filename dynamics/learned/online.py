@@ -56,22 +56,19 @@ class OnlineLearner:
         self.retrained()
 
     def retrained(self) -> None:
-        """Bookkeeping after the model was fitted on the buffer (here, or by a batched engine that
-        fits many learners' models together: ``dynamics.learned.lockstep``)."""
+        """Bookkeeping after the model was fitted on the buffer."""
         self.fitted = True
         self.retrains += 1
         if self.strategy.needs_uncertainty:  # one batched prediction for the whole buffer
             self.buffer.set_uncertainty(self.model.uncertainty(self.buffer.X))
 
-    def warm_start(self, X: np.ndarray, Y: np.ndarray, fit: bool = True) -> None:
-        """Store the initial points X [B, d_in], Y [B, d_out] and train on them (not a stream step;
-        ``fit=False``: the caller fits, then calls :meth:`retrained` and takes one off ``retrains``)."""
+    def warm_start(self, X: np.ndarray, Y: np.ndarray) -> None:
+        """Store the initial points X [B, d_in], Y [B, d_out] and train on them (not a stream step)."""
         for x, y in zip(X, Y):
             self.buffer.seen += 1
             self.buffer.put(self.buffer.size, x, y, arrival=self.buffer.seen - 1)
-        if fit:
-            self._retrain()
-            self.retrains -= 1  # the initial fit is not a stream retrain
+        self._retrain()
+        self.retrains -= 1  # the initial fit is not a stream retrain
 
     def observe(self, x: np.ndarray, y: np.ndarray) -> Decision:
         """Offer one point x [d_in], y [d_out]: measure its uncertainty, ask the strategy, retrain if stored."""
@@ -82,8 +79,7 @@ class OnlineLearner:
         return d
 
     def offer(self, x: np.ndarray, y: np.ndarray) -> Decision:
-        """:meth:`observe` without the retrain: the caller fits the model on the buffer when the point
-        was stored, then calls :meth:`retrained`."""
+        """:meth:`observe` without the retrain (the point stored or not, its slot)."""
         buf = self.buffer
         buf.seen += 1
         u = float(self.model.uncertainty(x[None, :])[0]) if self.fitted else float("nan")
@@ -177,22 +173,12 @@ def evaluate(model: UncertaintyModel, stream: Stream) -> tuple[float, float]:
     return metrics.mse(pred, stream.test_Y), metrics.r2(pred, stream.test_Y)
 
 
-def scorer(model: UncertaintyModel, stream: Stream) -> Callable[[], tuple[float, float]]:
-    """:func:`evaluate` of ``model`` on ``stream`` as a function of no arguments, called after each
-    retrain: a model with a ``scorer(X, Y)`` of its own (the fused ensemble: one C call, the same
-    numbers) binds the test set once; any other is evaluated as above."""
-    own = getattr(model, "scorer", None)
-    bound = own(stream.test_X, stream.test_Y) if callable(own) else None
-    return bound if bound is not None else lambda: evaluate(model, stream)
-
-
 class Record:
     """One run's metrics as the stream goes: the test MSE and R² carried forward between retrains."""
 
     def __init__(self, learner: OnlineLearner, stream: Stream) -> None:
         self.learner, self.stream = learner, stream
-        self.score = scorer(learner.model, stream)
-        self.mse, self.r2 = self.score()
+        self.mse, self.r2 = evaluate(learner.model, stream)
         self.initial_mse = self.mse
         self.T = len(stream.X)
         self.out = {c: np.zeros(self.T) for c in METRIC_COLUMNS}
@@ -201,7 +187,7 @@ class Record:
     def add(self, i: int, d: Decision) -> None:
         """Point i was offered with decision ``d`` (and the model retrained when ``d.retrained``)."""
         if d.retrained:
-            new_mse, new_r2 = self.score()
+            new_mse, new_r2 = evaluate(self.learner.model, self.stream)
             if np.isfinite(new_mse):  # a non-finite prediction keeps the last good metrics
                 self.mse, self.r2 = new_mse, new_r2
         self.cum += self.mse
@@ -253,13 +239,10 @@ def run_offline(
     X = np.concatenate([stream.init_X, stream.X])
     Y = np.concatenate([stream.init_Y, stream.Y])
     rows: list[tuple[int, float, float]] = []
-    score: list[Callable[[], tuple[float, float]]] = []  # bound at the first evaluation (the fit scales first)
 
     def on_epoch(k: int) -> None:
         if (k + 1) % eval_every == 0:
-            if not score:
-                score.append(scorer(model, stream))
-            rows.append((k + 1, *score[0]()))
+            rows.append((k + 1, *evaluate(model, stream)))
         if progress is not None:
             progress(k + 1, max_epochs)
 
@@ -322,7 +305,7 @@ def build_learner(
     data: str | None = None,
     train_rows: np.ndarray | None = None,
     anchor: float = 0.0,
-    engine: str = "torch",
+    engine: str = "auto",
 ) -> OnlineLearner:
     """An :class:`OnlineLearner` on a fresh ``uq`` model with the presets of ``strategy``
     (``dynamics.learned.presets``). ``prior``: ``none`` (random weights), ``dagon`` (fitted first, 30
