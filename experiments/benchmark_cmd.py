@@ -13,23 +13,22 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 import typing
 from dataclasses import field, fields, make_dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from dynamics.io import RunMismatch, atomic_write_csv, atomic_write_json, atomic_write_text, load_finished
+from dynamics.io import atomic_write_csv, atomic_write_json, atomic_write_text
 from dynamics.learned.buffers import online_strategies
 from mpc.base import CONTROLLERS
 
 from . import benchmark as bm
+from . import sweep
 from .cli import CLIError, check_engine, check_out_dir, command_settings
-from .closed_loop import SCHEMA, TrackConfig, run_track
+from .closed_loop import SCHEMA, TrackConfig, run_cost, run_track
 from .config import ConfigError, add_options, check_fields, from_text, ge, gt, hints, opt, run_options, to_toml
-from .executors import Reporter, make_pool, run_jobs
-from .progress import Bars
+from .executors import Reporter
 from .tables import render_table
 
 OWN = ("controller", "strategy", "scenario", "seed", "reference", "params", "duration", "warmup", "data")
@@ -215,18 +214,16 @@ def run_path(out: Path, case: bm.Case, row: bm.Row, strategy: str | None) -> Pat
     return out / case.split / case.reference / case.scenario.name / f"seed{case.seed}" / name
 
 
-def load_done(path: Path, tc: TrackConfig) -> dict | None:
-    try:
-        return load_finished(path / "summary.json", tc.to_dict(), SCHEMA)
-    except RunMismatch as exc:
-        raise CLIError(str(exc)) from None
-
-
 def _task(tc: TrackConfig, reporter: Reporter | None) -> dict:
     import torch
 
     torch.set_num_threads(1)
     return run_track(tc, reporter)[1]
+
+
+def _write(folder: Path, summary: dict) -> dict:
+    atomic_write_json(folder / "summary.json", summary)
+    return summary
 
 
 def run(args) -> int:
@@ -256,50 +253,19 @@ def run(args) -> int:
         )
         return 0
     out = check_out_dir(Path(cfg.out), "--out")
-    results: dict[tuple[str, str], dict] = {}
-    todo = []
-    for c, r, s, tc in runs:
-        path = run_path(out, c, r, s)
-        done = None if cfg.force else load_done(path, tc)
-        if done is None:
-            todo.append((c, r, s, tc))
-        else:
-            results[(c.key, row_label(r, s))] = done
     atomic_write_text(out / "config.toml", to_toml(cfg, "auv benchmark settings (auv benchmark --config config.toml)"))
-    failed: dict[str, str] = {}
-    if todo:
-        index = {str(run_path(out, c, r, s).relative_to(out)): (c, r, s) for c, r, s, _ in todo}
-        bars = Bars(total_runs=len(todo), enabled=not cfg.no_progress)
-        try:
-            with make_pool(cfg.workers, cfg.scheduler) as pool:
-
-                def finished(key, tc, summary):
-                    c, r, s = index[key]
-                    atomic_write_json(run_path(out, c, r, s) / "summary.json", summary)
-                    results[(c.key, row_label(r, s))] = summary
-
-                # the slowest rows first: less idle time at the end
-                order = sorted(todo, key=lambda x: -_cost(x[3]))
-                failed = run_jobs(
-                    pool,
-                    [(str(run_path(out, c, r, s).relative_to(out)), tc) for c, r, s, tc in order],
-                    _task,
-                    bars,
-                    finished,
-                )
-        finally:
-            bars.close()
-    for key, msg in failed.items():
-        print(f"auv benchmark: run {key} failed: {msg}", file=sys.stderr)
+    keys = {str(run_path(out, c, r, s).relative_to(out)): (c.key, row_label(r, s)) for c, r, s, _ in runs}
+    jobs = [
+        sweep.Job(str(run_path(out, c, r, s).relative_to(out)), tc.to_dict(), tc, run_cost(tc)) for c, r, s, tc in runs
+    ]
+    res = sweep.run(
+        jobs, out, _task, _write, schema=SCHEMA, command="auv benchmark", workers=cfg.workers,
+        scheduler=cfg.scheduler, force=cfg.force, progress=not cfg.no_progress,
+    )  # fmt: skip
+    results = {keys[k]: summary for k, summary in res.summaries.items()}
+    failed = res.failed
     report(out, cfg, case_list, rows, results)
     return 1 if failed else 0
-
-
-def _cost(tc: TrackConfig) -> float:
-    kind = bm.kind(tc.controller)
-    return {"truth": 3.0, "nominal": 3.0, "learned": 2.0}.get(kind, 1.0) * (
-        2.0 if bm.planner(tc.controller) in ("mppi", "cem") else 1.0
-    )
 
 
 CASE_COLUMNS = (

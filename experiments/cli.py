@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from dynamics.data import DataError
+from dynamics.io import RunMismatch
 from dynamics.plant.params import ParamError
 from dynamics.plant.scenarios import ScenarioError
 from dynamics.plant.sensors import SensorError
@@ -112,6 +113,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ScenarioError,
         SensorError,
         PluginError,
+        RunMismatch,
     ) as exc:
         msg = str(exc)
         if not msg.startswith("auv"):

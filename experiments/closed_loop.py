@@ -559,6 +559,14 @@ def summarise(cfg: TrackConfig, cols, limits: Limits, learner, events, wall) -> 
     return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in summary.items()}
 
 
+def run_cost(cfg: TrackConfig) -> float:
+    """A run's rough cost, for a sweep's order: the plant-model planners cost most, then the learned
+    ones; sampling planners twice a QP."""
+    cls = CONTROLLERS.get(cfg.controller)
+    kind = {"truth": 3.0, "nominal": 3.0, "learned": 2.0}.get(cls.model or "", 1.0)
+    return kind * (2.0 if cls.planner in ("mppi", "cem") else 1.0) * cfg.duration
+
+
 def track_fields() -> list[str]:
     """The TrackConfig fields a sweep can vary."""
     return [f.name for f in fields(TrackConfig) if f.metadata.get("sweep", True)]

@@ -13,23 +13,22 @@ DIR/table.csv, DIR/compare.png and DIR/config.toml.
 from __future__ import annotations
 
 import itertools
-import sys
 import typing
 from dataclasses import field, fields, make_dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from dynamics.io import RunMismatch, atomic_write_csv, atomic_write_json, atomic_write_text, load_finished
+from dynamics.io import atomic_write_csv, atomic_write_json, atomic_write_text
 from dynamics.learned.buffers import online_strategies
 from dynamics.plant import scenarios
 from mpc.base import CONTROLLERS, learned_controllers
 
+from . import sweep
 from .cli import CLIError, check_engine, check_out_dir, command_settings
-from .closed_loop import SCHEMA, TrackConfig, run_track
+from .closed_loop import SCHEMA, TrackConfig, run_cost, run_track
 from .config import ConfigError, add_options, check_fields, hints, nonempty, opt, run_options, to_toml
-from .executors import Reporter, make_pool, run_jobs
-from .progress import Bars
+from .executors import Reporter
 from .tables import fmt_mean_std, mean_std, render_table
 
 OWN = ("controller", "strategy", "scenario", "seed")  # TrackConfig fields that compare lists itself
@@ -170,18 +169,18 @@ def track_configs(cfg) -> list[TrackConfig]:
     return out
 
 
-def load_done(path: Path, tc: TrackConfig) -> dict | None:
-    try:
-        return load_finished(path / "summary.json", tc.to_dict(), SCHEMA)
-    except RunMismatch as exc:
-        raise CLIError(str(exc)) from None
-
-
 def _task(tc: TrackConfig, reporter: Reporter | None) -> tuple[dict, dict]:
     import torch
 
     torch.set_num_threads(1)
     return run_track(tc, reporter)
+
+
+def _write(folder: Path, result: tuple[dict, dict]) -> dict:
+    cols, summary = result
+    atomic_write_csv(folder / "timeseries.csv", cols)
+    atomic_write_json(folder / "summary.json", summary)  # last: its presence marks the run done
+    return summary
 
 
 def run(args) -> int:
@@ -196,35 +195,14 @@ def run(args) -> int:
     runs = [replace(tc, engine=engines[tc.engine]) for tc in runs]
     out = check_out_dir(Path(cfg.out), "--out")
     keys = tuple(swept(cfg))
-    done: dict[Path, dict] = {}
-    todo = []
-    for tc in runs:
-        path = run_path(out, tc, keys)
-        s = None if cfg.force else load_done(path, tc)
-        if s is None:
-            todo.append(tc)
-        else:
-            done[path] = s
     atomic_write_text(out / "config.toml", to_toml(cfg, "auv compare settings (auv compare --config config.toml)"))
-    failed = {}
-    if todo:
-        bars = Bars(total_runs=len(todo), enabled=not cfg.no_progress)
-        try:
-            with make_pool(cfg.workers, cfg.scheduler) as pool:
-
-                def finished(key, tc, result):
-                    cols, summary = result
-                    d = run_path(out, tc, keys)
-                    atomic_write_csv(d / "timeseries.csv", cols)
-                    atomic_write_json(d / "summary.json", summary)
-                    done[d] = summary
-
-                jobs = [(str(run_path(out, tc, keys).relative_to(out)), tc) for tc in todo]
-                failed = run_jobs(pool, jobs, _task, bars, finished)
-        finally:
-            bars.close()
-    for key, msg in failed.items():
-        print(f"auv compare: run {key} failed: {msg}", file=sys.stderr)
+    jobs = [sweep.Job(str(run_path(out, tc, keys).relative_to(out)), tc.to_dict(), tc, run_cost(tc)) for tc in runs]
+    res = sweep.run(
+        jobs, out, _task, _write, schema=SCHEMA, command="auv compare", workers=cfg.workers,
+        scheduler=cfg.scheduler, force=cfg.force, progress=not cfg.no_progress,
+    )  # fmt: skip
+    done = {out / k: s for k, s in res.summaries.items()}
+    failed = res.failed
     rows = table_rows(runs, out, done, keys)
     md = render(rows, runs)
     print(md)

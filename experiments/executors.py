@@ -125,33 +125,3 @@ def make_pool(workers: int = 2, scheduler: str | None = None, threads_per_worker
             yield Pool(ex, channel, "local")
         finally:
             ex.shutdown(wait=True, cancel_futures=True)
-
-
-def run_jobs(pool: Pool, jobs, task, bars, on_result, runs=lambda item: 1) -> dict[str, str]:
-    """Submit ``task(item, reporter)`` for each (key, item) in ``jobs``; as each finishes, call
-    ``on_result(key, item, result)`` (the caller writes it atomically) and advance ``bars`` by
-    ``runs(item)`` (the runs a job holds). One failed job never loses the others: returns {key:
-    one-line error} for those that raised."""
-    from concurrent.futures import FIRST_COMPLETED, wait
-
-    futures = {}
-    failed: dict[str, str] = {}
-    for key, item in jobs:
-        futures[pool.executor.submit(task, item, pool.reporter(key))] = (key, item)
-        if pool.kind == "inline":
-            bars.update(pool.drain())
-    pending = set(futures)
-    while pending:
-        finished, pending = wait(pending, timeout=0.25, return_when=FIRST_COMPLETED)
-        bars.update(pool.drain())
-        for f in finished:
-            key, item = futures[f]
-            try:
-                result = f.result()
-            except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others
-                failed[key] = f"{type(exc).__name__}: {exc}".splitlines()[0]
-                bars.finish(key, ok=False, runs=runs(item))
-                continue
-            on_result(key, item, result)
-            bars.finish(key, ok=True, runs=runs(item))
-    return failed

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import sys
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -17,13 +16,12 @@ from pathlib import Path
 import numpy as np
 
 from dynamics.data import Dataset, load_dagon
-from dynamics.io import RunMismatch, atomic_write_csv, atomic_write_json, load_finished
+from dynamics.io import atomic_write_csv, atomic_write_json
 from dynamics.learned.buffers import make_strategy
 from dynamics.learned.models import ModelConfig, make_model
 from dynamics.learned.online import METRIC_COLUMNS, OnlineLearner, RunResult, make_stream, run_offline, run_stream
 
-from .executors import Pool, Reporter, make_pool, run_jobs
-from .progress import Bars
+from . import sweep
 
 
 @dataclass(frozen=True)
@@ -135,15 +133,11 @@ def execute(spec: RunSpec, report: Callable[[int, int], None] | None = None) -> 
     return _finish(spec, result)
 
 
-def _run_task(spec: RunSpec, reporter: Reporter | None) -> RunResult:
-    return execute(spec, reporter)
-
-
-def write_result(out: Path, spec: RunSpec, result: RunResult) -> Path:
-    d = run_dir(out, spec)
-    atomic_write_csv(d / "metrics.csv", columns={c: result.metrics[c] for c in METRIC_COLUMNS})
-    atomic_write_json(d / "summary.json", result.summary)  # last: its presence marks the run done
-    return d
+def write_result(folder: Path, result: RunResult) -> dict:
+    """A finished run's files: metrics.csv, then summary.json (its presence marks the run done)."""
+    atomic_write_csv(folder / "metrics.csv", columns={c: result.metrics[c] for c in METRIC_COLUMNS})
+    atomic_write_json(folder / "summary.json", result.summary)
+    return result.summary
 
 
 # rough share of stream points each strategy retrains on (scheduling order only)
@@ -159,72 +153,14 @@ EXPECTED_COST = {
     "reservoir": 0.05,
 }
 
-
-SCHEMA = 2  # of a run's summary.json; a summary of another schema is not reused
-
-
-class ConfigMismatch(ValueError):
-    pass
+SCHEMA = 3  # of a run's summary.json; a summary of another schema is not reused (3: the C engine by default)
 
 
-def load_done(out: Path, spec: RunSpec) -> dict | None:
-    """The stored summary of a finished run with the same config, None if not finished."""
-    try:
-        return load_finished(run_dir(out, spec) / "summary.json", spec.config(), SCHEMA)
-    except RunMismatch as exc:
-        raise ConfigMismatch(str(exc)) from None
+def jobs(specs: Sequence[RunSpec]) -> list[sweep.Job]:
+    return [sweep.Job(s.key, s.config(), s, EXPECTED_COST.get(s.strategy, 0.5)) for s in specs]
 
 
-@dataclass
-class SweepResult:
-    summaries: dict[str, dict]  # key -> summary
-    failed: dict[str, str]  # key -> one-line error
-    skipped: list[str]
-
-
-def sweep(
-    specs: Sequence[RunSpec],
-    out: Path,
-    workers: int = 2,
-    scheduler: str | None = None,
-    force: bool = False,
-    show_progress: bool = True,
-    pool: Pool | None = None,
-) -> SweepResult:
-    """Run every spec (skipping finished ones), writing each result as it completes; the costliest
-    runs first (less idle time at the end)."""
-    summaries: dict[str, dict] = {}
-    skipped: list[str] = []
-    todo: list[RunSpec] = []
-    for spec in specs:
-        done = None if force else load_done(out, spec)
-        if done is not None:
-            summaries[spec.key] = done
-            skipped.append(spec.key)
-        else:
-            todo.append(spec)
-    failed: dict[str, str] = {}
-    if not todo:
-        return SweepResult(summaries, failed, skipped)
-    jobs = sorted(todo, key=lambda s: -EXPECTED_COST.get(s.strategy, 0.5))
-    bars = Bars(total_runs=len(todo), enabled=show_progress)
-    try:
-        if pool is None:
-            with make_pool(workers, scheduler) as p:
-                _drive(p, jobs, out, bars, summaries, failed)
-        else:
-            _drive(pool, jobs, out, bars, summaries, failed)
-    finally:
-        bars.close()
-    return SweepResult(summaries, failed, skipped)
-
-
-def _drive(pool: Pool, jobs, out, bars, summaries, failed) -> None:
-    def done(key, spec, result):
-        write_result(out, spec, result)
-        summaries[spec.key] = result.summary
-
-    failed.update(run_jobs(pool, [(s.key, s) for s in jobs], _run_task, bars, done))
-    if failed:
-        for key, msg in failed.items():
-            print(f"auv replay: run {key} failed: {msg}", file=sys.stderr)
+def run_sweep(specs: Sequence[RunSpec], out: Path, **kw) -> sweep.Result:
+    """Every run of ``specs`` through the sweep runner (:func:`experiments.sweep.run`; ``kw`` its
+    options: workers, scheduler, force, progress, pool)."""
+    return sweep.run(jobs(specs), out, execute, write_result, schema=SCHEMA, command="auv replay", **kw)

@@ -20,7 +20,7 @@ from .cli import CLIError, check_engine, check_out_dir, command_settings
 from .config import ConfigError, add_options, check_fields, each, ge, gt, opt, to_toml, within
 from .paper import PAPER_STRATEGIES, STRATEGY_ORDER
 from .plots import replay_figures
-from .replay import ConfigMismatch, OfflineConfig, RunSpec, file_sha256, run_dir, sweep
+from .replay import OfflineConfig, RunSpec, file_sha256, run_dir, run_sweep
 
 GROUPS = {"paper": PAPER_STRATEGIES, "all": STRATEGY_ORDER}
 
@@ -236,17 +236,9 @@ def run(args) -> int:
     specs = build_specs(cfg)
     workers = cfg.workers if cfg.workers is not None else min(len(specs), os.cpu_count() or 1)
     atomic_write_text(out / "config.toml", to_toml(cfg, "auv replay settings (auv replay --config config.toml)"))
-    try:
-        result = sweep(
-            specs,
-            out,
-            workers=workers,
-            scheduler=cfg.scheduler,
-            force=cfg.force,
-            show_progress=not cfg.no_progress,
-        )
-    except ConfigMismatch as exc:
-        raise CLIError(str(exc)) from None
+    result = run_sweep(
+        specs, out, workers=workers, scheduler=cfg.scheduler, force=cfg.force, progress=not cfg.no_progress
+    )
     if result.skipped:
         print(f"resumed: {len(result.skipped)} finished run(s) reused from {out}", file=sys.stderr)
     write_report(out, specs, list(cfg.uq), result.summaries)

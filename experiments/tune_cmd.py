@@ -2,9 +2,9 @@
 
 A trial is a set of hyperparameters (the paper's space: hidden layers x units, learning rate, batch
 size, patience, plus the strategy's own p, t or q), scored by the mean cumulative MSE of its replay
-runs (one per ``--seeds``) on the *validation* split. The runs go through ``auv replay``'s sweep: a
-trial's seeds are stepped together as one batch, ``--workers`` trials run at once, and each run's
-files are written atomically under ``DIR/trials/<number>/``.
+runs (one per ``--seeds``) on the *validation* split. The runs go through the sweep runner every
+sweep command shares (``experiments.sweep``): ``--workers`` runs at once, each run's files written
+atomically under ``DIR/trials/<digest of the trial's parameters>/``.
 
 The study lives in ``--storage`` (default ``sqlite:///DIR/study.db``; a journal file
 ``journal:PATH`` for many writers on a shared file system, or any database URL Optuna takes), so:
@@ -12,12 +12,16 @@ The study lives in ``--storage`` (default ``sqlite:///DIR/study.db``; a journal 
 - a killed ``auv tune`` continues where it stopped. Every running trial carries its host, process id
   and a heartbeat; a trial whose process is gone (same host) or whose heartbeat is older than
   ``--grace`` seconds is marked failed and its parameters are asked again, so no trial is counted
-  twice and none is lost;
+  twice and none is lost, and the retry reuses the runs the dead trial had finished (the sweep's
+  resume: they are kept by the parameters, not the trial's number). Optuna's own heartbeat is not
+  used: its journal storage, the one for many writers on a shared file system, has none;
 - several processes (or machines) sharing one storage split the trials between them.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
 import socket
@@ -37,7 +41,7 @@ from dynamics.learned.models import MODELS
 from .cli import CLIError, check_engine, check_out_dir, command_settings
 from .config import add_options, check_fields, ge, gt, opt, to_toml
 from .executors import make_pool
-from .replay import ConfigMismatch, sweep
+from .replay import run_sweep
 from .replay_cmd import ReplayConfig, build_specs
 
 # the paper's search space (docs/replay.md); p and t as the paper studied them, q of our adaptive threshold
@@ -152,6 +156,13 @@ def preset_table(params: dict, units: str = "standardised", engine: str = "auto"
     if engine != "auto":
         table["engine"] = engine
     return table
+
+
+def params_tag(params: dict) -> str:
+    """The folder of a trial's runs under DIR/trials/: a digest of its parameters, so that a trial asked
+    again (after its process died) finds the runs it had finished through the sweep's resume."""
+    text = json.dumps({k: params[k] for k in sorted(params)}, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
 # -- storage and liveness ------------------------------------------------------------------------------
@@ -332,18 +343,11 @@ def run(args) -> int:
                 break
             with Heartbeat([t for t, _ in asked], cfg.heartbeat):
                 specs = {}
-                for t, settings in asked:
-                    specs[t.number] = [replace(s, tag=str(t.number)) for s in build_specs(trial_replay(cfg, settings))]
-                try:  # every asked trial's runs in one sweep: a trial's seeds are one batch
-                    res = sweep(
-                        [s for group in specs.values() for s in group],
-                        out / "trials",
-                        workers,
-                        show_progress=not cfg.no_progress,
-                        pool=pool,
-                    )
-                except ConfigMismatch as exc:
-                    raise CLIError(str(exc)) from None
+                for t, settings in asked:  # runs kept by their parameters: a retried trial reuses its runs
+                    tag = params_tag(t.params)
+                    specs[t.number] = [replace(s, tag=tag) for s in build_specs(trial_replay(cfg, settings))]
+                every = list({s.key: s for group in specs.values() for s in group}.values())
+                res = run_sweep(every, out / "trials", workers=workers, progress=not cfg.no_progress, pool=pool)
             for t, _ in asked:
                 values = [res.summaries[s.key]["cumulative_mse"] for s in specs[t.number] if s.key in res.summaries]
                 ok = len(values) == len(specs[t.number]) and all(v is not None and math.isfinite(v) for v in values)
