@@ -32,8 +32,8 @@ from dynamics.plant.equations import Plant  # noqa: E402
 from dynamics.plant.params import dagon  # noqa: E402
 from dynamics.plant.simulate import make_inputs, simulate  # noqa: E402
 from mpc.base import Limits, Weights  # noqa: E402
-from mpc.linear import LinearMPC  # noqa: E402
-from mpc.mppi import MPPI  # noqa: E402
+from mpc.linear import LinearMPC, LinearSettings  # noqa: E402
+from mpc.mppi import MPPI, MPPISettings  # noqa: E402
 from mpc.predictors import LearnedPredictor, PlantPredictor  # noqa: E402
 from mpc.references import make_reference, window  # noqa: E402
 
@@ -67,7 +67,7 @@ def pytorch_mppi_controller(model, plant, limits, K, H, weights, ref_const, sigm
     E = model.copies
     pred = LearnedPredictor(model, plant.dt)
     q = torch.tensor(weights.q, dtype=torch.float32)
-    es = torch.tensor(MPPI.default_error_scale)
+    es = torch.tensor(MPPISettings().error_scale)
     scale = torch.tensor(np.maximum(np.abs(limits.n_min), np.abs(limits.n_max)), dtype=torch.float32)
     ref = torch.tensor(ref_const, dtype=torch.float32)
 
@@ -121,32 +121,34 @@ def main(argv=None) -> None:
     const_refs = [np.tile(r[0], (H, 1)) for r in refs]
     res = {}
     # the unseeded sampler at pytorch-mppi's temperature (lambda 3), as the row beside it
-    same = dict(qp_seed=False, temperature=3.0)
-    ours = MPPI(LearnedPredictor(model, plant.dt), limits, horizon=H, samples=K, **same)
+    same = MPPISettings(horizon=H, samples=K, qp_seed=False, temperature=3.0)
+    seeded_k = MPPISettings(horizon=H, samples=K)
+    ours = MPPI(LearnedPredictor(model, plant.dt), limits, same)
     res["mppi"] = time_steps(ours.act, states, refs)
-    ours0 = MPPI(LearnedPredictor(model, plant.dt), limits, horizon=H, samples=K, weights=Weights(rd=0.0), **same)
+    ours0 = MPPI(LearnedPredictor(model, plant.dt), limits, same, weights=Weights(rd=0.0))
     res["mppi (rate weight 0)"] = time_steps(ours0.act, states, const_refs)
     try:
         theirs = pytorch_mppi_controller(model, plant, limits, K, H, Weights(rd=0.0), const_refs[0][0])
         res["pytorch-mppi"] = time_steps(theirs, states, const_refs)
     except ImportError:
         print("pytorch-mppi is not installed (pip install pytorch-mppi): skipped", file=sys.stderr)
-    seeded = MPPI(LearnedPredictor(model, plant.dt), limits, horizon=H, samples=K, qp_seed=True)
+    seeded = MPPI(LearnedPredictor(model, plant.dt), limits, seeded_k)
     res["mppi, qp seed"] = time_steps(seeded.act, states, refs)
-    lin = LinearMPC(LearnedPredictor(model, plant.dt), limits, horizon=H, weights=Weights(rd=20.0))
+    qp = LinearSettings(horizon=H)
+    lin = LinearMPC(LearnedPredictor(model, plant.dt), limits, qp)
     res["linear"] = time_steps(lin.act, states, refs)
     # the physics-informed model (the calibrated plant plus the residual ensemble): the default
     phys, _ = trained_ensemble(plant, args.members, "physics")
-    ph = MPPI(LearnedPredictor(phys, plant.dt), limits, horizon=H, samples=K, qp_seed=True)
+    ph = MPPI(LearnedPredictor(phys, plant.dt), limits, seeded_k)
     res["mppi, qp seed, physics"] = time_steps(ph.act, states, refs)
-    ph256 = MPPI(LearnedPredictor(phys, plant.dt), limits, horizon=H, samples=256, qp_seed=True)
+    ph256 = MPPI(LearnedPredictor(phys, plant.dt), limits, MPPISettings(horizon=H, samples=256))
     res["  the same, K = 256"] = time_steps(ph256.act, states, refs)
-    phl = LinearMPC(LearnedPredictor(phys, plant.dt), limits, horizon=H, weights=Weights(rd=20.0))
+    phl = LinearMPC(LearnedPredictor(phys, plant.dt), limits, qp)
     res["linear, physics"] = time_steps(phl.act, states, refs)
     # the oracles: the same planners on the simulator's model (thruster lag, RK4 sub-steps)
-    oracle = MPPI(PlantPredictor(plant, None, truth=True), limits, horizon=H, samples=K, qp_seed=False)
+    oracle = MPPI(PlantPredictor(plant, None, truth=True), limits, MPPISettings(horizon=H, samples=K, qp_seed=False))
     res["oracle (mppi on the plant)"] = time_steps(oracle.act, states, refs)
-    oracle_lin = LinearMPC(PlantPredictor(plant, None, truth=True), limits, horizon=H, weights=Weights(rd=20.0))
+    oracle_lin = LinearMPC(PlantPredictor(plant, None, truth=True), limits, qp)
     res["oracle-linear"] = time_steps(oracle_lin.act, states, refs)
     out = {name: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))} for name, v in res.items()}
     out["config"] = {

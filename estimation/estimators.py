@@ -25,6 +25,7 @@ from typing import ClassVar, Protocol, runtime_checkable
 import numpy as np
 
 from dynamics.registry import Registry
+from dynamics.settings import check_fields, each, ge, gt, opt
 
 from .process import LearnedProcess, PlantProcess, RandomWalk
 from .ukf import UKF
@@ -37,6 +38,60 @@ from .ukf import UKF
 DEFAULT_G = np.array([0.02, 0.02, 0.045])
 DEFAULT_FLOOR_G = np.array([0.02, 0.02, 0.04])
 DEFAULT_DROPOUT_INFLATION = np.array([16.0, 16.0, 2.0])
+
+
+@dataclass(frozen=True)
+class UKFSettings:
+    """The filters' settings (table ``[ukf]``): the fixed Q and the learned Q's floor and dropout scale
+    where no calibration run picks them, how the learned Q is formed, and the unscented transform's."""
+
+    g: tuple[float, float, float] = opt(
+        tuple(DEFAULT_G),
+        "fixed Q as an acceleration std per axis [m/s^2, m/s^2, rad/s^2]",
+        check=each(gt(0)),
+        cli=False,
+    )
+    floor_g: tuple[float, float, float] = opt(
+        tuple(DEFAULT_FLOOR_G), "the learned Q's floor, as an acceleration std per axis", check=each(ge(0)), cli=False
+    )
+    dropout_inflation: tuple[float, float, float] = opt(
+        tuple(DEFAULT_DROPOUT_INFLATION),
+        "scale of the learned variance on an axis not measured",
+        check=each(gt(0)),
+        cli=False,
+    )
+    q_mode: str = opt(
+        "estimate",
+        "learned Q from the std at the estimate, or the spread through the sigma points",
+        choices=("estimate", "sigma"),
+    )
+    ut_mean: bool = opt(True, "the UKF's predicted mean as the weighted mean of the images (else the central image)")
+    ut_alpha: float = opt(0.5, "unscented transform: alpha", check=gt(0), cli=False)
+    ut_beta: float = opt(2.0, "unscented transform: beta", check=ge(0), cli=False)
+    ut_kappa: float = opt(0.0, "unscented transform: kappa", cli=False)
+    cross_update: bool = opt(False, "a partial measurement also corrects the unmeasured components", cli=False)
+
+    def __post_init__(self) -> None:
+        for name in ("g", "floor_g", "dropout_inflation"):
+            object.__setattr__(self, name, tuple(float(x) for x in getattr(self, name)))
+        check_fields(self)
+
+    def context(self, dt: float, R: np.ndarray, model=None, plant=None, **overrides) -> EstimatorContext:
+        """An estimator's context: these settings, with ``overrides`` (a calibration's g, floor_g,
+        dropout_inflation) of its own."""
+        kw = dict(
+            g=np.asarray(self.g),
+            floor_g=np.asarray(self.floor_g),
+            dropout_inflation=np.asarray(self.dropout_inflation),
+            q_mode=self.q_mode,
+            central_mean=not self.ut_mean,
+            alpha=self.ut_alpha,
+            beta=self.ut_beta,
+            kappa=self.ut_kappa,
+            cross_update=self.cross_update,
+        )
+        kw.update({k: v for k, v in overrides.items() if v is not None})
+        return EstimatorContext(dt=dt, R=R, model=model, plant=plant, **kw)  # type: ignore[arg-type]
 
 
 @dataclass

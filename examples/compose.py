@@ -21,10 +21,10 @@ from dynamics.plant import scenarios
 from dynamics.plant.equations import Plant
 from dynamics.plant.params import dagon
 from dynamics.plant.sensors import Sensors
-from estimation.estimators import EstimatorContext, make_estimator
+from estimation.estimators import UKFSettings, make_estimator
 from experiments.closed_loop import ClosedLoop, excitation_signal, rmse
-from mpc.base import Limits, Weights
-from mpc.linear import LinearMPC
+from mpc.base import Limits
+from mpc.linear import LinearMPC, LinearSettings
 from mpc.predictors import LearnedPredictor
 from mpc.references import make_reference
 
@@ -36,12 +36,9 @@ learner = OnlineLearner(
     model, make_strategy("reservoir", np.random.default_rng(0)), capacity=100, d_in=6, d_out=3, max_epochs=20
 )
 controller = LinearMPC(
-    LearnedPredictor(model, plant.dt),
-    Limits.from_plant(plant),
-    horizon=20,
-    weights=Weights.from_scales((0.02, 0.02, 0.02), rd=50.0),
+    LearnedPredictor(model, plant.dt), Limits.from_plant(plant), LinearSettings(horizon=20, rate_weight=50.0)
 )
-estimator = make_estimator("ukf-learned-q", EstimatorContext(dt=plant.dt, R=scenario.sensors.R, model=model))
+estimator = make_estimator("ukf-learned-q", UKFSettings().context(plant.dt, scenario.sensors.R, model))
 T = int(round(duration / plant.dt))
 loop = ClosedLoop(
     plant,

@@ -159,19 +159,18 @@ def planner(controller: str) -> str:
     return CONTROLLERS.get(controller).planner
 
 
-def planner_fields() -> frozenset[str]:
-    """The settings of the planner itself (``planner`` in TrackConfig's fields): an oracle or a
-    nominal row is a row's reference only with the same values of these."""
+def planner_fields(controller: str) -> frozenset[str]:
+    """The settings of a controller's planner itself (the fields of its class's ``Settings``): an oracle
+    or a nominal row is a row's reference only with the same values of these."""
     from dataclasses import fields
 
-    from .closed_loop import TrackConfig
-
-    return frozenset(f.name for f in fields(TrackConfig) if f.metadata.get("planner"))
+    cls = CONTROLLERS.get(controller).Settings
+    return frozenset() if cls is None else frozenset(f.name for f in fields(cls))
 
 
 def planner_key(row: Row) -> tuple:
     """(planner, its settings among the row's): what a row's oracle and nominal row must share."""
-    pf = planner_fields()
+    pf = planner_fields(row.controller)
     return (planner(row.controller), tuple(sorted((k, v) for k, v in row.settings if k in pf)))
 
 

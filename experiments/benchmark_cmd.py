@@ -11,10 +11,11 @@ differences between rows of one planner; the sanity checks), DIR/ratio.png and D
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import typing
-from dataclasses import field, fields, make_dataclass, replace
+from dataclasses import field, fields, make_dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,21 @@ from . import benchmark as bm
 from . import sweep
 from .cli import CLIError, check_engine, check_out_dir, command_settings
 from .closed_loop import SCHEMA, TrackConfig, run_cost, run_track
-from .config import ConfigError, add_options, check_fields, from_text, ge, gt, hints, opt, run_options, to_toml
+from .config import (
+    ConfigError,
+    Seed,
+    add_options,
+    build,
+    check_fields,
+    flat_fields,
+    from_text,
+    ge,
+    gt,
+    is_table,
+    opt,
+    run_options,
+    to_toml,
+)
 from .executors import Reporter
 from .tables import render_table
 
@@ -56,7 +71,7 @@ def _fields() -> list:
             tuple[str, ...],
             opt(("fifo",), "buffer strategies of the learned rows", choices=online_strategies),
         ),
-        ("seeds", tuple[int, ...] | None, opt(None, "seeds (default: the split's)")),
+        ("seeds", tuple[Seed, ...] | None, opt(None, "seeds (default: the split's)")),
         ("references", tuple[str, ...] | None, opt(None, "only these of the split's references (default: all)")),
         ("scenarios", tuple[str, ...] | None, opt(None, "only these of the split's scenarios (default: all)")),
         ("duration", float, opt(100.0, "simulated seconds per run (events at 50 s)", check=gt(bm.EVENT_TIME))),
@@ -74,12 +89,15 @@ def _fields() -> list:
         ("quick", bool, opt(False, "a small subset (two references x two scenarios x one seed), for CI")),
         ("list", bool, opt(False, "print the cases and rows, run nothing", run=False)),
     ]
-    th = typing.get_type_hints(TrackConfig)
-    track = [
-        (f.name, th[f.name], field(default=f.default, metadata=dict(f.metadata)))
-        for f in fields(TrackConfig)
-        if f.name not in OWN and f.metadata.get("sweep", True)
-    ]
+    th = typing.get_type_hints(TrackConfig, include_extras=True)
+    track = []  # every other track setting, the parts' tables included (a row's own settings override them)
+    for f in fields(TrackConfig):
+        if f.name in OWN or not f.metadata.get("sweep", True):
+            continue
+        if is_table(f):
+            track.append((f.name, th[f.name], field(default_factory=f.default_factory, metadata=dict(f.metadata))))
+        else:
+            track.append((f.name, th[f.name], field(default=f.default, metadata=dict(f.metadata))))
     tail = run_options("runs/benchmark")
     return own + track + tail
 
@@ -111,7 +129,7 @@ def add_parser(sub) -> None:
         help="the closed-loop benchmark: tune and held-out test cases, ratios to the "
         "true oracle with confidence intervals (resumable)",
     )
-    add_options(p, BenchmarkConfig)
+    add_options(p, BenchmarkConfig, skip=("strategy",))  # the rows' strategies are --strategies
     p.set_defaults(run=run)
 
 
@@ -174,39 +192,37 @@ def row_label(row: bm.Row, strategy: str | None) -> str:
 
 
 def track_config(cfg, case: bm.Case, row: bm.Row, strategy: str | None, data: str | None) -> TrackConfig:
-    kinds = hints(TrackConfig)
-    kw = {
-        f.name: getattr(cfg, f.name)
-        for f in fields(TrackConfig)
-        if hasattr(cfg, f.name) and f.name not in OWN and f.metadata.get("sweep", True)
-    }
+    """The run of ``row`` on ``case``: the benchmark's track settings, then the row's own (by their
+    option names; a list inside a row separates its items with ';', as ',' separates the settings)."""
+    top = {f.name: getattr(cfg, f.name) for f in fields(TrackConfig) if hasattr(cfg, f.name) and f.name not in OWN}
+    names = flat_fields(TrackConfig)
+    own: dict = {}
     for k, v in row.settings:
-        if k not in kinds or k in ("controller", "scenario", "seed", "reference", "params"):
+        if k not in names or k in ("controller", "scenario", "seed", "reference", "params"):
             raise ConfigError("controllers", f"{row.spec}: {k!r} is not a setting a row can have")
+        kind = names[k].kind
         try:
-            # a list inside a row's settings separates its items with ';' (',' separates the settings)
-            text = v.replace(";", ",") if kinds[k].tuple_ else v
-            kw[k] = v if (kinds[k].base is str and not kinds[k].tuple_) else from_text(text, kinds[k])
+            text = v.replace(";", ",") if kind.tuple_ else v
+            own[k] = v if (kind.base is str and not kind.tuple_) else from_text(text, kind)
         except ValueError as exc:
             raise ConfigError("controllers", f"{row.spec}: {k}: {exc}") from None
     if strategy is not None:
-        kw["strategy"] = strategy
+        own["strategy"] = strategy
+    base = TrackConfig(
+        controller=row.controller,
+        scenario=case.scenario.scenario,
+        params=case.scenario.params,
+        reference=case.reference,
+        seed=case.seed,
+        duration=cfg.duration,
+        warmup=cfg.warmup,
+        data=data,
+        **top,
+    )
     try:
-        return TrackConfig(
-            controller=row.controller,
-            scenario=case.scenario.scenario,
-            params=case.scenario.params,
-            reference=case.reference,
-            seed=case.seed,
-            duration=cfg.duration,
-            warmup=cfg.warmup,
-            data=data,
-            **kw,
-        )
+        return build(TrackConfig, own, {k: f"--controllers {row.spec}: {k}" for k in own}, base=base)
     except ConfigError as exc:
-        raise ConfigError(
-            "controllers" if exc.key in dict(row.settings) else exc.key, f"{row.spec} on {case.key}: {exc.message}"
-        ) from None
+        raise ConfigError("controllers", f"{exc.message} (on {case.key})") from None
 
 
 def run_path(out: Path, case: bm.Case, row: bm.Row, strategy: str | None) -> Path:
@@ -234,9 +250,10 @@ def run(args) -> int:
     except ConfigError as exc:
         from .config import flag
 
-        raise CLIError(f"{flag(exc.key) + ': ' if exc.key else ''}{exc.message}") from None
-    engines = {e: check_engine(e) for e in {tc.engine for *_, tc in runs}}  # a row's own engine=... too
-    runs = [(c, r, s, replace(tc, engine=engines[tc.engine])) for c, r, s, tc in runs]
+        msg = exc.message if exc.message.startswith("--") or exc.key is None else f"{flag(exc.key)}: {exc.message}"
+        raise CLIError(msg) from None
+    engines = {e: check_engine(e) for e in {tc.learner.engine for *_, tc in runs}}  # a row's own engine=... too
+    runs = [(c, r, s, tc.with_engine(engines[tc.learner.engine])) for c, r, s, tc in runs]
     labels = [row_label(r, s) for r, s in rows]
     if cfg.list:
         print(
@@ -311,7 +328,7 @@ def report(out: Path, cfg, case_list, rows, results) -> None:
     summary = bm.summarise(results, bench_rows, case_list)
     summary["split"] = cfg.split
     summary["cases"] = [c.key for c in case_list]
-    summary["config"] = {f.name: getattr(cfg, f.name) for f in fields(cfg)}
+    summary["config"] = dataclasses.asdict(cfg)
     atomic_write_json(out / "summary.json", summary)
     head, body = summary_table(summary)
     atomic_write_csv(

@@ -25,45 +25,44 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import torch
 
-from dynamics.learned.buffers import online_strategies
-from dynamics.learned.engine import ENGINES
-from dynamics.learned.models import base_models
-from dynamics.learned.online import PRIORS, OnlineLearner, build_learner, default_anchor
+from dynamics.learned.online import PRIORS, LearnerSettings, OnlineLearner, build_learner, default_anchor
 from dynamics.learned.targets import MeasuredLearning
 from dynamics.plant import scenarios
 from dynamics.plant.equations import Plant, PlantState
 from dynamics.plant.params import PlantParams
 from dynamics.plant.sensors import Sensors
-from estimation.estimators import ESTIMATORS, EstimatorContext, make_estimator
+from dynamics.settings import ConfigError, Seed, check_fields, ge, lower, opt, table, within
+from estimation.estimators import ESTIMATORS, UKFSettings, make_estimator
 from mpc.base import CONTROLLERS, ControlInfo, Limits
-from mpc.baselines import PID
+from mpc.baselines import PIDSettings
 from mpc.build import make_controller
-from mpc.mppi import CEM, MPPI
+from mpc.linear import LinearSettings
+from mpc.mppi import CEMSettings, MPPISettings
 from mpc.references import make_reference, window
 
-from .config import ConfigError, check_fields, each, ge, gt, identity, opt, within
+from .config import build, flat_fields, identity
 
-SCHEMA = 4  # of a run's summary.json; a summary of another schema is not reused (4: the engines auto, c, torch)
+SCHEMA = 5  # of a run's summary.json; a summary of another schema is not reused (5: each part's settings a table)
+
+
+# a run's length: at most a day (345,600 steps of 0.25 s: 70 MB of time series, about an hour of wall time)
+MAX_DURATION = 86_400.0
+Duration = Annotated[float, within(0, MAX_DURATION, lo_open=True, why="simulated seconds, at most a day")]
 
 
 @dataclass(frozen=True)
 class TrackConfig:
-    """The settings of one ``auv track`` run (its identity: every field with ``run`` True)."""
+    """The settings of one ``auv track`` run (its identity: every field with ``run`` True). Each part's
+    own settings are a table: ``[learner]``, ``[linear]``, ``[mppi]``, ``[cem]``, ``[pid]``, ``[ukf]``."""
 
     controller: str = opt("linear", "the controller", choices=CONTROLLERS.names)
-    strategy: str = opt(
-        "fifo",
-        "buffer selection strategy of the online-learned model (fifo: the lowest tracking error on the "
-        "benchmark's tune split)",
-        choices=online_strategies,
-    )
-    uq: str = opt("ensemble", "uncertainty model (of the residual, with --prior physics)", choices=base_models)
     scenario: str = opt("nominal", f"scenario preset ({', '.join(scenarios.preset_names())}), a TOML file, or a+b")
     params: str | None = opt(
         None,
@@ -76,83 +75,13 @@ class TrackConfig:
         "the set points: a built-in reference (survey, steps, sine, random-smooth, zigzag, figure-eight, sprint), "
         "dagon (the real log's recorded velocities, from --data) or a CSV with u,v,r",
     )
-    duration: float = opt(300.0, "simulated seconds", check=gt(0))
-    seed: int = opt(0, "seed of every random draw of the run")
-    horizon: int = opt(MPPI.default("horizon"), "MPC horizon H (steps)", check=ge(1), planner=True)
-    samples: int = opt(MPPI.default("samples"), "MPPI/CEM samples K", check=ge(2), planner=True)
-    beta: float = opt(1.0, "weight of the predicted uncertainty in the sampling MPC's cost", check=ge(0), planner=True)
-    rate_weight: float | None = opt(
-        None,
-        "weight of the command's rate of change (default: the controller's own: linear 20, mppi/cem 0.5)",
-        check=ge(0),
-        planner=True,
-    )
-    error_scale: tuple[float, float, float] | None = opt(
-        None,
-        "error scales of u, v, r in the tracking cost, weight 1/scale^2 (default: the controller's own: "
-        "linear 0.02,0.02,0.02, mppi/cem 0.02,0.02,0.05)",
-        metavar="U,V,R",
-        check=each(within(1e-6, 1e6)),
-        planner=True,
-    )
-    propagation: str = opt(
-        MPPI.default("propagation"),
-        "sampling MPC: every member per sample, or one (TS1)",
-        choices=("all", "ts1"),
-        planner=True,
-    )
-    sigma: float = opt(
-        MPPI.default("sigma"),
-        "sampling MPC: std of the sampling noise, per unit of each thruster's range",
-        check=gt(0),
-        planner=True,
-    )
-    temperature: float = opt(
-        MPPI.default("temperature"), "MPPI: the softmax temperature lambda, in cost units", check=gt(0), planner=True
-    )
-    noise_beta: float = opt(
-        MPPI.default("noise_beta"),
-        "sampling MPC: colour of the sampling noise along the horizon, spectrum 1/f^beta "
-        "(0: white; 2: smooth sequences, as iCEM)",
-        check=ge(0),
-        planner=True,
-    )
-    iterations: int | None = opt(
-        None,
-        f"sampling MPC: refinement rounds within the step's K samples (default: MPPI {MPPI.default('iterations')}, "
-        f"CEM {CEM.default('iterations')})",
-        check=ge(1),
-        planner=True,
-    )
-    qp_seed: bool = opt(
-        MPPI.default("qp_seed"),
-        "sampling MPC: sample around the linear MPC's plan on the same model (the shifted "
-        "previous plan kept among the samples)",
-        planner=True,
-    )
+    duration: Duration = opt(300.0, "simulated seconds")
+    seed: Seed = opt(0, "seed of every random draw of the run")
     prior: str = opt(
         "physics",
         "the learned model's start: physics (the calibrated plant plus a residual learned online), none "
         "(random weights and an excitation phase) or dagon (pretrained on the real log)",
         choices=PRIORS,
-    )
-    data: str | None = opt(
-        None, "the real log for --prior dagon and --reference dagon (default: $AUV_DAGON_CSV)", metavar="CSV"
-    )
-    buffer: int = opt(100, "rehearsal buffer size", check=ge(2))
-    max_epochs: int = opt(20, "cap on epochs per retrain (the real-time budget)", check=ge(1))
-    engine: str = opt(
-        "auto",
-        "training engine of the online-learned model: auto (c where a C compiler builds it, else torch), c "
-        "(one compiled call per fit) or torch (the reference)",
-        choices=ENGINES,
-    )
-    warmup: float = opt(60.0, "seconds left out of the RMSE", check=ge(0))
-    estimator: str = opt("ukf-learned-q", "the state the controller acts on", choices=ESTIMATORS.names)
-    excitation: float = opt(
-        0.0,
-        "seconds of open-loop random thruster levels first (always until the first fit with --prior none)",
-        check=ge(0),
     )
     anchor: float | None = opt(
         None,
@@ -161,18 +90,28 @@ class TrackConfig:
         "(default: the prior's own: physics 10, none and dagon 0)",
         check=ge(0),
     )
-    pid_omega: float = opt(
-        PID.default_omega, "PID: natural frequency of the critically damped PI loops [rad/s]", check=gt(0)
+    data: str | None = opt(
+        None, "the real log for --prior dagon and --reference dagon (default: $AUV_DAGON_CSV)", metavar="CSV"
     )
-    pid_kd: float = opt(PID.default_kd, "PID: derivative gain, per unit of inertia", check=ge(0))
+    warmup: float = opt(60.0, "seconds left out of the RMSE", check=ge(0))
+    estimator: str = opt("ukf-learned-q", "the state the controller acts on", choices=ESTIMATORS.names)
+    excitation: float = opt(
+        0.0,
+        "seconds of open-loop random thruster levels first (always until the first fit with --prior none)",
+        check=ge(0),
+    )
+    # fifo: the lowest tracking error on the benchmark's tune split
+    learner: LearnerSettings = table(LearnerSettings, "the online learner")
+    linear: LinearSettings = table(LinearSettings, "the linearised QP: linear, oracle-linear, nominal-linear")
+    mppi: MPPISettings = table(MPPISettings, "MPPI: mppi, oracle, nominal")
+    cem: CEMSettings = table(CEMSettings, "CEM: cem, oracle-cem, nominal-cem")
+    pid: PIDSettings = table(PIDSettings, "PID")
+    ukf: UKFSettings = table(UKFSettings, "the filter the controller acts on")
     out: str = opt("runs/track", "output folder", run=False, sweep=False)
     no_progress: bool = opt(False, "no progress bar", run=False, sweep=False)
 
     def __post_init__(self) -> None:
-        for name in ("controller", "strategy", "uq", "estimator", "propagation", "prior"):
-            object.__setattr__(self, name, getattr(self, name).lower())
-        if self.error_scale is not None:
-            object.__setattr__(self, "error_scale", tuple(float(s) for s in self.error_scale))
+        lower(self, "controller", "estimator", "prior")
         check_fields(self)
         if self.warmup >= self.duration:
             raise ConfigError("warmup", f"must be below the duration {self.duration:g} s (got {self.warmup:g})")
@@ -208,6 +147,30 @@ class TrackConfig:
     def learned(self) -> bool:
         """Whether the controller plans on the online-learned model."""
         return CONTROLLERS.get(self.controller).model == "learned"
+
+    @property
+    def planner_settings(self):
+        """The settings of the controller's planner (its class's table), None for one without."""
+        table_ = CONTROLLERS.get(self.controller).table
+        return None if table_ is None else getattr(self, table_)
+
+    @property
+    def horizon(self) -> int:
+        """The steps of reference the controller looks at (1 for one without a horizon)."""
+        return int(getattr(self.planner_settings, "horizon", 1))
+
+    @property
+    def strategy(self) -> str:
+        return self.learner.strategy
+
+    @classmethod
+    def of(cls, **flat) -> TrackConfig:
+        """Settings by their option names (``TrackConfig.of(controller="mppi", horizon=10)``: each table
+        that has a name gets it)."""
+        return build(cls, flat)
+
+    def with_engine(self, engine: str) -> TrackConfig:
+        return replace(self, learner=replace(self.learner, engine=engine))
 
     def to_dict(self) -> dict:
         """The run's identity (what determines its numbers), as stored in its summary."""
@@ -335,42 +298,11 @@ class ClosedLoop:
         learning = None
         if cfg.learned or ESTIMATORS.get(cfg.estimator).needs_model:
             anchor = default_anchor(cfg.prior) if cfg.anchor is None else cfg.anchor
-            learner = build_learner(
-                cfg.uq,
-                cfg.strategy,
-                cfg.buffer,
-                cfg.seed,
-                cfg.max_epochs,
-                cfg.prior,
-                cfg.data,
-                anchor=anchor,
-                engine=cfg.engine,
-            )
+            learner = build_learner(cfg.learner, cfg.seed, cfg.prior, cfg.data, anchor=anchor)
             learning = MeasuredLearning(learner, dt, warm=not learner.fitted, anchor=anchor)
         model = learner.model if learner is not None else None
         controller = make_controller(
-            cfg.controller,
-            nominal,
-            model,
-            limits,
-            truth=plant,
-            scenario=scen,
-            pid_omega=cfg.pid_omega,
-            pid_kd=cfg.pid_kd,
-            sampling=dict(
-                sigma=cfg.sigma,
-                temperature=cfg.temperature,
-                noise_beta=cfg.noise_beta,
-                iterations=cfg.iterations,
-                qp_seed=cfg.qp_seed,
-            ),
-            horizon=cfg.horizon,
-            samples=cfg.samples,
-            beta=cfg.beta,
-            rate_weight=cfg.rate_weight,
-            error_scale=cfg.error_scale,
-            propagation=cfg.propagation,
-            seed=cfg.seed,
+            cfg.controller, nominal, model, limits, cfg.planner_settings, seed=cfg.seed, truth=plant, scenario=scen
         )
         if controller_hook is not None:
             controller = controller_hook(controller)
@@ -379,7 +311,7 @@ class ClosedLoop:
         excitation = (
             excitation_signal(T, nominal, cfg.seed) if cfg.learned and (cfg.prior == "none" or excite_steps) else None
         )
-        estimator = make_estimator(cfg.estimator, EstimatorContext(dt=dt, R=scen.sensors.R, model=model, plant=nominal))
+        estimator = make_estimator(cfg.estimator, cfg.ukf.context(dt, scen.sensors.R, model, nominal))
         return cls(
             plant,
             scen,
@@ -568,5 +500,5 @@ def run_cost(cfg: TrackConfig) -> float:
 
 
 def track_fields() -> list[str]:
-    """The TrackConfig fields a sweep can vary."""
-    return [f.name for f in fields(TrackConfig) if f.metadata.get("sweep", True)]
+    """The flat names of TrackConfig a sweep can vary."""
+    return [n for n, fl in flat_fields(TrackConfig).items() if fl.field.metadata.get("sweep", True)]

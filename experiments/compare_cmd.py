@@ -13,8 +13,7 @@ DIR/table.csv, DIR/compare.png and DIR/config.toml.
 from __future__ import annotations
 
 import itertools
-import typing
-from dataclasses import field, fields, make_dataclass, replace
+from dataclasses import field, make_dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +26,19 @@ from mpc.base import CONTROLLERS, learned_controllers
 from . import sweep
 from .cli import CLIError, check_engine, check_out_dir, command_settings
 from .closed_loop import SCHEMA, TrackConfig, run_cost, run_track
-from .config import ConfigError, add_options, check_fields, hints, nonempty, opt, run_options, to_toml
+from .config import (
+    ConfigError,
+    Seed,
+    add_options,
+    build,
+    check_fields,
+    flat_fields,
+    flat_get,
+    nonempty,
+    opt,
+    run_options,
+    to_toml,
+)
 from .executors import Reporter
 from .tables import fmt_mean_std, mean_std, render_table
 
@@ -69,25 +80,30 @@ def _compare_fields() -> list:
             tuple[str, ...],
             opt(("nominal", "thruster-degradation"), "scenario presets or TOML files", check=nonempty),
         ),
-        ("seeds", tuple[int, ...], opt((0, 1, 2), "seeds", check=nonempty)),
+        ("seeds", tuple[Seed, ...], opt((0, 1, 2), "seeds", check=nonempty)),
     ]
-    kinds = hints(TrackConfig)
     sweep = []
-    th = typing.get_type_hints(TrackConfig)
-    for f in fields(TrackConfig):
-        if f.name in OWN or not f.metadata.get("sweep", True):
+    for name, fl in flat_fields(TrackConfig).items():
+        if name in OWN or not fl.field.metadata.get("sweep", True):
             continue
-        meta = dict(f.metadata)
-        if kinds[f.name].tuple_:  # a setting that is a list takes one value
-            sweep.append((f.name, th[f.name], field(default=f.default, metadata=meta)))
-            continue
-        base = kinds[f.name].base
-        tp = tuple[base, ...] | None if kinds[f.name].optional else tuple[base, ...]  # type: ignore[valid-type]
-        meta["help"] = meta["help"] + " (a comma list sweeps it)"
+        meta = dict(fl.field.metadata)
         meta["check"] = None  # each value is checked by the TrackConfig it builds
-        sweep.append((f.name, tp, field(default=None if f.default is None else (f.default,), metadata=meta)))
+        if fl.kind.tuple_:  # a setting that is a list takes one value
+            tp = fl.hint | None
+        else:
+            tp = tuple[fl.kind.base, ...] | None  # type: ignore[name-defined]
+            meta["help"] = meta["help"] + " (a comma list sweeps it)"
+        # not given: every table keeps its own default (linear and mppi differ)
+        meta["help"] += f" (default: {_default_text(fl)})"
+        sweep.append((name, tp, field(default=None, metadata=meta)))
     tail = run_options("runs/compare")
     return own + sweep + tail
+
+
+def _default_text(fl) -> str:
+    d = fl.default
+    text = ",".join(map(str, d)) if isinstance(d, tuple) else str(d)
+    return text if len(fl.tables) < 2 else f"each table's own, {', '.join(f'[{t}]' for t in fl.tables)}"
 
 
 def _post_init(self) -> None:
@@ -118,34 +134,42 @@ def add_parser(sub) -> None:
 def swept(cfg) -> dict[str, tuple]:
     """The track settings the comparison varies (more than one value)."""
     out = {}
-    for f in fields(TrackConfig):
-        if f.name in OWN or not f.metadata.get("sweep", True) or not hasattr(cfg, f.name):
+    for name, fl in flat_fields(TrackConfig).items():
+        if name in OWN or not hasattr(cfg, name) or fl.kind.tuple_:
             continue
-        v = getattr(cfg, f.name)
-        if isinstance(v, tuple) and len(v) > 1 and not hints(TrackConfig)[f.name].tuple_:
-            out[f.name] = v
+        v = getattr(cfg, name)
+        if isinstance(v, tuple) and len(v) > 1:
+            out[name] = v
     return out
+
+
+def setting(tc: TrackConfig, name: str):
+    """A flat setting's value in a run (from its planner's table when several tables have it)."""
+    return flat_get(tc, name, prefer=CONTROLLERS.get(tc.controller).table)
 
 
 def run_path(out: Path, tc: TrackConfig, sweep_keys=()) -> Path:
     strategy = tc.strategy if tc.learned else "-"
     d = out / tc.scenario.replace("/", "_") / tc.controller / strategy
     for k in sweep_keys:
-        d = d / f"{k.replace('_', '-')}-{getattr(tc, k)}"
+        d = d / f"{k.replace('_', '-')}-{setting(tc, k)}"
     return d / f"seed{tc.seed}"
+
+
+OPTION_OF = {"controller": "controllers", "strategy": "strategies", "scenario": "scenarios", "seed": "seeds"}
 
 
 def track_configs(cfg) -> list[TrackConfig]:
     """One TrackConfig per run: scenario x seed x (controllers x strategies + baselines) x sweeps."""
     sweep = swept(cfg)
+    names = flat_fields(TrackConfig)
     fixed = {}
-    for f in fields(TrackConfig):
-        if f.name in OWN or f.name in sweep or not hasattr(cfg, f.name) or not f.metadata.get("run", True):
+    for name, fl in names.items():
+        if name in OWN or name in sweep or not hasattr(cfg, name) or not fl.field.metadata.get("run", True):
             continue
-        v = getattr(cfg, f.name)
-        if v is None:
-            continue
-        fixed[f.name] = v if hints(TrackConfig)[f.name].tuple_ else v[0]
+        v = getattr(cfg, name)
+        if v is not None:
+            fixed[name] = v if fl.kind.tuple_ else v[0]
     combos = [dict(zip(sweep, vals)) for vals in itertools.product(*sweep.values())] or [{}]
     out = []
     for scen in cfg.scenarios:
@@ -156,16 +180,11 @@ def track_configs(cfg) -> list[TrackConfig]:
                     kw = {**fixed, **combo, "controller": c, "scenario": scen, "seed": seed}
                     if s is not None:
                         kw["strategy"] = s
+                    where = {k: f"--{OPTION_OF.get(k, k).replace('_', '-')}" for k in kw}
                     try:
-                        out.append(TrackConfig(**kw))
+                        out.append(build(TrackConfig, kw, where))
                     except ConfigError as exc:
-                        key = {
-                            "controller": "controllers",
-                            "strategy": "strategies",
-                            "scenario": "scenarios",
-                            "seed": "seeds",
-                        }.get(exc.key or "", exc.key)
-                        raise ConfigError(key, exc.message) from None
+                        raise ConfigError(OPTION_OF.get(exc.key or "", exc.key), exc.message) from None
     return out
 
 
@@ -188,11 +207,9 @@ def run(args) -> int:
         cfg = command_settings(CompareConfig, args)
         runs = track_configs(cfg)
     except ConfigError as exc:  # a value that only a built run refuses
-        from .config import flag
-
-        raise CLIError(f"{flag(exc.key) if exc.key else ''}: {exc.message}".lstrip(": ")) from None
-    engines = {e: check_engine(e) for e in {tc.engine for tc in runs}}
-    runs = [replace(tc, engine=engines[tc.engine]) for tc in runs]
+        raise CLIError(exc.message) from None
+    engines = {e: check_engine(e) for e in {tc.learner.engine for tc in runs}}
+    runs = [tc.with_engine(engines[tc.learner.engine]) for tc in runs]
     out = check_out_dir(Path(cfg.out), "--out")
     keys = tuple(swept(cfg))
     atomic_write_text(out / "config.toml", to_toml(cfg, "auv compare settings (auv compare --config config.toml)"))
@@ -214,7 +231,7 @@ def run(args) -> int:
 
 
 def row_key(tc: TrackConfig, keys) -> tuple[str, ...]:
-    return (tc.controller, tc.strategy if tc.learned else "-", *(f"{k}={getattr(tc, k)}" for k in keys))
+    return (tc.controller, tc.strategy if tc.learned else "-", *(f"{k}={setting(tc, k)}" for k in keys))
 
 
 def table_rows(runs, out, done, keys=()) -> dict[tuple[str, ...], dict[str, dict[str, list[float]]]]:

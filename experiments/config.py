@@ -1,12 +1,16 @@
-"""One settings dataclass per command: its command-line options and its ``--config`` TOML file both
-come from it, so a default, a type, a check and a help text are each written once.
+"""Command settings: one dataclass per command, its command-line options and its ``--config`` TOML file
+both generated from it, so a default, a type, a check and a help text are each written once.
 
-A field is declared with :func:`opt` (default, help, and optionally choices, a check, a metavar).
-:func:`add_options` generates the argparse options (``--rate-weight`` for the field ``rate_weight``;
-a bool defaulting to False becomes a flag, one defaulting to True a ``--no-...`` flag; tuples are comma
-lists); :func:`resolve` builds the dataclass from the defaults, then the ``--config`` file (its keys are
-the option names with ``_`` for ``-``), then the options given on the command line, and validates it.
-Every error is one line that names the option, or the file, line and key, it came from.
+Fields are declared with ``dynamics.settings.opt`` (and checked there, type checks included); a
+field made with ``dynamics.settings.table`` nests a part's own settings dataclass (the learner's, a
+planner's, the filter's). On the command line every field of every table is a flat option
+(``--horizon`` for ``[linear] horizon``; a name two tables share, such as ``horizon``, sets it in
+both); in a TOML file a table's fields go in its table ``[linear]``, the command's own at the top,
+named like the options with ``_`` for ``-`` (a table's key written at the top sets it as its option
+does, in every table that has it, unless the table itself says otherwise). :func:`resolve` builds
+the settings from the defaults, then the file, then the options given, and validates them; every
+error is one line that names the option, or the file, line and key, it came from. :func:`build`
+makes settings from flat names (a sweep's values, a benchmark row's own settings).
 """
 
 from __future__ import annotations
@@ -18,120 +22,32 @@ import re
 import tomllib
 import types
 import typing
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import MISSING, dataclass, field, fields
+from collections.abc import Mapping, Sequence
+from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 from typing import Any
 
-
-class ConfigError(ValueError):
-    """A setting is wrong: ``key`` names the field (None: the file as a whole)."""
-
-    def __init__(self, key: str | None, message: str) -> None:
-        super().__init__(message)
-        self.key = key
-        self.message = message
-
-
-# -- declaring fields ----------------------------------------------------------------------------------
-Check = Callable[[Any], "str | None"]  # returns an error message (without the option's name) or None
-
-
-def opt(
-    default: Any,
-    help: str,
-    *,
-    choices: Sequence[str] | Callable[[], Sequence[str]] | None = None,
-    check: Check | None = None,
-    metavar: str | None = None,
-    cli: bool = True,
-    run: bool = True,
-    sweep: bool = True,
-    planner: bool = False,
-) -> Any:
-    """A settings field. ``choices`` may be a callable (a registry's names, looked up late); ``check``
-    refuses a value with a message; ``cli`` False keeps it out of the command line (the file only);
-    ``run`` False marks a field that does not change a run's numbers (output folder, progress bars,
-    workers): it is left out of the run's identity; ``sweep`` False keeps it out of the lists a sweep
-    command (``auv compare``) can vary; ``planner`` marks a setting of the planner itself (horizon,
-    weights, samples): an oracle is the bound of a row only with the same planner settings."""
-    return field(
-        default=default,
-        metadata={
-            "help": help,
-            "choices": choices,
-            "check": check,
-            "metavar": metavar,
-            "cli": cli,
-            "run": run,
-            "sweep": sweep,
-            "planner": planner,
-        },
-    )
-
-
-def gt(lo: float) -> Check:
-    return lambda v: (
-        None
-        if v is None or (isinstance(v, (int, float)) and math.isfinite(v) and v > lo)
-        else f"must be a finite number > {lo:g} (got {v!r})"
-    )
-
-
-def ge(lo: float) -> Check:
-    return lambda v: (
-        None
-        if v is None or (isinstance(v, (int, float)) and math.isfinite(v) and v >= lo)
-        else f"must be a finite number >= {lo:g} (got {v!r})"
-    )
-
-
-def within(lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> Check:
-    def check(v):
-        if v is None:
-            return None
-        ok = (
-            isinstance(v, (int, float))
-            and math.isfinite(v)
-            and (v > lo if lo_open else v >= lo)
-            and (v < hi if hi_open else v <= hi)
-        )
-        return (
-            None if ok else f"must be in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'} (got {v!r})"
-        )
-
-    return check
-
-
-def each(check: Check) -> Check:
-    """Apply ``check`` to every element of a tuple."""
-
-    def run(v):
-        for x in v or ():
-            msg = check(x)
-            if msg:
-                return msg
-        return None
-
-    return run
-
-
-def nonempty(v) -> str | None:
-    return None if v else "expected at least one value"
-
-
-def choices_of(f: dataclasses.Field) -> tuple[str, ...] | None:
-    c = f.metadata.get("choices")
-    if c is None:
-        return None
-    return tuple(c() if callable(c) else c)
+from dynamics.settings import (  # noqa: F401  (re-exported: the commands declare their fields with these)
+    ConfigError,
+    Seed,
+    bounded,
+    check_fields,
+    choices_of,
+    each,
+    ge,
+    gt,
+    is_table,
+    nonempty,
+    opt,
+    within,
+)
 
 
 # -- types ---------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Kind:
     """A field's type, reduced to what parsing needs: base (int, float, str, bool), whether it is a
-    tuple (``length`` None: any length), and whether None is allowed."""
+    tuple (``length`` None: any length), whether None is allowed."""
 
     base: type
     tuple_: bool = False
@@ -139,7 +55,12 @@ class Kind:
     optional: bool = False
 
 
+def _strip(tp):
+    return typing.get_args(tp)[0] if typing.get_origin(tp) is typing.Annotated else tp
+
+
 def kind_of(tp) -> Kind:
+    tp = _strip(tp)
     optional = False
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
@@ -147,10 +68,10 @@ def kind_of(tp) -> Kind:
         optional = len(args) < len(typing.get_args(tp))
         if len(args) != 1:
             raise TypeError(f"unsupported settings type {tp}")
-        tp = args[0]
+        tp = _strip(args[0])
         origin = typing.get_origin(tp)
     if origin is tuple:
-        targs = typing.get_args(tp)
+        targs = [_strip(a) for a in typing.get_args(tp)]
         if len(targs) == 2 and targs[1] is Ellipsis:
             return Kind(targs[0], True, None, optional)
         if targs and all(a is targs[0] for a in targs):
@@ -161,9 +82,55 @@ def kind_of(tp) -> Kind:
     raise TypeError(f"unsupported settings type {tp}")
 
 
+def _hints(cls) -> dict[str, Any]:
+    return typing.get_type_hints(cls, include_extras=True)
+
+
 def hints(cls) -> dict[str, Kind]:
-    h = typing.get_type_hints(cls)
-    return {f.name: kind_of(h[f.name]) for f in fields(cls)}
+    """The Kind of every plain (not table) field of ``cls``."""
+    h = _hints(cls)
+    return {f.name: kind_of(h[f.name]) for f in fields(cls) if not is_table(f)}
+
+
+def tables(cls) -> dict[str, type]:
+    """The nested settings tables of ``cls``: name -> settings dataclass."""
+    return {f.name: type(f.default_factory()) for f in fields(cls) if is_table(f)}  # type: ignore[operator]
+
+
+@dataclass(frozen=True)
+class Flat:
+    """One flat name of a settings class: where it lives (``tables``: None for a field of the class
+    itself, else the tables that have it), its field (the first's) and kind."""
+
+    name: str
+    tables: tuple[str | None, ...]
+    field: dataclasses.Field
+    kind: Kind
+    default: Any  # the command's default (a table's made by the command's own default factory)
+    hint: Any = None  # the declared type
+
+
+def flat_fields(cls) -> dict[str, Flat]:
+    """Every flat name of ``cls``: its own plain fields and every field of its tables (a name two
+    tables share is one flat name setting both; a table field may not shadow a plain one)."""
+    out: dict[str, Flat] = {}
+    kinds, declared = hints(cls), _hints(cls)
+    for f in fields(cls):
+        if not is_table(f):
+            out[f.name] = Flat(f.name, (None,), f, kinds[f.name], f.default, declared[f.name])
+    for f in fields(cls):
+        if not is_table(f):
+            continue
+        made = f.default_factory()  # type: ignore[operator]
+        tk, th = hints(type(made)), _hints(type(made))
+        for g in fields(made):
+            if g.name in out:
+                if out[g.name].tables == (None,):
+                    raise TypeError(f"{cls.__name__}: [{f.name}].{g.name} shadows the field {g.name}")
+                out[g.name] = dataclasses.replace(out[g.name], tables=(*out[g.name].tables, f.name))
+            else:
+                out[g.name] = Flat(g.name, (f.name,), g, tk[g.name], getattr(made, g.name), th[g.name])
+    return out
 
 
 TYPE_WORD = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
@@ -247,28 +214,15 @@ def from_toml(v, kind: Kind):
     return _scalar_from_toml(v, kind.base)
 
 
-# -- validation ----------------------------------------------------------------------------------------
-def check_fields(obj) -> None:
-    """The per-field checks and choices; raises ConfigError naming the first bad field. Call it from
-    ``__post_init__``, before any check across fields."""
-    for f in fields(obj):
-        v = getattr(obj, f.name)
-        known = choices_of(f)
-        if known is not None and v is not None:
-            values = v if isinstance(v, tuple) else (v,)
-            for x in values:
-                if str(x).lower() not in known:
-                    raise ConfigError(f.name, f"unknown name {x!r} (known: {', '.join(known)})")
-        check = f.metadata.get("check")
-        if check is not None:
-            msg = check(v)
-            if msg:
-                raise ConfigError(f.name, msg)
-
-
 def identity(obj) -> dict:
-    """The fields that determine a run's numbers (``run`` True), as a plain dict."""
-    return {f.name: getattr(obj, f.name) for f in fields(obj) if f.metadata.get("run", True)}
+    """The fields that determine a run's numbers (``run`` True), as a plain dict (tables nested)."""
+    out = {}
+    for f in fields(obj):
+        if not f.metadata.get("run", True):
+            continue
+        v = getattr(obj, f.name)
+        out[f.name] = identity(v) if is_table(f) else v
+    return out
 
 
 # -- the command line --------------------------------------------------------------------------------
@@ -277,46 +231,107 @@ def flag(name: str) -> str:
 
 
 def add_options(parser: argparse.ArgumentParser, cls, skip: Sequence[str] = ()) -> None:
-    """One option per field of ``cls`` (plus ``--config``); values are parsed and checked by
+    """One option per flat name of ``cls`` (plus ``--config``); values are parsed and checked by
     :func:`resolve`, so argparse only collects the text."""
     parser.add_argument(
         "--config",
         default=None,
         metavar="FILE",
-        help="a TOML file of settings (keys: these options with _ for -); options given here override it",
+        help="a TOML file of settings (keys: these options with _ for -; a part's settings in its own table, "
+        "[learner], [linear], [mppi], ...); options given here override it",
     )
-    kinds = hints(cls)
-    for f in fields(cls):
-        if not f.metadata.get("cli", True) or f.name in skip:
+    for name, fl in flat_fields(cls).items():
+        f, k = fl.field, fl.kind
+        if not f.metadata.get("cli", True) or name in skip:
             continue
-        k = kinds[f.name]
         help_ = f.metadata.get("help", "").replace("%", "%%")  # argparse formats help with %
         known = choices_of(f)
         if known:
             help_ += f" ({'|'.join(known)})" if len(", ".join(known)) < 60 else f" (one of {', '.join(known)})"
+        if fl.tables != (None,):
+            help_ += " [" + ", ".join(f"[{t}]" for t in fl.tables) + "]"
         if k.base is bool and not k.tuple_:
-            if f.default is True:
-                parser.add_argument(
-                    "--no-" + f.name.replace("_", "-"),
-                    dest=f.name,
-                    action="store_false",
-                    default=argparse.SUPPRESS,
-                    help=help_,
-                )
-            else:
-                parser.add_argument(
-                    flag(f.name), dest=f.name, action="store_true", default=argparse.SUPPRESS, help=help_
-                )
+            on = fl.default is True
+            parser.add_argument(
+                ("--no-" + name.replace("_", "-")) if on else flag(name),
+                dest=name,
+                action="store_false" if on else "store_true",
+                default=argparse.SUPPRESS,
+                help=help_,
+            )
             continue
-        if f.default is not None and f.default is not MISSING:
-            d = f.default
+        if fl.default is not None and fl.default is not MISSING:
+            d = fl.default
             help_ += f" (default: {','.join(map(str, d)) if isinstance(d, tuple) else d})"
         metavar = f.metadata.get("metavar") or ("LIST" if k.tuple_ else k.base.__name__.upper())
-        parser.add_argument(flag(f.name), dest=f.name, default=argparse.SUPPRESS, metavar=metavar, help=help_)
+        parser.add_argument(flag(name), dest=name, default=argparse.SUPPRESS, metavar=metavar, help=help_)
 
 
-def _key_line(text: str, key: str) -> int | None:
-    m = re.search(rf"^\s*{re.escape(key)}\s*=", text, flags=re.M)
+# -- building settings ---------------------------------------------------------------------------------
+def _make(cls, top: dict, tabs: dict[str, dict], where: dict[tuple[str | None, str], str]):
+    """``cls`` from its own values and each table's; a bad value names where it came from."""
+    built = {}
+    for f in fields(cls):
+        if not is_table(f):
+            continue
+        tname, made = f.name, f.default_factory()  # type: ignore[operator]
+        try:
+            built[tname] = dataclasses.replace(made, **tabs[tname]) if tabs.get(tname) else made
+        except ConfigError as exc:
+            if exc.key is None:
+                raise
+            src = where.get((tname, exc.key), f"[{tname}] {exc.key}")
+            raise ConfigError(exc.key, f"{src}: {exc.message}") from None
+    try:
+        return cls(**top, **built)
+    except ConfigError as exc:
+        if exc.key is None:
+            raise
+        src = where.get((None, exc.key), flag(exc.key))
+        raise ConfigError(exc.key, f"{src}: {exc.message}") from None
+
+
+def build(cls, flat: Mapping[str, Any], where: Mapping[str, str] | None = None, base=None):
+    """``cls`` from values by flat name (every table that has a name gets it), over ``base`` (an
+    instance whose values the others keep; default: the defaults). ``where`` names each value's
+    source in errors (default: its option)."""
+    names = flat_fields(cls)
+    top: dict = {}
+    tabs: dict[str, dict] = {}
+    if base is not None:
+        for f in fields(cls):
+            if is_table(f):
+                tabs[f.name] = {g.name: getattr(getattr(base, f.name), g.name) for g in fields(getattr(base, f.name))}
+            else:
+                top[f.name] = getattr(base, f.name)
+    srcs: dict[tuple[str | None, str], str] = {}
+    for name, v in flat.items():
+        if name not in names:
+            raise ConfigError(name, f"{flag(name)}: not a setting of {cls.__name__}")
+        for t in names[name].tables:
+            (top if t is None else tabs.setdefault(t, {}))[name] = v
+            srcs[(t, name)] = (where or {}).get(name, flag(name))
+    return _make(cls, top, tabs, srcs)
+
+
+def flat_get(obj, name: str, prefer: str | None = None):
+    """The value of a flat name: a field of ``obj`` itself, else of table ``prefer`` if it has it, else
+    of the first table that does."""
+    fl = flat_fields(type(obj))[name]
+    if fl.tables == (None,):
+        return getattr(obj, name)
+    t = prefer if prefer in fl.tables else fl.tables[0]
+    return getattr(getattr(obj, str(t)), name)
+
+
+def _key_line(text: str, key: str, table: str | None = None) -> int | None:
+    start = 0
+    if table is not None:
+        m = re.search(rf"^\s*\[\s*{re.escape(table)}\s*\]", text, flags=re.M)
+        if not m:
+            return None
+        start = m.end()
+    m = re.compile(rf"^\s*{re.escape(key)}\s*=", flags=re.M).search(text, start)
     return text.count("\n", 0, m.start()) + 1 if m else None
 
 
@@ -341,40 +356,63 @@ def resolve(
     given = dict(vars(args) if isinstance(args, argparse.Namespace) else (args or {}))
     config = config if config is not None else given.pop("config", None)
     given.pop("config", None)
-    kinds = hints(cls)
-    names = [f.name for f in fields(cls) if f.name not in exclude]
-    values: dict[str, Any] = {}
-    where: dict[str, str] = {}
+    names = {n: fl for n, fl in flat_fields(cls).items() if n not in exclude}
+    own = {n for n, fl in names.items() if fl.tables == (None,)}
+    tabs = tables(cls)
+    top: dict = {}
+    tab_values: dict[str, dict] = {t: {} for t in tabs}
+    where: dict[tuple[str | None, str], str] = {}
     if config:
         doc, text = read_toml(config)
         for key, v in doc.items():
+            name = key.replace("-", "_")
+            if name in tabs and isinstance(v, dict):
+                known = hints(tabs[name])
+                for k2, v2 in v.items():
+                    n2 = k2.replace("-", "_")
+                    line = _key_line(text, k2, key)
+                    at = f"{config}:{line}: [{key}] key {k2!r}" if line else f"{config}: [{key}] key {k2!r}"
+                    if n2 not in known:
+                        raise ConfigError(None, f"{at}: unknown key (known: {', '.join(known)})")
+                    try:
+                        tab_values[name][n2] = from_toml(v2, known[n2])
+                    except ValueError as exc:
+                        raise ConfigError(None, f"{at}: {exc}") from None
+                    where[(name, n2)] = at
+                continue
+            if isinstance(v, dict):  # a table of no part's
+                m = re.search(rf"^\s*\[\s*{re.escape(key)}\s*\]", text, flags=re.M)
+                line = text.count("\n", 0, m.start()) + 1 if m else None
+                at = f"{config}:{line}: table [{key}]" if line else f"{config}: table [{key}]"
+                raise ConfigError(None, f"{at}: unknown table (known: {', '.join(f'[{t}]' for t in tabs)})")
             line = _key_line(text, key)
             at = f"{config}:{line}: key {key!r}" if line else f"{config}: key {key!r}"
-            name = key.replace("-", "_")
             if name not in names:
-                raise ConfigError(None, f"{at}: unknown key (known: {', '.join(names)})")
+                listed = ", ".join([*sorted(own), *(f"[{t}]" for t in tabs)])
+                raise ConfigError(None, f"{at}: unknown key (known: {listed}, or any table's key)")
             try:
-                values[name] = from_toml(v, kinds[name])
+                value = from_toml(v, names[name].kind)
             except ValueError as exc:
                 raise ConfigError(None, f"{at}: {exc}") from None
-            where[name] = at
+            for t in names[name].tables:  # a table's key at the top: every table that has it, as its option
+                if t is None:
+                    top[name] = value
+                elif name not in tab_values[t]:  # a key in the table itself wins
+                    tab_values[t][name] = value
+                where.setdefault((t, name), at)
     for name, v in given.items():
         if name not in names:
             continue
-        if isinstance(v, str) and not (kinds[name].base is str and not kinds[name].tuple_):
+        fl = names[name]
+        if isinstance(v, str) and not (fl.kind.base is str and not fl.kind.tuple_):
             try:
-                v = from_text(v, kinds[name])
+                v = from_text(v, fl.kind)
             except ValueError as exc:
                 raise ConfigError(None, f"{flag(name)}: {exc}") from None
-        values[name] = v
-        where[name] = flag(name)
-    try:
-        return cls(**values)
-    except ConfigError as exc:
-        if exc.key is None:
-            raise
-        src = where.get(exc.key, flag(exc.key))
-        raise ConfigError(exc.key, f"{src}: {exc.message}") from None
+        for t in fl.tables:
+            (top if t is None else tab_values[t])[name] = v
+            where[(t, name)] = flag(name)
+    return _make(cls, top, tab_values, where)
 
 
 # -- writing a resolved config -----------------------------------------------------------------------------
@@ -390,14 +428,24 @@ def _toml_value(v) -> str:
     raise TypeError(f"cannot write {v!r} as TOML")
 
 
-def to_toml(obj, header: str = "") -> str:
-    """The settings as a TOML file that ``--config`` reads back (None values are left out: defaults)."""
-    lines = [f"# {h}" for h in header.splitlines()] if header else []
+def _toml_lines(obj) -> list[str]:
+    lines = []
     for f in fields(obj):
         v = getattr(obj, f.name)
-        if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        if is_table(f) or v is None or (isinstance(v, float) and not math.isfinite(v)):
             continue
         lines.append(f"{f.name} = {_toml_value(v)}")
+    return lines
+
+
+def to_toml(obj, header: str = "") -> str:
+    """The settings as a TOML file that ``--config`` reads back (None values are left out: defaults);
+    each table's settings in its own table."""
+    lines = [f"# {h}" for h in header.splitlines()] if header else []
+    lines += _toml_lines(obj)
+    for f in fields(obj):
+        if is_table(f):
+            lines += ["", f"[{f.name}]", *_toml_lines(getattr(obj, f.name))]
     return "\n".join(lines) + "\n"
 
 

@@ -17,21 +17,20 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from dynamics.learned.buffers import online_strategies
-from dynamics.learned.models import base_models
-from dynamics.learned.online import build_learner
+from dynamics.learned.online import LearnerSettings, build_learner
 from dynamics.learned.targets import MeasuredLearning
 from dynamics.plant import scenarios
 from dynamics.plant.equations import Plant
 from dynamics.plant.params import PlantParams
 from dynamics.plant.sensors import Sensors
-from estimation.estimators import ESTIMATORS, EstimatorContext, make_estimator
+from dynamics.settings import lower, table
+from estimation.estimators import ESTIMATORS, EstimatorContext, UKFSettings, make_estimator
 from estimation.metrics import consistency, nees
 from estimation.runner import Record, run_filters
 
-from .config import ConfigError, check_fields, each, ge, gt, opt
+from .config import ConfigError, Seed, check_fields, ge, gt, opt
 
-SCHEMA = 2  # of a seed's summary.json; a summary of another schema is not reused
+SCHEMA = 3  # of a seed's summary.json; a summary of another schema is not reused (3: the learner's and filters' tables)
 SOURCES = ("sim", "dagon")
 MODES = ("online", "pretrained", "physics")
 
@@ -67,8 +66,6 @@ class EstimateConfig:
         "estimators side by side",
         choices=ESTIMATORS.names,
     )
-    strategy: str = opt("reservoir", "buffer strategy of the online-learned model", choices=online_strategies)
-    uq: str = opt("ensemble", "uncertainty model (of the residual, with --model physics)", choices=base_models)
     model: str = opt(
         "online",
         "online: learned along the record from random weights; physics: the calibrated plant plus a residual "
@@ -82,27 +79,19 @@ class EstimateConfig:
     )
     duration: float | None = opt(None, "seconds (default: sim 600, dagon the whole log)", check=gt(0))
     calibration: float = opt(600.0, "seconds of the calibration record (the Q grid and the dropout scale)", check=gt(0))
-    q_mode: str = opt(
-        "estimate",
-        "learned Q from the std at the estimate, or the spread through the sigma points",
-        choices=("estimate", "sigma"),
-    )
-    ut_mean: bool = opt(
-        False, "the UKF's predicted mean as the weighted mean of the images (default: the central image)"
-    )
-    seed: tuple[int, ...] = opt((0,), "one seed or a comma list", check=each(ge(0)))
+    seed: tuple[Seed, ...] = opt((0,), "one seed or a comma list")
     data: str | None = opt(None, "the real log (default: $AUV_DAGON_CSV)", metavar="CSV")
     params: str | None = opt(None, "plant parameter file (default: the calibrated Dagon set)", metavar="FILE")
-    buffer: int = opt(100, "rehearsal buffer size", check=ge(2), cli=False)
-    max_epochs: int = opt(20, "cap on epochs per retrain", check=ge(1), cli=False)
     warmup: float = opt(30.0, "seconds left out of the metrics", check=ge(0), cli=False)
+    learner: LearnerSettings = table(lambda: LearnerSettings(strategy="reservoir"), "the online learner")
+    # the central image by default here (auv track's filter: the weighted mean)
+    ukf: UKFSettings = table(lambda: UKFSettings(ut_mean=False), "the filters")
     out: str = opt("runs/estimate", "output folder", run=False)
     force: bool = opt(False, "redo finished seeds", run=False)
     no_progress: bool = opt(False, "no progress bars", run=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "estimator", tuple(e.lower() for e in self.estimator))
-        object.__setattr__(self, "strategy", self.strategy.lower())
+        lower(self, "estimator", "source", "model")
         check_fields(self)
         if not self.estimator:
             raise ConfigError("estimator", "expected at least one estimator")
@@ -145,29 +134,21 @@ class EstimateConfig:
         """The DVL dropout windows ((start, length), ...); None: the default three."""
         return self._dropouts  # type: ignore[attr-defined]
 
-    @property
-    def central_mean(self) -> bool:
-        return not self.ut_mean
-
     def run_config(self, seed: int) -> RunConfig:
         return RunConfig(
             source=self.source,
             scenario=self.scenario,
             estimators=self.estimator,
-            strategy=self.strategy,
-            uq=self.uq,
             model=self.model,
             dvl_dropouts=self.dvl_dropouts,
             duration=self.duration,
             seed=seed,
             data=self.data,
             params=self.params,
-            buffer=self.buffer,
-            max_epochs=self.max_epochs,
             calibration=self.calibration,
-            q_mode=self.q_mode,
-            central_mean=self.central_mean,
             warmup=self.warmup,
+            learner=self.learner,
+            ukf=self.ukf,
         )
 
 
@@ -178,20 +159,16 @@ class RunConfig:
     source: str
     scenario: str
     estimators: tuple[str, ...]
-    strategy: str
-    uq: str
     model: str
     dvl_dropouts: tuple[tuple[float, float], ...] | None
     duration: float | None
     seed: int
     data: str | None
     params: str | None
-    buffer: int
-    max_epochs: int
     calibration: float
-    q_mode: str
-    central_mean: bool
     warmup: float
+    learner: LearnerSettings
+    ukf: UKFSettings
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -259,19 +236,19 @@ def make_stream(cfg: RunConfig, seed: int) -> MeasuredLearning:
     # no anchor, with the physics prior too: in the filter the residual's own spread is the process noise, and
     # an anchored residual (the closed loop's default) covered the truth in the log's DVL dropouts on 86-89%
     # of the steps instead of 97-98% (docs/estimation.md)
-    learner = build_learner(cfg.uq, cfg.strategy, cfg.buffer, seed, cfg.max_epochs, prior, cfg.data, train_rows)
+    learner = build_learner(cfg.learner, seed, prior, cfg.data, train_rows)
     return MeasuredLearning(learner, PlantParams.load(cfg.params).dt, warm=not learner.fitted)
 
 
 def filter_context(cfg: RunConfig, plant: Plant, model, name: str, g=None, c=None) -> EstimatorContext:
     """The context of estimator ``name``: g [3] its fixed Q (the floor for ``ukf-learned-q``), c [3]
     the learned filter's dropout scale; None keeps the defaults."""
-    kw: dict = {"q_mode": cfg.q_mode, "central_mean": cfg.central_mean}
+    kw: dict = {}
     if g is not None:
         kw["floor_g" if name == "ukf-learned-q" else "g"] = g
     if c is not None and name == "ukf-learned-q":
         kw["dropout_inflation"] = c
-    return EstimatorContext(dt=plant.dt, R=scenarios.load(cfg.scenario).sensors.R, model=model, plant=plant, **kw)
+    return cfg.ukf.context(plant.dt, scenarios.load(cfg.scenario).sensors.R, model, plant, **kw)
 
 
 def run_estimate(cfg: RunConfig, progress: Callable[[int, int], None] | None = None) -> tuple[dict, dict]:

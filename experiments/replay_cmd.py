@@ -17,7 +17,7 @@ from dynamics.learned.presets import default_params, model_preset
 
 from . import tables
 from .cli import CLIError, check_engine, check_out_dir, command_settings
-from .config import ConfigError, add_options, check_fields, each, ge, gt, opt, to_toml, within
+from .config import ConfigError, Seed, add_options, check_fields, each, ge, gt, opt, to_toml, within
 from .paper import PAPER_STRATEGIES, STRATEGY_ORDER
 from .plots import replay_figures
 from .replay import OfflineConfig, RunSpec, file_sha256, run_dir, run_sweep
@@ -46,7 +46,7 @@ class ReplayConfig:
     adaptive_drop: str = opt(
         "random", "which stored point adaptive-threshold drops", choices=("random", "least-uncertain")
     )
-    seeds: tuple[int, ...] = opt((0,), "comma-separated seeds, e.g. 0,1,2")
+    seeds: tuple[Seed, ...] = opt((0,), "comma-separated seeds, e.g. 0,1,2")
     limit: int | None = opt(None, "stream only the first N points (default: all)", check=ge(1))
     split: str = opt("subsampled_sequential", "train/val/test split", choices=("subsampled_sequential", "sequential"))
     eval_split: str = opt(

@@ -13,7 +13,8 @@ from dynamics.plant.params import PlantParams
 from dynamics.plant.simulate import INPUTS, make_inputs, simulate
 
 from .cli import CLIError, check_out_file, command_settings
-from .config import add_options, check_fields, gt, opt
+from .closed_loop import Duration
+from .config import Seed, add_options, check_fields, opt
 
 
 @dataclass(frozen=True)
@@ -25,8 +26,8 @@ class SimulateConfig:
     )
     params: str | None = opt(None, "plant parameter file (default: the calibrated Dagon set)", metavar="FILE")
     inputs: str = opt("sinusoid", f"{'|'.join(INPUTS.names())} or a CSV with th1,th2,th3")
-    duration: float = opt(600.0, "seconds", check=gt(0))
-    seed: int = opt(0, "seed of the inputs, the sensors and the process noise")
+    duration: Duration = opt(600.0, "seconds")
+    seed: Seed = opt(0, "seed of the inputs, the sensors and the process noise")
     out: str = opt("log.csv", "the log file to write", run=False)
 
     def __post_init__(self) -> None:

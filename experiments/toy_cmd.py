@@ -15,7 +15,7 @@ from dynamics.learned.models import MODELS, ModelConfig, make_model
 from dynamics.learned.online import OnlineLearner
 
 from .cli import check_out_dir, command_settings
-from .config import ConfigError, add_options, check_fields, ge, opt, within
+from .config import ConfigError, Seed, add_options, check_fields, ge, opt, within
 from .paper import STRATEGY_ORDER
 
 
@@ -111,7 +111,7 @@ class ToyConfig:
     accept_prob: float = opt(0.3, "p of riro", check=within(0, 1, lo_open=True))
     quantile: float = opt(0.8, "q of adaptive-threshold", check=within(0, 1, hi_open=True))
     frames: int = opt(40, "frames per GIF", check=ge(1))
-    seed: int = opt(0, "seed")
+    seed: Seed = opt(0, "seed")
     out: str = opt("runs/toy", "output folder", run=False)
 
     def __post_init__(self) -> None:

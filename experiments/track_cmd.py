@@ -7,7 +7,6 @@ prints a summary table.
 from __future__ import annotations
 
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 from dynamics.io import atomic_write_csv, atomic_write_json, atomic_write_text
@@ -33,7 +32,7 @@ def run(args) -> int:
 
     torch.set_num_threads(1)
     cfg = command_settings(TrackConfig, args)
-    cfg = replace(cfg, engine=check_engine(cfg.engine))
+    cfg = cfg.with_engine(check_engine(cfg.learner.engine))
     out = check_out_dir(Path(cfg.out), "--out")
     bar = None
 
@@ -75,14 +74,22 @@ def write_outputs(out: Path, cols: dict, summary: dict, cfg: TrackConfig | None 
     atomic_write_json(out / "summary.json", summary)  # last: its presence marks the run done
 
 
+def vehicle(config: dict) -> str:
+    """The simulated vehicle a run's config names: the calibrated Dagon, a shipped variant or a file."""
+    p = config.get("params")
+    return "the calibrated Dagon" if p is None else f"{Path(p).stem if p.endswith('.toml') else p} (--params)"
+
+
 def print_summary(s: dict) -> None:
     c = s["config"]
     from mpc.base import CONTROLLERS
 
     learned = CONTROLLERS.get(c["controller"]).model == "learned"
+    lrn = c["learner"]
     print(
-        f"\n{c['controller']} on {c['scenario']}, reference {c['reference']}, {c['duration']:g} s, seed {c['seed']}"
-        + (f", prior {c['prior']}, strategy {c['strategy']} ({c['uq']})" if learned else "")
+        f"\n{c['controller']} on {vehicle(c)}, scenario {c['scenario']}, reference {c['reference']}, "
+        f"{c['duration']:g} s, seed {c['seed']}"
+        + (f", prior {c['prior']}, strategy {lrn['strategy']} ({lrn['uq']}, {lrn['engine']} engine)" if learned else "")
     )
     rows = [
         ("RMSE u [m/s]", s["rmse_u"]),

@@ -1,5 +1,6 @@
 """The figure of one ``auv track`` run: reference vs actual per axis with the model's uncertainty band,
-thrust, stored points and solve time."""
+thrust, the points stored so far and the solve time (on a log axis: the first solve, which builds
+the QP, takes a second or more)."""
 
 from __future__ import annotations
 
@@ -25,21 +26,28 @@ def track_figure(cols: dict, path: Path, summary: dict) -> None:
         ax.set_ylabel(f"{a} [{unit}]")
     axes[0].legend(loc="upper right", fontsize=8)
     c = summary["config"]
+    from .track_cmd import vehicle
+
+    learned = f" / {c['learner']['strategy']}" if "learner" in c and summary.get("retrains") else ""
     axes[0].set_title(
-        f"{c['controller']} / {c['strategy']} on {c['scenario']}: RMSE total {summary['rmse_total']:.4f} "
-        f"(after {c['warmup']:g} s)"
+        f"{c['controller']}{learned} on {vehicle(c)}, scenario {c['scenario']}, reference {c['reference']}: "
+        f"RMSE total {summary['rmse_total']:.4f} (after {c['warmup']:g} s)",
+        fontsize=10,
     )
     for j in range(3):
         axes[3].plot(t, cols[f"n{j + 1}"], lw=0.8, label=f"n{j + 1}")
     axes[3].set_ylabel("command")
     axes[3].legend(loc="upper right", fontsize=8)
     stored = np.asarray(cols["stored"], dtype=float) == 1
-    axes[4].plot(t, cols["solve_ms"], lw=0.6, color="C2", label="solve time [ms]")
-    axes[4].set_ylabel("solve [ms]")
+    solve = np.asarray(cols["solve_ms"], dtype=float)
+    axes[4].plot(t, np.where(solve > 0, solve, np.nan), lw=0.6, color="C2", label="solve time [ms]")
+    axes[4].set_yscale("log")
+    axes[4].set_ylabel("solve [ms, log]")
     if stored.any():
         ax2 = axes[4].twinx()
-        ax2.plot(t, np.cumsum(stored), color="C3", lw=1, label="stored points")
-        ax2.set_ylabel("stored points")
+        buffer = c.get("learner", {}).get("buffer")
+        ax2.plot(t, np.cumsum(stored), color="C3", lw=1)
+        ax2.set_ylabel("points stored, total" + (f"\n(the buffer keeps {buffer})" if buffer else ""), color="C3")
     if summary.get("fault_time") is not None:
         for ax in axes:
             ax.axvline(summary["fault_time"], color="r", lw=0.8, alpha=0.6)

@@ -39,7 +39,7 @@ from dynamics.learned.engine import ENGINES
 from dynamics.learned.models import MODELS
 
 from .cli import CLIError, check_engine, check_out_dir, command_settings
-from .config import add_options, check_fields, ge, gt, opt, to_toml
+from .config import Seed, add_options, check_fields, ge, gt, opt, to_toml
 from .executors import make_pool
 from .replay import run_sweep
 from .replay_cmd import ReplayConfig, build_specs
@@ -64,8 +64,8 @@ class TuneConfig:
     uq: str = opt("ensemble", "uncertainty model", choices=MODELS.names)
     trials: int = opt(60, "trials in the study in all (a rerun adds only the missing ones)", check=ge(1))
     sampler: str = opt("random", "random (the paper's search) or tpe", choices=("random", "tpe"))
-    seed: int = opt(0, "seed of the sampler (each trial's draw is seeded by it and the trial's number)")
-    seeds: tuple[int, ...] = opt((0,), "replay seeds per trial (the objective is their mean)")
+    seed: Seed = opt(0, "seed of the sampler (each trial's draw is seeded by it and the trial's number)")
+    seeds: tuple[Seed, ...] = opt((0,), "replay seeds per trial (the objective is their mean)")
     storage: str | None = opt(
         None,
         "Optuna storage: a database URL (default sqlite:///DIR/study.db) or journal:PATH (a journal "

@@ -7,7 +7,8 @@ command thruster speeds within the limits.
 What a controller is, is declared once on its registered class (``ControllerFacts``): which model it
 plans on (``model``: the online-learned one, the simulator's truth, the calibrated nominal plant, or
 none: a baseline built from the nominal plant), which planner it runs (an oracle's is the planner it is
-the bound of), and its default error scales and rate weight. ``mpc.build`` reads them.
+the bound of), and its settings (``Settings``, a dataclass whose defaults are the controller's, and the
+TOML table they go in). ``mpc.build`` reads them.
 """
 
 from __future__ import annotations
@@ -18,11 +19,39 @@ from typing import Any, ClassVar, Literal, Protocol
 import numpy as np
 
 from dynamics.registry import Registry
+from dynamics.settings import bounded, each, opt, within
 
 ModelKind = Literal["learned", "truth", "nominal"]
 # the error scales of u [m/s], v [m/s], r [rad/s] in the tracking cost (weight 1 / scale^2) unless a
-# controller declares its own
+# controller's settings say otherwise
 DEFAULT_ERROR_SCALE: tuple[float, float, float] = (0.02, 0.02, 0.05)
+
+# A planner's horizon: at most 200 steps (50 s ahead at the Dagon's 0.25 s, ten times its slowest time
+# constant). The linearised QP costs about 0.5 ms a step of horizon (0.1 s a solve at 200) and its
+# symbolic build grows alike; the sampling planner's memory is samples x horizon x members.
+MAX_HORIZON = 200
+Horizon = bounded(int, 1, MAX_HORIZON, why="steps ahead")
+
+
+def horizon_opt(default: int = 20):
+    return opt(default, "MPC horizon H (steps)")
+
+
+def _three_scales(v) -> str | None:
+    if v is None:
+        return None
+    if len(v) != 3:
+        return f"expected three values (u, v, r), got {len(v)}"
+    return each(within(1e-6, 1e6))(v)
+
+
+def error_scale_opt(default: tuple[float, float, float], help_: str):
+    return opt(
+        default,
+        f"error scales of u, v, r in the tracking cost, weight 1/scale^2 ({help_})",
+        metavar="U,V,R",
+        check=_three_scales,
+    )
 
 
 @dataclass
@@ -65,8 +94,8 @@ class ControllerFacts:
 
     model: ClassVar[ModelKind | None] = None  # what it plans on; None: a baseline on the nominal plant
     planner: ClassVar[str] = ""  # the planner it runs (for an oracle: the learned planner it bounds)
-    default_error_scale: ClassVar[tuple[float, float, float]] = DEFAULT_ERROR_SCALE
-    default_rate_weight: ClassVar[float] = 0.5  # weight of the command's rate of change
+    Settings: ClassVar[type | None] = None  # its settings dataclass (None: it has none)
+    table: ClassVar[str | None] = None  # the TOML table of auv track they go in (shared by a planner's oracle)
     # what a planner exposes to the loop (None for a controller without): the shifted previous plan
     # [H, 3], the loop's fallback; the offset-free disturbance [3], shared with the filter
     plan: Any = None
@@ -90,8 +119,8 @@ class Controller(Protocol):
 
     model: ClassVar[ModelKind | None]
     planner: ClassVar[str]
-    default_error_scale: ClassVar[tuple[float, float, float]]
-    default_rate_weight: ClassVar[float]
+    Settings: ClassVar[type | None]
+    table: ClassVar[str | None]
 
     def reset(self) -> None: ...
 

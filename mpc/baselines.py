@@ -7,12 +7,26 @@ inverse thrust maps, so they share the plant's thruster limits with every other 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from dynamics.plant.equations import Plant
+from dynamics.settings import check_fields, ge, gt, opt
 
 from .base import CONTROLLERS, ControlInfo, ControllerFacts, Limits, Weights
+
+
+@dataclass(frozen=True)
+class PIDSettings:
+    """PID's gains (table ``[pid]``)."""
+
+    # 1 rad/s: the lowest mean RMSE of a sweep on the benchmark's tune split (docs/benchmark.md)
+    pid_omega: float = opt(1.0, "PID: natural frequency of the critically damped PI loops [rad/s]", check=gt(0))
+    pid_kd: float = opt(0.0, "PID: derivative gain, per unit of inertia", check=ge(0))
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 def allocate(plant: Plant, tau: np.ndarray) -> np.ndarray:
@@ -28,11 +42,12 @@ class PID(ControllerFacts):
     kp = 2 omega m - d, ki = omega^2 m. The integrator stops while the command saturates."""
 
     planner = "pid"
+    Settings = PIDSettings
+    table = "pid"
 
-    default_omega = 1.0  # rad/s: the lowest mean RMSE of a sweep on the benchmark's tune split (docs/benchmark.md)
-    default_kd = 0.0
-
-    def __init__(self, plant: Plant, limits: Limits, omega: float = default_omega, kd: float = default_kd) -> None:
+    def __init__(self, plant: Plant, limits: Limits, settings: PIDSettings | None = None) -> None:
+        s = settings or PIDSettings()
+        omega, kd = s.pid_omega, s.pid_kd
         self.plant, self.limits, self.dt = plant, limits, plant.dt
         m = np.diag(plant.params.M)
         d = plant.params.d_lin

@@ -15,12 +15,15 @@ around the new plan and solves again.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
 import torch
 
-from .base import CONTROLLERS, ControlInfo, ControllerFacts, Limits, ModelKind, Weights
+from dynamics.settings import check_fields, ge, opt, within
+
+from .base import CONTROLLERS, ControlInfo, ControllerFacts, Horizon, Limits, ModelKind, Weights, error_scale_opt
 from .disturbance import OffsetFree
 from .predictors import jacobians, rollout  # noqa: F401  (jacobians: the learned linearisation)
 
@@ -31,33 +34,58 @@ class SolverFailure(RuntimeError):
     """The QP solver did not return a solution."""
 
 
+@dataclass(frozen=True)
+class LinearSettings:
+    """The linearised QP's settings (table ``[linear]``; its oracle and nominal rows use them too)."""
+
+    horizon: Horizon = opt(20, "MPC horizon H (steps)")
+    # the QP wants a large rate weight (smooth commands: 0.0098 against 0.0226 RMSE at 0.5 on survey),
+    # chosen on the benchmark's tune split (docs/benchmark.md)
+    rate_weight: float = opt(20.0, "weight of the command's rate of change in the cost", check=ge(0))
+    # u, v, r errors weighed alike, as the score does (RMSE pools them; 3 seeds on survey: oracle-linear
+    # 0.0038 against 0.0048 with 0.05 on r)
+    error_scale: tuple[float, float, float] = error_scale_opt((0.02, 0.02, 0.02), "QP: 0.02,0.02,0.02")
+    relinearise: int = opt(1, "QP solves per step, each linearised about the last one's plan", check=ge(1), cli=False)
+    solver: str = opt("osqp", "the QP solver", choices=("osqp", "qpoases"), cli=False)
+    offset_free: float = opt(
+        0.05, "gain of the offset-free disturbance estimate (0: off)", check=within(0, 1), cli=False
+    )
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "error_scale", tuple(float(s) for s in self.error_scale))
+        check_fields(self)
+
+    def weights(self, beta: float = 1.0) -> Weights:
+        return Weights.from_scales(self.error_scale, rd=self.rate_weight, beta=beta)
+
+
 @CONTROLLERS.register("linear")
 class LinearMPC(ControllerFacts):
     model: ClassVar[ModelKind | None] = "learned"
     planner = "linear"
-    # the QP weighs u, v, r errors alike, as the score does (RMSE pools them; 3 seeds on survey:
-    # oracle-linear 0.0038 against 0.0048 with 0.05 on r); and it wants a large rate weight (smooth
-    # commands: 0.0098 against 0.0226 RMSE at 0.5 on survey)
-    default_error_scale = (0.02, 0.02, 0.02)
-    default_rate_weight = 20.0  # chosen on the benchmark's tune split (docs/benchmark.md)
+    Settings = LinearSettings
+    table = "linear"
 
     def __init__(
         self,
         predictor,
         limits: Limits,
-        horizon: int = 20,
-        weights: Weights = Weights(),
+        settings: LinearSettings | None = None,
+        weights: Weights | None = None,
         seed: int = 0,
-        solver: str = "osqp",
-        iterations: int = 1,
-        offset_free: float = 0.05,
     ) -> None:
+        """``weights`` (default: from the settings' error scales and rate weight) override the cost;
+        ``seed`` is taken for the planners' common signature (the QP draws nothing)."""
         import casadi as ca
 
-        self.predictor, self.limits, self.H = predictor, limits, int(horizon)
-        self.weights, self.iterations = weights, int(iterations)
+        s = settings or LinearSettings()
+        self.settings = s
+        weights = s.weights() if weights is None else weights
+        solver = s.solver
+        self.predictor, self.limits, self.H = predictor, limits, int(s.horizon)
+        self.weights, self.iterations = weights, int(s.relinearise)
         self.dt = float(predictor.dt)
-        self.disturbance = OffsetFree(offset_free, self.dt)
+        self.disturbance = OffsetFree(s.offset_free, self.dt)
         self.scale = np.maximum(np.abs(limits.n_min), np.abs(limits.n_max))
         H = self.H
         nx = self.nx = int(predictor.nx)  # 3: (u, v, r); a plant model adds the thruster speeds (their lag)

@@ -14,91 +14,125 @@ The averaged plan stays feasible: the box and rate constraints are convex.
 
 from __future__ import annotations
 
-import math
 import time
+from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import numpy as np
 import torch
 
-from .base import CONTROLLERS, DEFAULT_ERROR_SCALE, ControlInfo, ControllerFacts, Limits, ModelKind, Weights
+from dynamics.settings import check_fields, ge, gt, opt, within
+
+from .base import (
+    CONTROLLERS,
+    DEFAULT_ERROR_SCALE,
+    ControlInfo,
+    ControllerFacts,
+    Horizon,
+    Limits,
+    ModelKind,
+    Weights,
+    error_scale_opt,
+)
 from .disturbance import OffsetFree
 from .predictors import rollout
+
+# samples at most: K x H x members x 3 floats of rollout (157 MB at 65,536 x 20 x 10)
+MAX_SAMPLES = 65_536
+
+
+@dataclass(frozen=True)
+class SamplingSettings:
+    """What every sampling planner takes (MPPI's table ``[mppi]``, CEM's ``[cem]``; their oracle and
+    nominal rows use them too)."""
+
+    horizon: Horizon = opt(20, "MPC horizon H (steps)")
+    samples: int = opt(
+        256, "MPPI/CEM samples K", check=within(2, MAX_SAMPLES, why="memory: K x horizon x members", integer=True)
+    )
+    beta: float = opt(1.0, "weight of the predicted uncertainty in the sampling MPC's cost", check=ge(0))
+    # a small rate weight: the uncorrelated sampling noise would pay a large one on every sample
+    rate_weight: float = opt(0.5, "weight of the command's rate of change in the cost", check=ge(0))
+    # sampling loses with a heavy yaw weight (0.0437 against 0.0243 RMSE for the default track with
+    # 0.02 on r), so it keeps a looser yaw-rate scale
+    error_scale: tuple[float, float, float] = error_scale_opt(DEFAULT_ERROR_SCALE, "sampling: 0.02,0.02,0.05")
+    sigma: float = opt(0.3, "sampling MPC: std of the sampling noise, per unit of each thruster's range", check=gt(0))
+    propagation: str = opt("all", "sampling MPC: every member per sample, or one (TS1)", choices=("all", "ts1"))
+    noise_beta: float = opt(
+        0.0,
+        "sampling MPC: colour of the sampling noise along the horizon, spectrum 1/f^beta (0: white; 2: smooth "
+        "sequences, as iCEM)",
+        check=ge(0),
+    )
+    qp_seed: bool = opt(
+        True,
+        "sampling MPC: sample around the linear MPC's plan on the same model (the shifted previous plan kept "
+        "among the samples)",
+    )
+    offset_free: float = opt(
+        0.05, "gain of the offset-free disturbance estimate (0: off)", check=within(0, 1), cli=False
+    )
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "error_scale", tuple(float(s) for s in self.error_scale))
+        object.__setattr__(self, "propagation", self.propagation.lower())
+        check_fields(self)
+
+    def weights(self) -> Weights:
+        return Weights.from_scales(self.error_scale, rd=self.rate_weight, beta=self.beta)
+
+
+@dataclass(frozen=True)
+class MPPISettings(SamplingSettings):
+    temperature: float = opt(1.0, "MPPI: the softmax temperature lambda, in cost units", check=gt(0))
+    iterations: int = opt(1, "sampling MPC: refinement rounds within the step's K samples (MPPI 1, CEM 4)", check=ge(1))
+    decay: float = opt(0.5, "MPPI: the sampling std's shrink per round", check=within(0, 1, lo_open=True), cli=False)
+
+
+@dataclass(frozen=True)
+class CEMSettings(SamplingSettings):
+    iterations: int = opt(4, "sampling MPC: refinement rounds within the step's K samples (MPPI 1, CEM 4)", check=ge(1))
+    elite: float = opt(0.1, "CEM: the share of samples refitted to", check=within(0, 1, lo_open=True), cli=False)
 
 
 class SamplingMPC(ControllerFacts):
     model: ClassVar[ModelKind | None] = "learned"
-    # sampling loses with a heavy yaw weight (0.0437 against 0.0243 RMSE for the default track with
-    # 0.02 on r), so it keeps a looser yaw-rate scale; and a small rate weight, as its uncorrelated
-    # sampling noise would pay a large one on every sample
-    default_error_scale = DEFAULT_ERROR_SCALE
-    default_rate_weight = 0.5
 
-    @classmethod
-    def default(cls, name: str):
-        """The default of constructor argument ``name``, as this class (or the first base that takes
-        it) declares it: the one place a planner's defaults are written, which ``auv track``'s options
-        read."""
-        import inspect
-
-        for c in cls.__mro__:
-            init = vars(c).get("__init__")
-            p = inspect.signature(init).parameters.get(name) if init is not None else None
-            if p is not None and p.default is not inspect.Parameter.empty:
-                return p.default
-        raise KeyError(f"{cls.__name__} takes no argument {name!r} with a default")
-
-    def __init__(
-        self,
-        predictor,
-        limits: Limits,
-        horizon: int = 20,
-        samples: int = 256,
-        weights: Weights = Weights(),
-        sigma: float = 0.3,
-        propagation: str = "all",
-        seed: int = 0,
-        offset_free: float = 0.05,
-        error_scale=DEFAULT_ERROR_SCALE,
-        noise_beta: float = 0.0,
-        qp_seed: bool = True,
-    ) -> None:
-        """``error_scale`` [3]: the u, v, r scales the predicted spread is divided by in the beta
-        term (the scales the tracking weights q = 1 / scale^2 were made from). ``noise_beta``: the
-        colour of the sampling noise along the horizon, power spectrum 1 / f^beta (iCEM, Pinneri et al.
-        2020): 0 is white noise (independent per step), 2 smooth (Brownian-like) sequences.
-        ``qp_seed``: each step the linear MPC on the same model (its own weights) plans first; the
-        samples are drawn around its plan, and the shifted previous plan stays one of them."""
-        if propagation not in ("all", "ts1"):
-            raise ValueError(f"propagation must be 'all' or 'ts1', got {propagation!r}")
-        if horizon < 1 or samples < 2:
-            raise ValueError(f"need horizon >= 1 and samples >= 2 (got {horizon}, {samples})")
+    def __init__(self, predictor, limits: Limits, settings=None, weights: Weights | None = None, seed: int = 0) -> None:
+        """``settings`` (the class's ``Settings``; default: its defaults); ``weights`` (default: from the
+        settings' error scales, rate weight and beta) override the cost. The spread in the beta term is
+        divided by the error scales the tracking weights were made from. ``noise_beta``: the colour of
+        the sampling noise along the horizon, power spectrum 1 / f^beta (iCEM, Pinneri et al. 2020): 0 is
+        white noise (independent per step), 2 smooth (Brownian-like) sequences. ``qp_seed``: each step the
+        linear MPC on the same model (its own weights) plans first; the samples are drawn around its
+        plan, and the shifted previous plan stays one of them."""
+        s = settings if settings is not None else self.Settings()  # type: ignore[misc]
+        self.settings = s
+        weights = s.weights() if weights is None else weights
         self.predictor, self.limits = predictor, limits
-        self.H, self.K = int(horizon), int(samples)
-        self.weights, self.propagation = weights, propagation
+        self.H, self.K = int(s.horizon), int(s.samples)
+        self.weights, self.propagation = weights, s.propagation
         f = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
         self.lo, self.hi, self.rate = f(limits.n_min), f(limits.n_max), f(limits.rate)
         self.scale = torch.maximum(self.hi.abs(), self.lo.abs())
-        self.sigma = float(sigma) * self.scale
+        self.sigma = float(s.sigma) * self.scale
         self.q = f(weights.q)
-        self.err_scale = f(error_scale)
+        self.err_scale = f(s.error_scale)
         self.gen = torch.Generator().manual_seed(int(seed))
         self.seed = int(seed)
-        if not (noise_beta >= 0 and math.isfinite(noise_beta)):
-            raise ValueError(f"noise_beta must be >= 0, got {noise_beta}")
-        self.noise_beta = float(noise_beta)
+        self.noise_beta = float(s.noise_beta)
         if self.noise_beta > 0:  # the amplitude of each frequency of the horizon's noise
             f = torch.fft.rfftfreq(self.H)
             f[0] = f[1] if self.H > 1 else 1.0
             amp = f ** (-self.noise_beta / 2)
             self._amp = amp / torch.sqrt((amp**2).sum() * 2 / self.H)
-        self.disturbance = OffsetFree(offset_free, predictor.dt, torch_state=True)
+        self.disturbance = OffsetFree(s.offset_free, predictor.dt, torch_state=True)
         self.guide = None
-        if qp_seed:
-            from .linear import LinearMPC
+        if s.qp_seed:
+            from .linear import LinearMPC, LinearSettings
 
-            w = Weights.from_scales(LinearMPC.default_error_scale, rd=LinearMPC.default_rate_weight, r=weights.r)
-            self.guide = LinearMPC(predictor, limits, horizon=self.H, weights=w, offset_free=0.0)
+            qp = LinearSettings(horizon=self.H, offset_free=0.0)
+            self.guide = LinearMPC(predictor, limits, qp, weights=replace(qp.weights(), r=weights.r))
             self.guide.report_uncertainty = False
         self.reset()
 
@@ -237,15 +271,14 @@ class MPPI(SamplingMPC):
     std shrunk by ``decay`` per round."""
 
     planner = "mppi"
+    Settings = MPPISettings
+    table = "mppi"
 
-    def __init__(
-        self, predictor, limits: Limits, temperature: float = 1.0, iterations: int = 1, decay: float = 0.5, **kw
-    ) -> None:
-        super().__init__(predictor, limits, **kw)
-        if iterations < 1 or not 0 < decay <= 1:
-            raise ValueError(f"need iterations >= 1 and decay in (0, 1] (got {iterations}, {decay})")
-        self.lam = float(temperature)
-        self.iterations, self.decay = int(iterations), float(decay)
+    def __init__(self, predictor, limits: Limits, settings: MPPISettings | None = None, **kw) -> None:
+        super().__init__(predictor, limits, settings, **kw)
+        s = self.settings
+        self.lam = float(s.temperature)
+        self.iterations, self.decay = int(s.iterations), float(s.decay)
 
     def act(self, state: np.ndarray, reference: np.ndarray, t: float = 0.0) -> tuple[np.ndarray, ControlInfo]:
         t0 = time.perf_counter()
@@ -273,10 +306,12 @@ class CEM(SamplingMPC):
     ``elite`` fraction, std floored at 5% of the initial sigma."""
 
     planner = "cem"
+    Settings = CEMSettings
+    table = "cem"
 
-    def __init__(self, predictor, limits: Limits, iterations: int = 4, elite: float = 0.1, **kw) -> None:
-        super().__init__(predictor, limits, **kw)
-        self.iterations, self.elite = int(iterations), float(elite)
+    def __init__(self, predictor, limits: Limits, settings: CEMSettings | None = None, **kw) -> None:
+        super().__init__(predictor, limits, settings, **kw)
+        self.iterations, self.elite = int(self.settings.iterations), float(self.settings.elite)
 
     def act(self, state: np.ndarray, reference: np.ndarray, t: float = 0.0) -> tuple[np.ndarray, ControlInfo]:
         t0 = time.perf_counter()

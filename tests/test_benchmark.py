@@ -5,6 +5,7 @@ command's files."""
 import csv
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -98,29 +99,30 @@ def test_the_oracle_knows_the_variant_and_the_baselines_do_not():
 
     nominal, heavy = Plant(dagon()), Plant(PlantParams.load("heavy"))
     limits = Limits.from_plant(nominal)
-    kw = dict(horizon=8, samples=16, beta=1.0, rate_weight=None, error_scale=None, propagation="all", seed=0)
+    from mpc.linear import LinearSettings
+
     ref = np.tile([0.2, 0.0, 0.1], (8, 1))
     plans = {}
     for name in ("oracle-linear", "nominal-linear"):
-        ctrl = make_controller(name, nominal, None, limits, truth=heavy, **kw)
+        ctrl = make_controller(name, nominal, None, limits, LinearSettings(horizon=8), truth=heavy)
         plans[name] = ctrl.act(np.array([0.05, 0.0, 0.0]), ref, 0.0)[0]
     assert np.abs(plans["oracle-linear"] - plans["nominal-linear"]).max() > 0.05
-    pid = make_controller("pid", nominal, None, limits, truth=heavy, **kw)
-    pid_nominal = make_controller("pid", nominal, None, limits, **kw)
+    pid = make_controller("pid", nominal, None, limits, truth=heavy)
+    pid_nominal = make_controller("pid", nominal, None, limits)
     np.testing.assert_array_equal(pid.kp, pid_nominal.kp)
-    assert not np.allclose(pid.kp, make_controller("pid", heavy, None, limits, **kw).kp)
+    assert not np.allclose(pid.kp, make_controller("pid", heavy, None, limits).kp)
 
 
 def test_under_a_fault_the_oracle_recovers_better_than_the_nominal_model():
     from experiments.closed_loop import TrackConfig, run_track
 
     common = dict(scenario="thruster-failure@25", duration=55.0, warmup=20.0, estimator="raw", reference="zigzag")
-    oracle = run_track(TrackConfig(controller="oracle-linear", **common))[1]
-    nominal = run_track(TrackConfig(controller="nominal-linear", **common))[1]
+    oracle = run_track(TrackConfig.of(controller="oracle-linear", **common))[1]
+    nominal = run_track(TrackConfig.of(controller="nominal-linear", **common))[1]
     assert oracle["after_fault_rmse_total"] < 0.9 * nominal["after_fault_rmse_total"]
     # before the fault they plan on the same plant: nearly the same tracking
-    before = TrackConfig(controller="oracle-linear", **{**common, "scenario": "nominal"})
-    a, b = run_track(before)[1], run_track(TrackConfig(**{**before.to_dict(), "controller": "nominal-linear"}))[1]
+    before = TrackConfig.of(controller="oracle-linear", **{**common, "scenario": "nominal"})
+    a, b = run_track(before)[1], run_track(replace(before, controller="nominal-linear"))[1]
     assert a["rmse_total"] == pytest.approx(b["rmse_total"], rel=0.02)
 
 

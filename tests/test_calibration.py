@@ -128,7 +128,7 @@ def test_simulate_is_reproducible(tmp_path):
             ["simulate", "--scenario", "thruster-failure", "--duration", "60"],
             "fault[0].time = 150 s is beyond the duration 60 s",
         ),
-        (["simulate", "--duration", "-1"], "auv simulate: error: --duration: must be a finite number > 0"),
+        (["simulate", "--duration", "-1"], "auv simulate: error: --duration: must be a number in (0, 86400]"),
         (["simulate", "--inputs", "noise"], "--inputs: 'noise' is neither"),
         (["simulate", "--params", "nope.toml"], "nope.toml: no such parameter file"),
         (["calibrate", "--data", "nope.csv"], "auv calibrate: error: nope.csv: no such file"),
@@ -147,3 +147,8 @@ def test_bad_parameter_file_is_refused_by_simulate(tmp_path, capsys):
     bad.write_text(dagon().to_toml().replace("d_lin = [", "d_lin = [-1.0, 0.0, 0.0] #", 1))
     assert main(["simulate", "--params", str(bad), "--out", str(tmp_path / "x.csv")]) == 2
     assert "d_lin[0]: negative damping" in capsys.readouterr().err
+    short = tmp_path / "short.toml"
+    short.write_text("\n".join(ln for ln in dagon().to_toml().splitlines() if not ln.startswith("M =")))
+    assert main(["track", "--params", str(short), "--out", str(tmp_path / "t")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("short.toml: [plant].M: missing") and len(err.splitlines()) == 1 and "__init__" not in err

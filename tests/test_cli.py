@@ -26,8 +26,8 @@ def run_main(capsys, *argv):
     [
         (["--buffer", "0"], "--buffer: must be a finite number >= 1 (got 0)"),
         (["--threshold", "-1"], "--threshold: must be a finite number >= 0 (got -1.0)"),
-        (["--accept-prob", "0"], "--accept-prob: must be in (0, 1] (got 0.0)"),
-        (["--accept-prob", "1.5"], "--accept-prob: must be in (0, 1] (got 1.5)"),
+        (["--accept-prob", "0"], "--accept-prob: must be a number in (0, 1] (got 0)"),
+        (["--accept-prob", "1.5"], "--accept-prob: must be a number in (0, 1] (got 1.5)"),
         (["--strategy", "lifo"], "--strategy: unknown name 'lifo'"),
         (["--uq", "bayes"], "--uq: unknown name 'bayes'"),
         (["--seeds", "a,b"], "--seeds: expected a comma list of integers, got 'a,b'"),

@@ -29,12 +29,10 @@ def test_a_config_file_sets_the_run_and_options_override_it(tmp_path, capsys):
     assert s["config"]["duration"] == 62.0  # the command line wins over the file
     # the resolved settings are written beside the results and read back as a config file
     again = resolve(TrackConfig, config=out / "config.toml")
-    assert again.to_dict() == {
-        **TrackConfig(
-            controller="pid", duration=62.0, warmup=30.0, seed=3, estimator="raw", engine=s["config"]["engine"]
-        ).to_dict()
-    }
-    assert s["config"]["engine"] in ("c", "torch")  # the engine that ran, not "auto"
+    engine = s["config"]["learner"]["engine"]
+    want = TrackConfig.of(controller="pid", duration=62.0, warmup=30.0, seed=3, estimator="raw", engine=engine)
+    assert again.to_dict() == want.to_dict()
+    assert s["config"]["learner"]["engine"] in ("c", "torch")  # the engine that ran, not "auto"
 
 
 @pytest.mark.parametrize(
@@ -44,8 +42,11 @@ def test_a_config_file_sets_the_run_and_options_override_it(tmp_path, capsys):
         ('duration = "long"\n', "run.toml:1: key 'duration': expected a number, got 'long'"),
         ("seed = 1.5\n", "run.toml:1: key 'seed': expected an integer, got 1.5"),
         ('error_scale = [0.02, "a", 0.05]\n', "run.toml:1: key 'error_scale': expected a list of numbers"),
-        ("horizon = 0\n", "run.toml:1: key 'horizon': must be a finite number >= 1 (got 0)"),
+        ("horizon = 0\n", "run.toml:1: key 'horizon': must be an integer in [1, 200] (steps ahead) (got 0)"),
         ('controller = "magic"\n', "run.toml:1: key 'controller': unknown name 'magic'"),
+        ("[linear]\nhorizn = 5\n", "run.toml:2: [linear] key 'horizn': unknown key (known: horizon, rate_weight"),
+        ("[mppi]\nhorizon = 3\nsamples = 1\n", "run.toml:3: [mppi] key 'samples': must be an integer in [2, 65536]"),
+        ("[magic]\nx = 1\n", "run.toml:1: table [magic]: unknown table (known: [learner], [linear]"),
         ("duration = = 3\n", "run.toml: Invalid value (at line 1, column 12)"),
     ],
 )
@@ -85,7 +86,12 @@ def test_a_missing_config_file_is_one_line(tmp_path, capsys):
         (
             "track",
             'controller = "linear"\nerror_scale = [0.02, 0.02, 0.03]\n',
-            lambda c: c.controller == "linear" and c.error_scale == (0.02, 0.02, 0.03),
+            lambda c: c.controller == "linear" and c.linear.error_scale == c.mppi.error_scale == (0.02, 0.02, 0.03),
+        ),
+        (
+            "track",
+            'horizon = 12\n[linear]\nhorizon = 8\n[learner]\nstrategy = "riro"\n',
+            lambda c: (c.linear.horizon, c.mppi.horizon, c.cem.horizon, c.strategy) == (8, 12, 12, "riro"),
         ),
     ],
 )
@@ -129,3 +135,28 @@ def test_out_naming_an_existing_file_is_refused_before_anything_is_written(tmp_p
 def test_simulate_out_naming_a_folder_is_refused(tmp_path, capsys):
     code, _, err = run_main(capsys, "simulate", "--duration", "10", "--out", str(tmp_path))
     assert code == 2 and "is a folder, not a file" in err
+
+
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["track", "--seed", "-1"], "--seed: must be an integer in [0, 4294967295]"),
+        (["simulate", "--seed", "-1"], "--seed: must be an integer in [0, 4294967295]"),
+        (["compare", "--seeds", "-1"], "--seeds: must be an integer in [0, 4294967295]"),
+        (["benchmark", "--seeds", "-1", "--list"], "--seeds: must be an integer in [0, 4294967295]"),
+        (["replay", "--seeds", "4294967296"], "--seeds: must be an integer in [0, 4294967295]"),
+        (["tune", "--seed", "-3"], "--seed: must be an integer in [0, 4294967295]"),
+        (["track", "--duration", "1e12"], "--duration: must be a number in (0, 86400]"),
+        (["track", "--horizon", "100000"], "--horizon: must be an integer in [1, 200]"),
+        (["compare", "--horizon", "10,100000"], "--horizon: must be an integer in [1, 200]"),
+        (["benchmark", "--controllers", "linear(horizon=100000)", "--list"], "horizon: must be an integer in [1, 200]"),
+        (["track", "--samples", "10000000"], "--samples: must be an integer in [2, 65536]"),
+    ],
+)
+def test_values_that_once_crashed_or_hung_are_one_line_and_exit_2(tmp_path, capsys, argv, fragment):
+    """Each bound comes from what the value implies (a seed: 32 bits for numpy and torch; a day of
+    simulated time: 70 MB of time series; 200 steps of horizon: 0.1 s a QP solve), checked by the
+    field's type, so every command that takes one refuses it alike, before anything runs."""
+    code, out, err = run_main(capsys, *argv, "--out", str(tmp_path / "o"))
+    assert code == 2 and fragment in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert not (tmp_path / "o").exists() and "seed -1" not in out

@@ -261,7 +261,7 @@ def test_estimate_command_on_the_real_log(tmp_path, dagon_csv, capsys):
         (["estimate", "--estimator", "kalman"], "--estimator: unknown name 'kalman'"),
         (["estimate", "--duration", "100", "--dvl-dropout", "200:20"], "beyond the run's 100 s"),
         (["estimate", "--dvl-dropout", "700:20"], "beyond the run's 600 s"),
-        (["estimate", "--seed", "-1"], "--seed: must be a finite number >= 0 (got -1)"),
+        (["estimate", "--seed", "-1"], "--seed: must be an integer in [0, 4294967295] (a seed: 32 bits) (got -1)"),
         (["estimate", "--duration", "inf"], "--duration: must be a finite number > 0"),
         (["estimate", "--calibration", "nan"], "--calibration: must be a finite number > 0"),
         (["estimate", "--source", "sim", "--strategy", "lifo"], "--strategy: unknown name 'lifo'"),

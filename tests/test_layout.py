@@ -2,6 +2,7 @@
 is named by its registry and declares what it is on its class."""
 
 import ast
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -49,7 +50,10 @@ def test_parts_declare_what_they_are_and_are_named_by_the_registry():
     for name in CONTROLLERS.names():
         cls = CONTROLLERS.get(name)
         assert cls.registry_name == name and cls.model in ("learned", "truth", "nominal", None)
-        assert len(cls.default_error_scale) == 3 and cls.default_rate_weight >= 0
+        if cls.Settings is not None:  # its settings, with the defaults it runs with, in its own table
+            assert dataclasses.is_dataclass(cls.Settings) and isinstance(cls.table, str)
+            s = cls.Settings()
+            assert len(getattr(s, "error_scale", (1, 1, 1))) == 3 and getattr(s, "rate_weight", 0) >= 0
         if cls.model == "truth":  # an oracle is the bound of a learned planner
             assert cls.planner in {CONTROLLERS.get(n).planner for n in learned_controllers()}
     assert CONTROLLERS.get("oracle").planner == "mppi" and CONTROLLERS.get("oracle-linear").planner == "linear"

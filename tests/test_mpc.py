@@ -61,7 +61,7 @@ def test_fused_rollout_equals_the_generic_one(model, plant):
 )
 def test_sampling_mpc_lowers_the_cost_against_a_zero_plan_and_respects_limits(plant, model, cls, kw):
     limits = Limits.from_plant(plant)
-    ctrl = cls(LearnedPredictor(model, plant.dt), limits, horizon=10, samples=256, seed=1, **kw)
+    ctrl = cls(LearnedPredictor(model, plant.dt), limits, cls.Settings(horizon=10, samples=256, **kw), seed=1)
     ref = np.tile([0.2, 0.0, 0.1], (10, 1))
     state = np.zeros(3)
     cmd, info = ctrl.act(state, ref)
@@ -156,7 +156,7 @@ SHORT_LOOP_RMSE = {"pid": 0.0026, "lqr": 0.0078, "mppi": 0.0089}
 
 @pytest.mark.parametrize("controller", ["pid", "lqr", "mppi"])
 def test_short_closed_loop_stays_within_the_limits(controller):
-    cfg = TrackConfig(controller=controller, duration=40.0, warmup=30.0, samples=128, horizon=8, buffer=40)
+    cfg = TrackConfig.of(controller=controller, duration=40.0, warmup=30.0, samples=128, horizon=8, buffer=40)
     cols, s = run_track(cfg)
     plant = Plant(dagon())
     n = np.stack([cols["n1"], cols["n2"], cols["n3"]], 1)
@@ -169,8 +169,8 @@ def test_short_closed_loop_stays_within_the_limits(controller):
 
 def test_the_loop_acts_on_the_filter_estimate_or_on_the_raw_measurement():
     common = dict(controller="linear", duration=45.0, warmup=30.0, horizon=8, buffer=40)
-    cols_f, s_f = run_track(TrackConfig(estimator="ukf-learned-q", **common))
-    cols_r, s_r = run_track(TrackConfig(estimator="raw", **common))
+    cols_f, s_f = run_track(TrackConfig.of(estimator="ukf-learned-q", **common))
+    cols_r, s_r = run_track(TrackConfig.of(estimator="raw", **common))
     # before the first fit both see the same plant; the raw estimate is the measurement, the filter's is not
     for cols in (cols_f, cols_r):
         assert np.all(np.isfinite(cols["est_u"])) and np.all(np.isfinite(cols["std_u"])) and np.all(cols["std_u"] > 0)
@@ -209,7 +209,7 @@ def test_injected_solver_failure_falls_back_and_is_counted():
                 return np.full(3, np.nan), None
             return self.inner.act(state, ref, t)
 
-    cfg = TrackConfig(controller="mppi", duration=40.0, warmup=30.0, samples=64, horizon=6, buffer=40)
+    cfg = TrackConfig.of(controller="mppi", duration=40.0, warmup=30.0, samples=64, horizon=6, buffer=40)
     cols, s = run_track(cfg, controller_hook=Flaky)
     assert s["fallbacks"] >= 10
     assert set(cols["status"][cols["status"] != None]) >= {"ok", "fallback-shift"}  # noqa: E711
@@ -272,18 +272,18 @@ def test_track_command_writes_its_files_and_is_reproducible(tmp_path, capsys):
         (["track", "--strategy", "offline"], "--strategy: unknown name 'offline'"),
         (["track", "--scenario", "storm"], "--scenario: unknown scenario 'storm'"),
         (["track", "--reference", "spiral"], "--reference: unknown reference 'spiral'"),
-        (["track", "--horizon", "0"], "--horizon: must be a finite number >= 1 (got 0)"),
+        (["track", "--horizon", "0"], "--horizon: must be an integer in [1, 200] (steps ahead) (got 0)"),
         (["track", "--horizon", "2.5"], "--horizon: expected an integer, got '2.5'"),
         (["track", "--estimator", "kalman"], "--estimator: unknown name 'kalman'"),
         (["track", "--anchor", "-1"], "--anchor: must be a finite number >= 0"),
         (["track", "--error-scale", "0.02,0.02"], "--error-scale: expected 3 comma-separated values"),
         (["track", "--error-scale", "a,b,c"], "--error-scale: expected a comma list of numbers"),
-        (["track", "--error-scale", "1e-200,1,1"], "--error-scale: must be in [1e-06, 1e+06]"),
+        (["track", "--error-scale", "1e-200,1,1"], "--error-scale: must be a number in [1e-06, 1000000]"),
         (["track", "--rate-weight", "inf"], "--rate-weight: must be a finite number >= 0"),
         (["track", "--warmup", "400"], "--warmup: must be below the duration 300 s"),
         (["compare", "--anchor", "nan"], "--anchor: must be a finite number >= 0"),
         (["compare", "--max-epochs", "0"], "--max-epochs: must be a finite number >= 1"),
-        (["compare", "--horizon", "10,0"], "--horizon: must be a finite number >= 1 (got 0)"),
+        (["compare", "--horizon", "10,0"], "--horizon: must be an integer in [1, 200] (steps ahead) (got 0)"),
         (["compare", "--controllers", "pid"], "--controllers: unknown name 'pid'"),
         (["track", "--scenario", "thruster-degradation", "--duration", "100"], "beyond the duration 100 s"),
     ],
@@ -297,24 +297,15 @@ def test_track_bad_options(argv, message, capsys, tmp_path):
 
 def test_error_scales_per_controller_and_override(plant, model):
     """The QP weighs u, v, r errors alike (the score pools them); sampling keeps a looser yaw-rate
-    scale; ``error_scale`` overrides both, also for the oracles that share the planner."""
+    scale; ``error_scale`` overrides both, also for the oracles that share the planner's settings."""
     from mpc.build import make_controller
 
     limits = Limits.from_plant(plant)
 
     def build(controller="mppi", error_scale=None):
+        given = {"horizon": 4, "samples": 8} | ({} if error_scale is None else {"error_scale": error_scale})
         return make_controller(
-            controller,
-            plant,
-            model,
-            limits,
-            horizon=4,
-            samples=8,
-            beta=1.0,
-            rate_weight=None,
-            error_scale=error_scale,
-            propagation="all",
-            seed=0,
+            controller, plant, model, limits, TrackConfig.of(controller=controller, **given).planner_settings
         )
 
     q = lambda **kw: np.array(build(**kw).weights.q)  # noqa: E731
@@ -331,21 +322,13 @@ def test_error_scales_per_controller_and_override(plant, model):
 
 @pytest.mark.parametrize("name, cls", [("mppi", MPPI), ("cem", CEM)])
 def test_a_sampling_planner_built_by_auv_track_plans_as_its_class_does_by_default(plant, model, name, cls):
-    """The planner's defaults live on its class only: the controller ``auv track`` builds from its
-    default settings and the class built with nothing but the model and the weights act alike."""
-    from mpc.base import Weights
+    """A planner's defaults live in its settings class only: the controller ``auv track`` builds from
+    its default settings and the class built with nothing but the model act alike."""
     from mpc.build import make_controller
 
-    limits, cfg = Limits.from_plant(plant), TrackConfig(controller=name)
-    sampling = dict(sigma=cfg.sigma, temperature=cfg.temperature, noise_beta=cfg.noise_beta)
-    sampling.update(iterations=cfg.iterations, qp_seed=cfg.qp_seed)
-    kw = dict(beta=cfg.beta, rate_weight=cfg.rate_weight, error_scale=cfg.error_scale, seed=0)
-    track = make_controller(
-        name, plant, model, limits, horizon=cfg.horizon, samples=cfg.samples, propagation=cfg.propagation,
-        sampling=sampling, **kw,
-    )  # fmt: skip
-    w = Weights.from_scales(cls.default_error_scale, rd=cls.default_rate_weight, beta=cfg.beta)
-    plain = cls(LearnedPredictor(model, plant.dt), limits, weights=w, error_scale=cls.default_error_scale)
+    limits, cfg = Limits.from_plant(plant), TrackConfig.of(controller=name)
+    track = make_controller(name, plant, model, limits, cfg.planner_settings)
+    plain = cls(LearnedPredictor(model, plant.dt), limits)
     assert (track.K, track.H, plain.guide is not None) == (256, 20, True)  # the tuned defaults (docs/benchmark.md)
     assert (plain.K, plain.H, track.guide is not None) == (256, 20, True)
     if name == "mppi":
@@ -420,7 +403,7 @@ def test_linear_mpc_on_a_linear_plant_gives_the_lqr_gain():
     import control
 
     from mpc.base import Weights
-    from mpc.linear import LinearMPC
+    from mpc.linear import LinearMPC, LinearSettings
 
     dt = 0.25
     A = np.array([[-0.2, 0.05, 0.0], [0.0, -0.15, 0.1], [0.02, 0.0, -0.3]])
@@ -428,7 +411,7 @@ def test_linear_mpc_on_a_linear_plant_gives_the_lqr_gain():
     big = np.full(3, 1e3)
     limits = Limits(-big, big, np.full(3, 1e5))
     w = Weights(q=(100.0, 100.0, 30.0), r=2e4, rd=0.0, beta=0.0)
-    ctrl = LinearMPC(LinearPredictor(A, B, dt), limits, horizon=80, weights=w, offset_free=0.0)
+    ctrl = LinearMPC(LinearPredictor(A, B, dt), limits, LinearSettings(horizon=80, offset_free=0.0), weights=w)
     Ad, Bd = np.eye(3) + dt * A, dt * B
     K, _, _ = control.dlqr(Ad, Bd, np.diag(w.q), w.r * np.eye(3) / 1e6)
     for x0 in (np.array([0.1, -0.05, 0.2]), np.array([-0.2, 0.1, 0.0])):
@@ -438,9 +421,9 @@ def test_linear_mpc_on_a_linear_plant_gives_the_lqr_gain():
 
 
 def test_linear_mpc_solver_failure_raises_for_the_loop_to_catch(plant, model):
-    from mpc.linear import LinearMPC, SolverFailure
+    from mpc.linear import LinearMPC, LinearSettings, SolverFailure
 
-    ctrl = LinearMPC(LearnedPredictor(model, plant.dt), Limits.from_plant(plant), horizon=5)
+    ctrl = LinearMPC(LearnedPredictor(model, plant.dt), Limits.from_plant(plant), LinearSettings(horizon=5))
     ctrl.solver = lambda **kw: {"x": np.full(ctrl.lbx.shape, np.nan), "f": np.nan}
     ctrl.solver.stats = lambda: {"success": False, "return_status": "injected"}
     ctrl._w0 = np.full(ctrl.lbx.shape, 1e20)  # a diverged iterate of an earlier solve
@@ -531,4 +514,5 @@ def test_compare_sweeps_a_track_setting(tmp_path, capsys):
     assert "| linear | reservoir | horizon=6 |" in table and "| linear | reservoir | horizon=10 |" in table
     a = json.loads((out / "nominal/linear/reservoir/horizon-6/seed0/summary.json").read_text())
     b = json.loads((out / "nominal/linear/reservoir/horizon-10/seed0/summary.json").read_text())
-    assert (a["config"]["horizon"], b["config"]["horizon"]) == (6, 10) and a["rmse_total"] != b["rmse_total"]
+    assert (a["config"]["linear"]["horizon"], b["config"]["linear"]["horizon"]) == (6, 10)
+    assert a["rmse_total"] != b["rmse_total"]

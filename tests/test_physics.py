@@ -70,7 +70,7 @@ def test_the_prior_physics_loop_acts_from_the_first_step():
     """No open-loop excitation: the nominal plant plans until the residual's first fit."""
     from experiments.closed_loop import TrackConfig, run_track
 
-    cols, s = run_track(TrackConfig(controller="linear", prior="physics", duration=45.0, warmup=20.0, buffer=40))
+    cols, s = run_track(TrackConfig.of(controller="linear", prior="physics", duration=45.0, warmup=20.0, buffer=40))
     assert not np.any(cols["status"] == "open-loop") and s["retrains"] > 0 and s["fallbacks"] == 0
     assert s["rmse_total"] < 0.02
 
@@ -137,12 +137,12 @@ def test_the_residual_starts_at_zero_and_its_anchor_pulls_back_to_zero():
 
 
 def test_the_physics_prior_anchors_its_first_fit_at_the_zero_output_layer():
-    from dynamics.learned.online import build_learner, default_anchor
+    from dynamics.learned.online import LearnerSettings, build_learner, default_anchor
 
-    learner = build_learner("ensemble", "fifo", 100, 0, 20, "physics", anchor=default_anchor("physics"))
+    learner = build_learner(LearnerSettings(), 0, "physics", anchor=default_anchor("physics"))
     tr = learner.model.base.trainer
     assert default_anchor("physics") == 10.0 and default_anchor("none") == 0.0 == default_anchor("dagon")
     assert tr.anchor is not None and torch.equal(tr.anchor, tr.theta)  # set before any fit
     w, b = tr.params[-1]
     assert torch.all(w == 0) and torch.all(b == 0)  # so the pull is toward a zero output layer
-    assert build_learner("ensemble", "fifo", 100, 0, 20, "physics").model.base.trainer.anchor is None
+    assert build_learner(LearnerSettings(), 0, "physics").model.base.trainer.anchor is None

@@ -215,3 +215,11 @@ def test_parameter_file_round_trip_and_errors(tmp_path):
     with pytest.raises(ParamError, match="no such parameter file"):
         PlantParams.load(tmp_path / "missing.toml")
     assert DAGON_PARAMS.is_file()
+    # a missing field is named in the file's terms, not as a constructor's arguments
+    text = "\n".join(ln for ln in path.read_text().splitlines() if not ln.startswith(("M =", "lift =", "d_quad =")))
+    (tmp_path / "short.toml").write_text(text)
+    with pytest.raises(ParamError, match=r"short.toml: \[plant\].M: missing \(also missing: d_quad, lift\)$"):
+        PlantParams.load(tmp_path / "short.toml")
+    (tmp_path / "none.toml").write_text(path.read_text().split("[[thruster]]")[0])
+    with pytest.raises(ParamError, match=r"none.toml: no \[\[thruster\]\] tables"):
+        PlantParams.load(tmp_path / "none.toml")

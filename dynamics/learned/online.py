@@ -14,8 +14,10 @@ import numpy as np
 
 from .. import metrics
 from ..data import Dataset, make_split
-from .buffers import Buffer, SelectionStrategy
-from .models import UncertaintyModel
+from ..settings import check_fields, ge, lower, opt, within
+from .buffers import Buffer, SelectionStrategy, online_strategies
+from .engine import ENGINES
+from .models import UncertaintyModel, base_models
 
 Progress = Callable[[int, int], None]  # (done, total)
 
@@ -286,6 +288,16 @@ def offline_result(model: UncertaintyModel, stream: Stream, rows: list, report, 
 
 # -- building a learner --------------------------------------------------------------------------------
 PRIORS = ("none", "dagon", "physics")
+
+
+def _strategies() -> tuple[str, ...]:
+    return online_strategies()
+
+
+def _models() -> tuple[str, ...]:
+    return base_models()
+
+
 # The anchor of each prior by default (chosen on the benchmark's tune split, docs/benchmark.md): the
 # physics residual is pulled toward zero (the calibrated plant), the others are free
 DEFAULT_ANCHOR = {"none": 0.0, "dagon": 0.0, "physics": 10.0}
@@ -295,30 +307,48 @@ def default_anchor(prior: str) -> float:
     return DEFAULT_ANCHOR[prior]
 
 
+@dataclass(frozen=True)
+class LearnerSettings:
+    """The online learner's own settings: which points it keeps, what it learns with, how long a retrain
+    may run and on which engine (``auv track`` and ``auv estimate``: the table ``[learner]``)."""
+
+    strategy: str = opt("fifo", "buffer selection strategy of the online-learned model", choices=_strategies)
+    uq: str = opt("ensemble", "uncertainty model (of the residual, with a physics prior)", choices=_models)
+    buffer: int = opt(100, "rehearsal buffer size", check=within(2, 1_000_000, why="points kept"))
+    max_epochs: int = opt(20, "cap on epochs per retrain (the real-time budget)", check=ge(1))
+    engine: str = opt(
+        "auto",
+        "training engine: auto (c where a C compiler builds it, else torch), c (one compiled call per fit) or "
+        "torch (the reference)",
+        choices=ENGINES,
+    )
+
+    def __post_init__(self) -> None:
+        lower(self, "strategy", "uq", "engine")
+        check_fields(self)
+
+
 def build_learner(
-    uq: str,
-    strategy: str,
-    buffer: int,
+    settings: LearnerSettings,
     seed: int,
-    max_epochs: int | None = 20,
     prior: str = "none",
     data: str | None = None,
     train_rows: np.ndarray | None = None,
     anchor: float = 0.0,
-    engine: str = "auto",
 ) -> OnlineLearner:
-    """An :class:`OnlineLearner` on a fresh ``uq`` model with the presets of ``strategy``
+    """An :class:`OnlineLearner` of ``settings`` on a fresh model with the presets of its strategy
     (``dynamics.learned.presets``). ``prior``: ``none`` (random weights), ``dagon`` (fitted first, 30
     epochs, on the real log's rows ``train_rows``, default the paper's train split; with ``anchor`` > 0
-    later fits are anchored there), ``physics`` (the calibrated plant plus a ``uq`` residual learned
-    online: ``dynamics.learned.physics``). ``engine``: the training engine (``ModelConfig.engine``)."""
+    later fits are anchored there), ``physics`` (the calibrated plant plus a residual learned online:
+    ``dynamics.learned.physics``)."""
     from .buffers import make_strategy
     from .models import ModelConfig, make_model
     from .presets import default_params, model_preset
 
+    uq, strategy = settings.uq, settings.strategy
     if prior not in PRIORS:
         raise ValueError(f"prior must be one of {', '.join(PRIORS)}, got {prior!r}")
-    config = ModelConfig(**{**model_preset(uq, strategy), "engine": engine})
+    config = ModelConfig(**{**model_preset(uq, strategy), "engine": settings.engine})
     if prior == "physics":
         model = make_model("physics", 6, 3, config, seed=seed, base=uq)
         # the first fit is pulled toward a zero output layer (the closed loop's MeasuredLearning then
@@ -327,7 +357,7 @@ def build_learner(
     else:
         model = make_model(uq, 6, 3, config, seed=seed)
     strat = make_strategy(strategy, np.random.default_rng([seed, 6]), **default_params(uq, strategy))
-    learner = OnlineLearner(model, strat, buffer, 6, 3, max_epochs=max_epochs)
+    learner = OnlineLearner(model, strat, settings.buffer, 6, 3, max_epochs=settings.max_epochs)
     if prior == "dagon":
         from ..data import load_dagon, subsampled_sequential
 

@@ -176,7 +176,16 @@ class PlantParams:
         for key in plant:
             if key not in known:
                 raise ParamError(f"{source}: [plant].{key}: unknown field (known: {', '.join(sorted(known))})")
+        required = [
+            f.name for f in fields(cls) if f.name in known and f.default is MISSING and f.default_factory is MISSING
+        ]
+        missing = [k for k in required if k not in plant]
+        if missing:
+            more = f" (also missing: {', '.join(missing[1:])})" if len(missing) > 1 else ""
+            raise ParamError(f"{source}: [plant].{missing[0]}: missing{more}")
         ths = doc.get("thruster", [])
+        if not ths:
+            raise ParamError(f"{source}: no [[thruster]] tables (one per thruster)")
         tkeys = {f.name for f in fields(ThrusterParams)}
         thrusters = []
         for i, t in enumerate(ths):
