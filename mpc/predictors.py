@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from dynamics.learned.models import DenseParams
+from dynamics.plant import fast
 from dynamics.plant.equations import NOMINAL, Conditions, Plant
 
 
@@ -182,10 +183,29 @@ class PlantPredictor:
     # below this many sequences the rollout runs in numpy (float64): a few samples cost per-operation
     # overhead only, which numpy's is a fraction of torch's (the plan's own rollout, K = 1)
     NUMPY_BELOW = 64
+    # the compiled periods (dynamics/plant/fast.py) where they can be built (looked up at the first
+    # plan): several times the numpy or torch path on the sampling planner's sequences (bench/bench_mpc.py)
+    _native: bool | None = None
+
+    @property
+    def native(self) -> bool:
+        if self._native is None:
+            PlantPredictor._native = fast.available()
+        return bool(self._native)
+
+    @native.setter
+    def native(self, on: bool) -> None:
+        self._native = on
 
     def rollout(self, x0, U: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
         """States [1, K, H + 1, 3] from x0 [3] under command sequences U [K, H, 3] (torch, U's dtype)."""
         K, H, _ = U.shape
+        if self.native:
+            x = x0.double().numpy() if isinstance(x0, torch.Tensor) else np.asarray(x0, dtype=float)
+            drift = None if bias is None else self.dt * np.asarray(bias, dtype=float).reshape(3)
+            conds = self.conditions(H)
+            traj = fast.periods(self.plant, x.reshape(3), self.n, self.psi, U.double().numpy(), conds, drift)[0]
+            return torch.as_tensor(traj, dtype=U.dtype).unsqueeze(0)
         if K < self.NUMPY_BELOW:
             return torch.as_tensor(self.rollout_numpy(x0, U.double().numpy(), bias), dtype=U.dtype)
         f = lambda a: torch.as_tensor(np.asarray(a, dtype=float), dtype=U.dtype)  # noqa: E731
@@ -227,8 +247,9 @@ class PlantPredictor:
         psi = np.zeros(H + 1)
         Z[0], psi[0] = self.initial(x0), self.psi
         drift = self.dt * np.asarray(bias, dtype=float)
+        period = self._period
         for k in range(H):
-            nu, n, p = self.plant.period(Z[k, None, :3], Z[k, None, 3:], psi[k : k + 1], plan[k : k + 1], conds[k])
+            nu, n, p = period(Z[k, None, :3], Z[k, None, 3:], psi[k : k + 1], plan[k : k + 1], conds[k])
             Z[k + 1, :3], Z[k + 1, 3:], psi[k + 1] = nu[0] + drift, n[0], p[0]
         # one batch per distinct condition: +-eps along each of the 9 inputs at every step's point
         A, B, c = np.zeros((H, 6, 6)), np.zeros((H, 6, 3)), np.zeros((H, 6))
@@ -240,13 +261,20 @@ class PlantPredictor:
         for ks in groups.values():
             base = np.concatenate([Z[ks], plan[ks]], 1)  # [m, 9]
             pts = (base[:, None, :] + delta[None]).reshape(-1, 9)  # [m * 18, 9]
-            nu, n, _ = self.plant.period(pts[:, :3], pts[:, 3:6], np.repeat(psi[ks], 18), pts[:, 6:], conds[ks[0]])
+            nu, n, _ = period(pts[:, :3], pts[:, 3:6], np.repeat(psi[ks], 18), pts[:, 6:], conds[ks[0]])
             out = np.concatenate([nu, n], 1).reshape(len(ks), 18, 6)
             J = (out[:, :9] - out[:, 9:]) / (2 * _EPS)[None, :, None]  # [m, 9, 6]: d out / d input
             for i, k in enumerate(ks):
                 A[k], B[k] = J[i, :6].T, J[i, 6:].T
                 c[k] = Z[k + 1] - A[k] @ Z[k] - B[k] @ plan[k]
         return A, B, c
+
+    def _period(self, nu, n, psi, cmd, cond: Conditions):
+        """One period of a batch of states (``Plant.period``), compiled where it can be."""
+        if not self.native:
+            return self.plant.period(nu, n, psi, cmd, cond)
+        out, n1, p1 = fast.periods(self.plant, nu, n, psi, np.asarray(cmd, dtype=float)[:, None], [cond])
+        return out[:, 1], n1, p1
 
 
 def _same(a: Conditions, b: Conditions) -> bool:

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from dynamics import native
 from dynamics.data import load_dagon
 from dynamics.learned import engine
 from dynamics.learned.buffers import make_strategy
@@ -170,7 +171,7 @@ def _wrapper(tmp_path, refuse_native=False):
     """A compiler that logs every call (and may refuse -march=native), calling the real one."""
     log = tmp_path / "cc.log"
     cc = tmp_path / "cc-wrapper"
-    real = engine._compiler()
+    real = native.compiler()
     refuse = 'case " $* " in *" -march=native "*) exit 1;; esac\n' if refuse_native else ""
     cc.write_text(f'#!/bin/sh\necho call >> "{log}"\n{refuse}exec "{real}" "$@"\n')
     cc.chmod(cc.stat().st_mode | stat.S_IEXEC)
@@ -183,10 +184,10 @@ def test_the_library_is_built_once_then_cached(tmp_path, monkeypatch, refuse_nat
     cc, log = _wrapper(tmp_path, refuse_native)
     monkeypatch.setenv("CC", str(cc))
     monkeypatch.setenv("AUV_CACHE_DIR", str(tmp_path / "cache"))
-    for _ in range(2):  # a fresh process each time, as far as the engine module knows
-        monkeypatch.setattr(engine, "_lib", None)
-        monkeypatch.setattr(engine, "_why", None)
+    for _ in range(2):  # a fresh process each time, as far as the native module knows
+        native.forget()
         assert engine.resolve("auto") == "c"
+    native.forget()  # the next tests build or find the default library again
     calls = log.read_text().splitlines()
     assert len(calls) == (2 if refuse_native else 1)  # built once (natively, or after the refusal without)
     assert len(list((tmp_path / "cache").glob("engine-*.so"))) == 1

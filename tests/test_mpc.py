@@ -75,8 +75,9 @@ def test_sampling_mpc_lowers_the_cost_against_a_zero_plan_and_respects_limits(pl
     assert info.predicted.shape == (11, 3) and info.uncertainty.shape == (10,)
 
 
+@pytest.mark.parametrize("native", [True, False])
 @pytest.mark.parametrize("scenario", ["nominal", "thruster-failure+current", "payload"])
-def test_the_oracle_rolls_out_exactly_what_the_simulator_does(plant, scenario):
+def test_the_oracle_rolls_out_exactly_what_the_simulator_does(plant, scenario, native, monkeypatch):
     """The oracle's model is the simulator's: its thruster lag, its sub-steps, the scenario's
     conditions at each step of the horizon, from the true thruster speeds and heading."""
     from dynamics.plant import scenarios
@@ -88,6 +89,9 @@ def test_the_oracle_rolls_out_exactly_what_the_simulator_does(plant, scenario):
     state = PlantState(np.array([[0.1, 0.03, -0.1]]), np.array([[2.0, -4.0, 6.0]]), np.array([[0.0, 0.0, 0.7]]))
     t0 = 148.0  # the faults and the payload come at 150 s, inside the horizon
     pred = PlantPredictor(plant, scen, truth=True)
+    if native and not pred.native:
+        pytest.skip("no C compiler: the numpy and torch path only")
+    monkeypatch.setattr(PlantPredictor, "_native", native)  # the compiled periods, or the numpy/torch path
     pred.observe(t0, state, np.zeros(3))
     traj = rollout(pred, torch.tensor(state.nu[0]), torch.tensor(U))  # float64
     for i in range(3):
@@ -106,12 +110,16 @@ def test_the_oracle_rolls_out_exactly_what_the_simulator_does(plant, scenario):
         assert (traj_n[0, :, -1] - traj[0, :, -1]).abs().max() > 1e-3
 
 
-def test_the_oracle_linearisation_is_the_simulators_one_period_map(plant):
+@pytest.mark.parametrize("native", [True, False])
+def test_the_oracle_linearisation_is_the_simulators_one_period_map(plant, native, monkeypatch):
     """z' = A z + B u + c (z: velocities and thruster speeds) against the simulator's period map."""
     from dynamics.plant import scenarios
     from dynamics.plant.equations import PlantState
 
     pred = PlantPredictor(plant.__class__(plant.params.with_thrusters(tau=0.4)), scenarios.load("current"), truth=True)
+    if native and not pred.native:
+        pytest.skip("no C compiler: the numpy path only")
+    monkeypatch.setattr(PlantPredictor, "_native", native)
     state = PlantState(np.array([[0.15, 0.0, 0.05]]), np.array([[3.0, 3.0, -2.0]]), np.array([[0.0, 0.0, 0.3]]))
     pred.observe(20.0, state, np.zeros(3))
     plan = np.tile([6.0, 5.0, -3.0], (8, 1))

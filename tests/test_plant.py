@@ -223,3 +223,35 @@ def test_parameter_file_round_trip_and_errors(tmp_path):
     (tmp_path / "none.toml").write_text(path.read_text().split("[[thruster]]")[0])
     with pytest.raises(ParamError, match=r"none.toml: no \[\[thruster\]\] tables"):
         PlantParams.load(tmp_path / "none.toml")
+
+
+@pytest.mark.parametrize("scenario, rate_limit", [("nominal", None), ("thruster-failure+current+payload", 20.0)])
+def test_the_compiled_periods_are_the_plants(scenario, rate_limit):
+    """dynamics/plant/fast.py (the planners' plant rollouts in C) against Plant.period applied period by
+    period: faults that hold a thruster, a current, a payload, a rate limit, a drift; one shared start
+    and one start per sequence."""
+    from dynamics.plant import fast, scenarios
+
+    if not fast.available():
+        pytest.skip("no C compiler")
+    plant = Plant(dagon().with_thrusters(tau=0.4, rate_limit=rate_limit))
+    conds = [scenarios.load(scenario).conditions(148.0 + 0.25 * k) for k in range(12)]
+    rng = np.random.default_rng(0)
+    U = rng.uniform(-12, 12, (40, 12, 3))
+    drift = np.array([1e-3, 0.0, 2e-3])
+    starts = [
+        (np.array([0.1, 0.02, -0.05]), np.array([2.0, -3.0, 1.0]), 0.4),
+        (rng.normal(0, 0.1, (40, 3)), rng.uniform(-5, 5, (40, 3)), rng.uniform(-3, 3, 40)),
+    ]
+    for nu0, n0, psi0 in starts:
+        got, n_got, psi_got = fast.periods(plant, nu0, n0, psi0, U, conds, drift)
+        nu, n, psi = np.broadcast_to(nu0, (40, 3)), np.broadcast_to(n0, (40, 3)), np.broadcast_to(psi0, 40)
+        want = [nu]
+        for k, cond in enumerate(conds):
+            nu, n, psi = plant.period(nu, n, psi, U[:, k], cond)
+            nu = nu + drift
+            want.append(nu)
+        np.testing.assert_allclose(got, np.stack(want, 1), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(n_got, n, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(psi_got, psi, rtol=0, atol=1e-12)
+    assert np.abs(got[:, -1] - got[:, 0]).max() > 0.05  # the sequences went somewhere

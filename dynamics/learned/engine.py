@@ -2,12 +2,8 @@
 (``_engine.c``), and ``torch``, the reference (``training.Trainer``), which also trains dropout and
 flipout. ``auto``, the default everywhere, is ``c`` where it can be built, else ``torch``.
 
-The C library is compiled on first use with the system's compiler (``$CC``, else ``cc``), with
-``-O3 -march=native`` (retried without ``-march=native`` for a compiler that refuses it), and cached
-under ``$AUV_CACHE_DIR`` (default ``~/.cache/auv-online-mpc``), keyed by the source, the compiler,
-the flags and the CPU: built once per machine and version, atomically (concurrent workers are safe).
-Without a compiler, ``auto`` trains on torch and says so in one line; ``c`` asked for by name is an
-error.
+The C library is built once per machine and cached (``dynamics.native``). Without a compiler,
+``auto`` trains on torch and says so in one line; ``c`` asked for by name is an error.
 
 The engines compute the same fits (tests/test_engine.py checks a C fit against the reference's, given
 the same shuffles, to float32 rounding), but their shuffles come from different generators, so their
@@ -17,29 +13,18 @@ runs part as two seeds' would. A seed gives the same bits on one machine and eng
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import platform
-import shutil
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from .. import native
+
 ENGINES = ("auto", "c", "torch")
 _SOURCE = Path(__file__).with_name("_engine.c")
-_FLAGS = ("-O3", "-fno-math-errno", "-ffp-contract=fast", "-fPIC", "-shared", "-std=c11")
-_NATIVE = "-march=native"
 _VERSION = 1  # AUV_ENGINE_VERSION of _engine.c
-_lib: ctypes.CDLL | None = None
-_why: str | None = None  # why the C engine cannot be built here (None: not known yet, or it can)
-
-
-class EngineUnavailable(RuntimeError):
-    """The C engine cannot be built or loaded here; the message says why."""
+EngineUnavailable = native.NativeUnavailable
 
 
 _p, _i64, _f64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
@@ -85,73 +70,11 @@ class NetArgs(ctypes.Structure):
     _fields_ = [("members", _i64), ("layers", _i64), ("dims", _p), ("theta", _p)]
 
 
-def _compiler() -> str:
-    cc = os.environ.get("CC") or "cc"
-    path = shutil.which(cc)
-    if path is None:
-        raise EngineUnavailable(f"no C compiler ({cc!r} not found; set $CC)")
-    return path
-
-
-def _machine_key() -> str:
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-        flags = next((ln for ln in lines if ln.startswith(("flags", "Features"))), "")
-    except OSError:
-        flags = ""
-    return f"{platform.machine()} {platform.processor()} {flags}"
-
-
-def library_path(cc: str) -> Path:
-    key = hashlib.sha256(
-        b"\0".join([_SOURCE.read_bytes(), cc.encode(), " ".join(_FLAGS).encode(), _machine_key().encode()])
-    ).hexdigest()[:16]
-    root = Path(os.environ.get("AUV_CACHE_DIR") or Path.home() / ".cache" / "auv-online-mpc")
-    return root / f"engine-{key}.so"
-
-
-def compile_library(cc: str, dest: Path) -> None:
-    """Compile ``_engine.c`` into ``dest`` (written atomically), natively if the compiler allows it."""
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=dest.parent)
-    os.close(fd)
-    try:
-        last = "no message"
-        for extra in ((_NATIVE,), ()):
-            done = subprocess.run(
-                [cc, *_FLAGS, *extra, str(_SOURCE), "-o", tmp, "-lm"], capture_output=True, text=True, check=False
-            )
-            if done.returncode == 0:
-                os.replace(tmp, dest)
-                return
-            last = (done.stderr.strip().splitlines() or ["no message"])[-1]
-        raise EngineUnavailable(f"the C engine did not compile: {last}")
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def library() -> ctypes.CDLL:
     """The compiled engine (built on first use, then cached); raises EngineUnavailable."""
-    global _lib, _why
-    if _lib is not None:
-        return _lib
-    if _why is not None:
-        raise EngineUnavailable(_why)
-    try:
-        cc = _compiler()
-        path = library_path(cc)
-        if not path.exists():
-            compile_library(cc, path)
-        lib = ctypes.CDLL(str(path))
-        if lib.auv_engine_version() != _VERSION:
-            raise EngineUnavailable(f"{path}: a library of another version")
-    except (EngineUnavailable, OSError) as exc:
-        _why = str(exc)
-        raise EngineUnavailable(_why) from None
+    lib = native.library(_SOURCE, "auv_engine_version", _VERSION)
     lib.auv_fit_run.argtypes = [ctypes.POINTER(FitArgs)]
     lib.auv_predict.argtypes = [ctypes.POINTER(NetArgs), _p, _i64, _p, _p]
-    _lib = lib
     return lib
 
 

@@ -163,19 +163,25 @@ class Trainer:
             else:
                 perm = torch.argsort(torch.rand(e, n, generator=self.gen), dim=1)  # each member its own order
             xp, yp = x[perm], y[perm]  # [E, N, .]
-            sq = torch.zeros(e, dtype=torch.float64)
+            residuals = []
             kl = torch.zeros(e)
             for s0 in starts:
-                xb, yb = xp[:, s0 : s0 + bs], yp[:, s0 : s0 + bs]
+                xb, yb = xp[:, s0 : s0 + bs].contiguous(), yp[:, s0 : s0 + bs].contiguous()
                 out, caches = stack.forward(params, xb, self.gen)
                 d = out - yb
-                sq += d.double().square().sum(dim=(1, 2))
+                residuals.append(d)
                 stack.backward(params, caches, d * (2.0 / d[0].numel()), grads)
                 penalty = stack.penalty(params, grads, kl_weight)
                 if penalty is not None:
-                    kl += penalty * (xb.shape[1] / n)
+                    kl.add_(penalty, alpha=xb.shape[1] / n)
                 self._adam_step(active)
-            loss = (sq / (n * d_out) + kl_weight * kl.double()).tolist()
+            # each member's mean squared residual over the epoch: its whole batches' residuals summed as
+            # one row, then the short last batch's (float32, as the loss a Keras epoch reports)
+            whole = residuals if n % bs == 0 else residuals[:-1]
+            loss = torch.cat(whole, 1).square().reshape(e, -1).sum(dim=1) if whole else torch.zeros(e)
+            if n % bs:
+                loss = loss + residuals[-1].square().reshape(e, -1).sum(dim=1)
+            loss = (loss / (n * d_out) + kl_weight * kl).tolist()
             for i in range(e):
                 if not active[i]:
                     continue

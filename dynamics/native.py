@@ -1,0 +1,107 @@
+"""Building and loading the project's C code: the training engine (``dynamics/learned/_engine.c``) and
+the plant's batched periods (``dynamics/plant/_plant.c``).
+
+Each source is compiled on first use with the system's compiler (``$CC``, else ``cc``), with ``-O3
+-march=native`` (retried without ``-march=native`` for a compiler that refuses it, such as a cross
+compiler), and cached under ``$AUV_CACHE_DIR`` (default ``~/.cache/auv-online-mpc``), keyed by the
+source, the compiler, the flags and the CPU: built once per machine and version, atomically, so
+concurrent workers are safe. The code is plain C11 with GCC and Clang vector extensions (8-lane float
+vectors, which the compilers lower to SSE or AVX on x86, NEON on ARM, scalar code elsewhere); it was
+built and run on x86-64 and, cross-compiled, on aarch64 under qemu. Where it cannot be built (no
+compiler, another compiler's dialect), :class:`NativeUnavailable` says why and the caller falls back
+to its numpy or torch code.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+_FLAGS = ("-O3", "-fno-math-errno", "-ffp-contract=fast", "-fPIC", "-shared", "-std=c11")
+_NATIVE = "-march=native"
+_loaded: dict[Path, ctypes.CDLL] = {}
+_failed: dict[Path, str] = {}
+
+
+class NativeUnavailable(RuntimeError):
+    """A C library cannot be built or loaded here; the message says why."""
+
+
+def compiler() -> str:
+    cc = os.environ.get("CC") or "cc"
+    path = shutil.which(cc)
+    if path is None:
+        raise NativeUnavailable(f"no C compiler ({cc!r} not found; set $CC)")
+    return path
+
+
+def _machine_key() -> str:
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        flags = next((ln for ln in lines if ln.startswith(("flags", "Features"))), "")
+    except OSError:
+        flags = ""
+    return f"{platform.machine()} {platform.processor()} {flags}"
+
+
+def library_path(source: Path, cc: str) -> Path:
+    key = hashlib.sha256(
+        b"\0".join([source.read_bytes(), cc.encode(), " ".join(_FLAGS).encode(), _machine_key().encode()])
+    ).hexdigest()[:16]
+    root = Path(os.environ.get("AUV_CACHE_DIR") or Path.home() / ".cache" / "auv-online-mpc")
+    return root / f"{source.stem.lstrip('_')}-{key}.so"
+
+
+def compile_library(source: Path, cc: str, dest: Path) -> None:
+    """Compile ``source`` into ``dest`` (written atomically), natively if the compiler allows it."""
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=dest.parent)
+    os.close(fd)
+    try:
+        last = "no message"
+        for extra in ((_NATIVE,), ()):
+            done = subprocess.run(
+                [cc, *_FLAGS, *extra, str(source), "-o", tmp, "-lm"], capture_output=True, text=True, check=False
+            )
+            if done.returncode == 0:
+                os.replace(tmp, dest)
+                return
+            last = (done.stderr.strip().splitlines() or ["no message"])[-1]
+        raise NativeUnavailable(f"{source.name} did not compile: {last}")
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def library(source: Path, version_symbol: str, version: int) -> ctypes.CDLL:
+    """The compiled ``source`` (built on first use, then cached), checked by its version function;
+    raises NativeUnavailable with the reason, and remembers it for the process."""
+    if source in _loaded:
+        return _loaded[source]
+    if source in _failed:
+        raise NativeUnavailable(_failed[source])
+    try:
+        cc = compiler()
+        path = library_path(source, cc)
+        if not path.exists():
+            compile_library(source, cc, path)
+        lib = ctypes.CDLL(str(path))
+        if getattr(lib, version_symbol)() != version:
+            raise NativeUnavailable(f"{path}: a library of another version")
+    except (NativeUnavailable, OSError) as exc:
+        _failed[source] = str(exc)
+        raise NativeUnavailable(str(exc)) from None
+    _loaded[source] = lib
+    return lib
+
+
+def forget() -> None:
+    """Forget what was loaded or failed (tests: as a fresh process would)."""
+    _loaded.clear()
+    _failed.clear()
