@@ -23,7 +23,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-_FLAGS = ("-O3", "-fno-math-errno", "-ffp-contract=fast", "-fPIC", "-shared", "-std=c11")
+_FLAGS = ("-O3", "-fno-math-errno", "-fPIC", "-shared", "-std=c11")
 _NATIVE = "-march=native"
 _loaded: dict[Path, ctypes.CDLL] = {}
 _failed: dict[Path, str] = {}
@@ -50,15 +50,15 @@ def _machine_key() -> str:
     return f"{platform.machine()} {platform.processor()} {flags}"
 
 
-def library_path(source: Path, cc: str) -> Path:
+def library_path(source: Path, cc: str, flags: tuple[str, ...] = ()) -> Path:
     key = hashlib.sha256(
-        b"\0".join([source.read_bytes(), cc.encode(), " ".join(_FLAGS).encode(), _machine_key().encode()])
+        b"\0".join([source.read_bytes(), cc.encode(), " ".join(_FLAGS + flags).encode(), _machine_key().encode()])
     ).hexdigest()[:16]
     root = Path(os.environ.get("AUV_CACHE_DIR") or Path.home() / ".cache" / "auv-online-mpc")
     return root / f"{source.stem.lstrip('_')}-{key}.so"
 
 
-def compile_library(source: Path, cc: str, dest: Path) -> None:
+def compile_library(source: Path, cc: str, dest: Path, flags: tuple[str, ...] = ()) -> None:
     """Compile ``source`` into ``dest`` (written atomically), natively if the compiler allows it."""
     dest.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=dest.parent)
@@ -67,7 +67,10 @@ def compile_library(source: Path, cc: str, dest: Path) -> None:
         last = "no message"
         for extra in ((_NATIVE,), ()):
             done = subprocess.run(
-                [cc, *_FLAGS, *extra, str(source), "-o", tmp, "-lm"], capture_output=True, text=True, check=False
+                [cc, *_FLAGS, *flags, *extra, str(source), "-o", tmp, "-lm"],
+                capture_output=True,
+                text=True,
+                check=False,
             )
             if done.returncode == 0:
                 os.replace(tmp, dest)
@@ -79,18 +82,21 @@ def compile_library(source: Path, cc: str, dest: Path) -> None:
             os.unlink(tmp)
 
 
-def library(source: Path, version_symbol: str, version: int) -> ctypes.CDLL:
+def library(source: Path, version_symbol: str, version: int, flags: tuple[str, ...] = ()) -> ctypes.CDLL:
     """The compiled ``source`` (built on first use, then cached), checked by its version function;
-    raises NativeUnavailable with the reason, and remembers it for the process."""
+    raises NativeUnavailable with the reason, and remembers it for the process. ``flags``: the
+    source's own (the training engine lets the compiler contract multiply-adds; the plant's periods
+    do not, so that they give the same bits on every CPU, as IEEE arithmetic without reassociation
+    does: its closed loops without learning are compared to the last digits)."""
     if source in _loaded:
         return _loaded[source]
     if source in _failed:
         raise NativeUnavailable(_failed[source])
     try:
         cc = compiler()
-        path = library_path(source, cc)
+        path = library_path(source, cc, flags)
         if not path.exists():
-            compile_library(source, cc, path)
+            compile_library(source, cc, path, flags)
         lib = ctypes.CDLL(str(path))
         if getattr(lib, version_symbol)() != version:
             raise NativeUnavailable(f"{path}: a library of another version")

@@ -1,11 +1,11 @@
 """Process models for the UKF: fx(sigmas [S, 3], dt, u [3]) -> (next sigmas [S, 3], Q [3, 3] or None).
 
 - ``LearnedProcess``: nu + dt * mean_e F_e(nu, u) with the online-learned model; all sigma points
-  through every member in one batched call. Its Q is its own: ``q="estimate"`` gives
-  diag(c dt^2 sigma^2(x_hat, u)) + Q_floor with sigma the members' std at the estimate (the mean
-  sigma point); ``q="sigma"`` the members' variance averaged over the sigma points with the
-  positive UT covariance weights (the outer points; the spread pushed through the sigma points);
-  ``q="fixed"`` returns None (the filter's Q).
+  through every member in one batched call (``predict``: the C engine's, for a dense ensemble). Its
+  Q is its own: ``q="estimate"`` gives diag(c dt^2 sigma^2(x_hat, u)) + Q_floor with sigma the
+  members' std at the estimate (the mean sigma point); ``q="sigma"`` the members' variance averaged
+  over the sigma points with the positive UT covariance weights (the outer points; the spread pushed
+  through the sigma points); ``q="fixed"`` returns None (the filter's Q).
   c [3] is ``inflation`` on an axis that is measured this step and ``dropout_inflation`` on one
   that is not: the model's error is correlated in time, so over a run of steps with no correction
   it adds up faster than a white per-step variance says; the scale is calibrated
@@ -51,9 +51,8 @@ class LearnedProcess:
     def __call__(self, sigmas: np.ndarray, dt: float, u: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         S = len(sigmas)
         X = np.concatenate([sigmas, np.broadcast_to(u, (S, 3))], 1)
-        F = self.model.sample(X)  # [E, S, 3]: one batched call
-        mean = F.mean(0)
-        var = F.var(0)
+        mean, std = self.model.predict(X)  # [S, 3] each: the members' mean and spread, one batched call
+        var = std**2
         self.last_std = np.sqrt(var[0])
         nxt = sigmas + dt * (mean + self.bias)
         if self.q == "fixed":

@@ -187,13 +187,13 @@ def test_the_library_is_built_once_then_cached(tmp_path, monkeypatch, refuse_nat
     for _ in range(2):  # a fresh process each time, as far as the native module knows
         native.forget()
         assert engine.resolve("auto") == "c"
-    native.forget()  # the next tests build or find the default library again
     calls = log.read_text().splitlines()
     assert len(calls) == (2 if refuse_native else 1)  # built once (natively, or after the refusal without)
     assert len(list((tmp_path / "cache").glob("engine-*.so"))) == 1
     t = Trainer(stack_from(6, 3, (8,)), 2, torch.Generator().manual_seed(0), 1e-3, engine="c")
     t.fit(*_data(), batch_size=8, max_epochs=2, patience=3)
     assert np.isfinite(t.theta.numpy()).all()
+    native.forget()  # last: the next tests load the default library, with $CC and the cache restored
 
 
 def _auv(tmp_path, argv, dagon_csv):

@@ -132,9 +132,9 @@ def test_the_learned_process_propagates_every_sigma_point_in_one_call(model):
     class Counting:
         fitted = True
 
-        def sample(self, X):
+        def predict(self, X):
             calls.append(X.shape)
-            return model.sample(X)
+            return model.predict(X)
 
     ctx = EstimatorContext(dt=0.25, R=np.diag([2.5e-5, 2.5e-5, 9e-6]), model=Counting(), floor_g=np.zeros(3))
     est = make_estimator("ukf-learned-q", ctx)

@@ -72,7 +72,7 @@ class NetArgs(ctypes.Structure):
 
 def library() -> ctypes.CDLL:
     """The compiled engine (built on first use, then cached); raises EngineUnavailable."""
-    lib = native.library(_SOURCE, "auv_engine_version", _VERSION)
+    lib = native.library(_SOURCE, "auv_engine_version", _VERSION, ("-ffp-contract=fast",))
     lib.auv_fit_run.argtypes = [ctypes.POINTER(FitArgs)]
     lib.auv_predict.argtypes = [ctypes.POINTER(NetArgs), _p, _i64, _p, _p]
     return lib

@@ -38,7 +38,7 @@ class PeriodArgs(ctypes.Structure):
 
 
 def library() -> ctypes.CDLL:
-    lib = native.library(_SOURCE, "auv_plant_version", 1)
+    lib = native.library(_SOURCE, "auv_plant_version", 1, ("-ffp-contract=off",))
     lib.auv_plant_periods.argtypes = [ctypes.POINTER(PeriodArgs)]
     return lib
 
