@@ -129,4 +129,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    # python -m experiments.cli: run the package's own module, whose CLIError the commands raise (this
+    # file as __main__ is another module object, with another CLIError class)
+    from experiments.cli import main as _main
+
+    sys.exit(_main())

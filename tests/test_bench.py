@@ -25,8 +25,13 @@ def test_bench_mpc_runs(tmp_path, capsys):
 
 def test_bench_training_runs(tmp_path, dagon_csv, capsys):
     out = tmp_path / "training.json"
-    load("bench_training").main(["--data", str(dagon_csv), "--points", "3", "--out", str(out)])
-    assert json.loads(out.read_text())
+    mod = load("bench_training")
+    mod.EPOCHS = 2
+    mod.main(["--data", str(dagon_csv), "--points", "3", "--shapes", "1", "--candidates", "numba", "--out", str(out)])
+    rec = json.loads(out.read_text())
+    (row,) = rec["us_per_member_step"]
+    assert row["hidden"] == [32, 32] and row["c"] > 0 and row["torch"] > 0 and row["per-member loop"] > 0
+    assert set(rec["learner_ms_per_point"]) == {"c", "torch"}
 
 
 def test_bench_estimation_runs(tmp_path, capsys):

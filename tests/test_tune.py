@@ -17,6 +17,9 @@ from experiments.tune_cmd import BATCHES, LAYERS, LRS, PATIENCES, UNITS, preset_
 
 RIRO_PARAMS = {"layers", "units", "lr", "batch_size", "patience", "p"}
 SMALL = ["--buffer", "20", "--limit", "3", "--workers", "0", "--no-progress"]
+# trials of a few seconds (the torch engine, 30 points): long next to the ~1 ms between the test's look at a
+# running trial and its kill, and longer, not shorter, on a loaded machine
+SLOW = ["--engine", "torch", "--limit", "30"]
 
 
 def _study(out: Path, name: str):
@@ -81,7 +84,7 @@ def _tune(out: Path, dagon_csv, trials: int, *extra: str) -> subprocess.Popen:
 def _kill_while_a_trial_runs(out: Path, dagon_csv):
     """Start ``auv tune`` into ``out`` and kill -9 it while a trial runs; that trial as stored after the
     kill, or None if it finished between the last look and the kill (a race of the test, not the tool)."""
-    proc = _tune(out, dagon_csv, 3)
+    proc = _tune(out, dagon_csv, 3, *SLOW)
     deadline = time.time() + 120
     seen = None
     while time.time() < deadline and seen is None:
@@ -103,14 +106,14 @@ def _kill_while_a_trial_runs(out: Path, dagon_csv):
 
 
 def test_a_killed_tune_resumes_without_losing_or_repeating_a_trial(tmp_path, dagon_csv):
-    for attempt in range(3):  # a trial lasts about a second, the window between look and kill about 1 ms
+    for attempt in range(3):  # a trial lasts seconds, the window between look and kill about 1 ms
         out = tmp_path / f"t{attempt}"
         killed = _kill_while_a_trial_runs(out, dagon_csv)
         if killed is not None:
             break
     assert killed is not None, "three times the trial finished between the look and the kill"
     assert set(killed.params) == RIRO_PARAMS  # as stored after the kill
-    done = _tune(out, dagon_csv, 3)
+    done = _tune(out, dagon_csv, 3, *SLOW)
     log, _ = done.communicate(timeout=300)
     assert done.returncode == 0, log
     assert f"took over stale trial(s) [{killed.number}]" in log
