@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -115,6 +116,7 @@ def main(argv=None) -> int:
             print(f"{job}: {walls}; {ratios}", flush=True)
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=ROOT, check=False)
+        shutil.rmtree(tmp, ignore_errors=True)
     write_record(a.out, record)
     return 0
 

@@ -2,14 +2,14 @@
 the plant's batched periods (``dynamics/plant/_plant.c``).
 
 Each source is compiled on first use with the system's compiler (``$CC``, else ``cc``), with ``-O3
--march=native`` (retried without ``-march=native`` for a compiler that refuses it, such as a cross
-compiler), and cached under ``$AUV_CACHE_DIR`` (default ``~/.cache/auv-online-mpc``), keyed by the
-source, the compiler, the flags and the CPU: built once per machine and version, atomically, so
-concurrent workers are safe. The code is plain C11 with GCC and Clang vector extensions (8-lane float
-vectors, which the compilers lower to SSE or AVX on x86, NEON on ARM, scalar code elsewhere); it was
-built and run on x86-64 and, cross-compiled, on aarch64 under qemu. Where it cannot be built (no
-compiler, another compiler's dialect), :class:`NativeUnavailable` says why and the caller falls back
-to its numpy or torch code.
+-march=native`` and the widest vectors (retried with fewer options for a compiler that refuses one,
+such as a compiler for ARM or a cross compiler), and cached under ``$AUV_CACHE_DIR`` (default
+``~/.cache/auv-online-mpc``), keyed by the source, the compiler, the flags and the CPU: built once
+per machine and version, atomically, so concurrent workers are safe. The code is plain C11 with GCC
+and Clang vector extensions (8- and 16-lane float vectors, which the compilers lower to SSE or AVX
+on x86, NEON on ARM, scalar code elsewhere); it was built and run on x86-64 and, cross-compiled, on
+aarch64 under qemu. Where it cannot be built (no compiler, another compiler's dialect),
+:class:`NativeUnavailable` says why and the caller falls back to its numpy or torch code.
 """
 
 from __future__ import annotations
@@ -24,7 +24,10 @@ import tempfile
 from pathlib import Path
 
 _FLAGS = ("-O3", "-fno-math-errno", "-fPIC", "-shared", "-std=c11")
-_NATIVE = "-march=native"
+# Tried in order: the CPU's own instructions with its widest vectors (x86 compilers otherwise keep
+# AVX-512 machines at 256-bit vectors), then the CPU's own instructions (compilers that do not know the
+# width option, such as those for ARM), then the portable baseline (a cross compiler refuses -march=native).
+_TARGETS = (("-march=native", "-mprefer-vector-width=512"), ("-march=native",), ())
 _loaded: dict[Path, ctypes.CDLL] = {}
 _failed: dict[Path, str] = {}
 
@@ -65,7 +68,7 @@ def compile_library(source: Path, cc: str, dest: Path, flags: tuple[str, ...] = 
     os.close(fd)
     try:
         last = "no message"
-        for extra in ((_NATIVE,), ()):
+        for extra in _TARGETS:
             done = subprocess.run(
                 [cc, *_FLAGS, *flags, *extra, str(source), "-o", tmp, "-lm"],
                 capture_output=True,

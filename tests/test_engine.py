@@ -188,7 +188,8 @@ def test_the_library_is_built_once_then_cached(tmp_path, monkeypatch, refuse_nat
         native.forget()
         assert engine.resolve("auto") == "c"
     calls = log.read_text().splitlines()
-    assert len(calls) == (2 if refuse_native else 1)  # built once (natively, or after the refusal without)
+    # built once: natively, or after the two native tries are refused, without
+    assert len(calls) == (len(native._TARGETS) if refuse_native else 1)
     assert len(list((tmp_path / "cache").glob("engine-*.so"))) == 1
     t = Trainer(stack_from(6, 3, (8,)), 2, torch.Generator().manual_seed(0), 1e-3, engine="c")
     t.fit(*_data(), batch_size=8, max_epochs=2, patience=3)

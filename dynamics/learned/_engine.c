@@ -20,8 +20,6 @@
 
 #define AUV_ENGINE_VERSION 1
 #define MAXL 16 /* dense layers at most */
-#define CB 16   /* output columns per register block (one AVX-512, two AVX or four NEON vectors) */
-#define RB 4    /* rows per register block */
 
 typedef struct {
     int64_t members, layers; /* E, L */
@@ -73,105 +71,169 @@ static void shuffle(int32_t *order, int64_t n, uint64_t *s) {
  * One kernel, z [rows, b] = (bias or 0) + X M, X(i, t) = x[i xr + t xt] for t < k, M [k, b] row-major,
  * then relu: 0 none, 1 training's (NaN to zero), 2 prediction's (NaN kept, so a broken model shows),
  * 3 the input gradient's (zero where mask [rows, b] <= 0: the activations of the layer below).
- * Columns go in vectors of 8 (GCC and Clang vector extensions: SSE or AVX on x86, NEON on ARM,
- * scalar code elsewhere), blocks of RB rows by 16 columns kept in registers, each loaded row of M
- * shared by the block's rows. The last columns of a width that is not a multiple of 8 (the 3
- * outputs) go through a copy of M padded with zero columns. */
+ * Columns go in vectors (GCC and Clang vector extensions: 8 lanes, SSE or AVX on x86, NEON on ARM,
+ * scalar code elsewhere; 16 lanes for the wider layers where the compiler targets AVX-512), blocks of
+ * rows by two vectors kept in registers, each loaded row of M shared by the block's rows. The last
+ * columns of a width that is not a multiple of the vector (the 3 outputs) go through a copy of M
+ * padded with zero columns. */
 typedef float v8 __attribute__((vector_size(32)));
 typedef int32_t v8i __attribute__((vector_size(32)));
+#if defined(__AVX512F__)
+typedef float v16 __attribute__((vector_size(64)));
+typedef int32_t v16i __attribute__((vector_size(64)));
+#define PADW 16
+#else
+#define PADW 8
+#endif
 
-static inline v8 ld(const float *p) {
-    v8 r;
-    memcpy(&r, p, sizeof r);
-    return r;
-}
-
-static inline v8 epilogue(v8 z, int relu, const float *mask) { /* comparisons give lanes of all ones */
-    const v8 zero = {0};
-    if (relu == 1) return (v8)((v8i)z & (z > zero));
-    if (relu == 2) return (v8)((v8i)z & ((z > zero) | (z != z)));
-    if (relu == 3) return (v8)((v8i)z & (ld(mask) > zero));
-    return z;
-}
-
-static inline void put(float *z, v8 v, int64_t n) { /* the first n <= 8 lanes */
-    if (n == 8) {
-        memcpy(z, &v, sizeof v);
-        return;
+/* the kernel for one vector type: V floats a vector T (integer lanes TI), RBV rows a block */
+#define KERNEL(V, T, TI, RBV)                                                                                       \
+    static inline T ld##V(const float *p) {                                                                         \
+        T r;                                                                                                        \
+        memcpy(&r, p, sizeof r);                                                                                    \
+        return r;                                                                                                   \
+    }                                                                                                               \
+    static inline T epilogue##V(T z, int relu, const float *mask) { /* comparisons: lanes of all ones */          \
+        const T zero = {0};                                                                                         \
+        if (relu == 1) return (T)((TI)z & (z > zero));                                                              \
+        if (relu == 2) return (T)((TI)z & ((z > zero) | (z != z)));                                                 \
+        if (relu == 3) return (T)((TI)z & (ld##V(mask) > zero));                                                    \
+        return z;                                                                                                   \
+    }                                                                                                               \
+    static inline void put##V(float *z, T v, int64_t n) { /* the first n <= V lanes */                             \
+        if (n == V) {                                                                                               \
+            memcpy(z, &v, sizeof v);                                                                                \
+            return;                                                                                                 \
+        }                                                                                                           \
+        float t[V];                                                                                                 \
+        memcpy(t, &v, sizeof t);                                                                                    \
+        for (int64_t j = 0; j < n; j++) z[j] = t[j];                                                                \
+    }                                                                                                               \
+    /* rows r0 .. r0 + R of columns c0 .. c0 + V Q of z (R <= RBV, Q <= 2), M's row stride ms, n lanes of the     \
+     * last vector stored (V for a whole one) */                                                                   \
+    static inline __attribute__((always_inline)) void block##V(                                                     \
+        const float *restrict x, int64_t xr, int64_t xt, int64_t k, const float *restrict M, int64_t ms,           \
+        const float *restrict bias, float *restrict z, int64_t zs, int relu, const float *restrict mask, int R,   \
+        int Q, int64_t n) {                                                                                         \
+        T acc[RBV][2];                                                                                              \
+        for (int q = 0; q < Q; q++) {                                                                               \
+            T b0 = {0};                                                                                             \
+            if (bias) {                                                                                             \
+                float t[V] = {0};                                                                                   \
+                memcpy(t, bias + V * q, sizeof(float) * (size_t)(q + 1 < Q ? V : n));                               \
+                b0 = ld##V(t);                                                                                      \
+            }                                                                                                       \
+            for (int i = 0; i < R; i++) acc[i][q] = b0;                                                             \
+        }                                                                                                           \
+        for (int64_t t = 0; t < k; t++) {                                                                           \
+            const T w0 = ld##V(M + t * ms), w1 = Q > 1 ? ld##V(M + t * ms + V) : w0;                                \
+            for (int i = 0; i < R; i++) {                                                                           \
+                const float s = x[i * xr + t * xt];                                                                 \
+                acc[i][0] += s * w0;                                                                                \
+                if (Q > 1) acc[i][1] += s * w1;                                                                     \
+            }                                                                                                       \
+        }                                                                                                           \
+        for (int i = 0; i < R; i++)                                                                                 \
+            for (int q = 0; q < Q; q++) {                                                                           \
+                const int64_t lanes = q + 1 < Q ? V : n, off = i * zs + V * q;                                      \
+                float mk[V] = {0};                                                                                  \
+                const float *mp = mk;                                                                               \
+                if (mask && lanes == V)                                                                             \
+                    mp = mask + off;                                                                                \
+                else if (mask)                                                                                      \
+                    for (int64_t j = 0; j < lanes; j++) mk[j] = mask[off + j];                                      \
+                put##V(z + off, epilogue##V(acc[i][q], relu, mp), lanes);                                           \
+            }                                                                                                       \
+    }                                                                                                               \
+    static void matmul##V(const float *x, int64_t xr, int64_t xt, int64_t rows, int64_t k, const float *M,          \
+                          int64_t b, const float *bias, float *z, int relu, const float *mask, float *pad) {       \
+        int64_t c0 = 0;                                                                                             \
+        while (c0 < b) {                                                                                            \
+            const int64_t left = b - c0;                                                                            \
+            const int Q = left >= 2 * V ? 2 : 1;                                                                    \
+            const int64_t n = left >= V ? V : left;                                                                 \
+            const float *Mc = M + c0;                                                                               \
+            int64_t ms = b;                                                                                         \
+            if (left < V) { /* the last columns through a copy of M padded to V */                                  \
+                for (int64_t t = 0; t < k; t++)                                                                     \
+                    for (int j = 0; j < V; j++) pad[t * V + j] = j < left ? M[t * b + c0 + j] : 0.0f;               \
+                Mc = pad;                                                                                           \
+                ms = V;                                                                                             \
+            }                                                                                                       \
+            const float *bc = bias ? bias + c0 : NULL, *mc = mask ? mask + c0 : NULL;                               \
+            int64_t r = 0;                                                                                          \
+            if (Q == 2) {                                                                                           \
+                for (; r + RBV <= rows; r += RBV)                                                                   \
+                    block##V(x + r * xr, xr, xt, k, Mc, ms, bc, z + r * b + c0, b, relu, mc ? mc + r * b : NULL,    \
+                             RBV, 2, n);                                                                            \
+                for (; r < rows; r++)                                                                               \
+                    block##V(x + r * xr, xr, xt, k, Mc, ms, bc, z + r * b + c0, b, relu, mc ? mc + r * b : NULL, 1, \
+                             2, n);                                                                                 \
+            } else {                                                                                                \
+                for (; r + RBV <= rows; r += RBV)                                                                   \
+                    block##V(x + r * xr, xr, xt, k, Mc, ms, bc, z + r * b + c0, b, relu, mc ? mc + r * b : NULL,    \
+                             RBV, 1, n);                                                                            \
+                for (; r < rows; r++)                                                                               \
+                    block##V(x + r * xr, xr, xt, k, Mc, ms, bc, z + r * b + c0, b, relu, mc ? mc + r * b : NULL, 1, \
+                             1, n);                                                                                 \
+            }                                                                                                       \
+            c0 += V * Q;                                                                                            \
+        }                                                                                                           \
     }
-    float t[8];
-    memcpy(t, &v, sizeof t);
-    for (int64_t j = 0; j < n; j++) z[j] = t[j];
-}
 
-/* rows r0 .. r0 + R of columns c0 .. c0 + 8 V of z (R <= RB, V <= 2), M's row stride ms, n lanes of
- * the last vector stored (8 for a whole one) */
-static inline __attribute__((always_inline)) void block(const float *restrict x, int64_t xr, int64_t xt, int64_t k, const float *restrict M,
-                         int64_t ms, const float *restrict bias, float *restrict z, int64_t zs, int relu,
-                         const float *restrict mask, int R, int V, int64_t n) {
-    v8 acc[RB][2];
-    for (int q = 0; q < V; q++) {
-        v8 b0 = {0};
-        if (bias) {
-            float t[8] = {0};
-            memcpy(t, bias + 8 * q, sizeof(float) * (size_t)(q + 1 < V ? 8 : n));
-            b0 = ld(t);
-        }
-        for (int i = 0; i < R; i++) acc[i][q] = b0;
-    }
-    for (int64_t t = 0; t < k; t++) {
-        const v8 w0 = ld(M + t * ms), w1 = V > 1 ? ld(M + t * ms + 8) : w0;
-        for (int i = 0; i < R; i++) {
-            const float s = x[i * xr + t * xt];
-            acc[i][0] += s * w0;
-            if (V > 1) acc[i][1] += s * w1;
-        }
-    }
-    for (int i = 0; i < R; i++)
-        for (int q = 0; q < V; q++) {
-            const int64_t lanes = q + 1 < V ? 8 : n, off = i * zs + 8 * q;
-            float mk[8] = {0};
-            const float *mp = mk;
-            if (mask && lanes == 8)
-                mp = mask + off;
-            else if (mask)
-                for (int64_t j = 0; j < lanes; j++) mk[j] = mask[off + j];
-            put(z + off, epilogue(acc[i][q], relu, mp), lanes);
-        }
-}
+KERNEL(8, v8, v8i, 4)
+#if defined(__AVX512F__)
+KERNEL(16, v16, v16i, 8)
+#endif
 
+/* z = X M (see above): 16-lane vectors for outputs wider than 8 where the compiler targets AVX-512,
+ * 8-lane ones otherwise */
 static void matmul(const float *x, int64_t xr, int64_t xt, int64_t rows, int64_t k, const float *M, int64_t b,
                    const float *bias, float *z, int relu, const float *mask, float *pad) {
-    int64_t c0 = 0;
-    while (c0 < b) {
-        const int64_t left = b - c0;
-        const int V = left >= 16 ? 2 : 1;
-        const int64_t n = left >= 16 ? 8 : (left >= 8 ? 8 : left);
-        const float *Mc = M + c0;
-        int64_t ms = b;
-        if (left < 8) { /* the last columns through a copy of M padded to 8 */
-            for (int64_t t = 0; t < k; t++)
-                for (int j = 0; j < 8; j++) pad[t * 8 + j] = j < left ? M[t * b + c0 + j] : 0.0f;
-            Mc = pad;
-            ms = 8;
-        }
-        const float *bc = bias ? bias + c0 : NULL, *mc = mask ? mask + c0 : NULL;
-        int64_t r = 0;
-#define BLOCK(R, V_) block(x + r * xr, xr, xt, k, Mc, ms, bc, z + r * b + c0, b, relu, mc ? mc + r * b : NULL, R, V_, n)
-        if (V == 2) {
-            for (; r + RB <= rows; r += RB) BLOCK(RB, 2);
-            for (; r < rows; r++) BLOCK(1, 2);
-        } else {
-            for (; r + RB <= rows; r += RB) BLOCK(RB, 1);
-            for (; r < rows; r++) BLOCK(1, 1);
-        }
-#undef BLOCK
-        c0 += 8 * V;
+#if defined(__AVX512F__)
+    if (b > 8) {
+        matmul16(x, xr, xt, rows, k, M, b, bias, z, relu, mask, pad);
+        return;
     }
+#endif
+    matmul8(x, xr, xt, rows, k, M, b, bias, z, relu, mask, pad);
 }
 
+/* out [b, a] = W [a, b] transposed: whole 8 x 8 blocks by vector shuffles where the compiler has
+ * __builtin_shufflevector (Clang, GCC 12 and later), the rest element by element */
+#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
+#define SH __builtin_shufflevector
+static inline void transpose8(const float *restrict W, int64_t b, float *restrict out, int64_t a) {
+    v8 r[8], t[8], u[8];
+    for (int i = 0; i < 8; i++) r[i] = ld8(W + i * b);
+    for (int i = 0; i < 8; i += 2) { /* 32-bit interleave within 128-bit halves */
+        t[i] = SH(r[i], r[i + 1], 0, 8, 1, 9, 4, 12, 5, 13);
+        t[i + 1] = SH(r[i], r[i + 1], 2, 10, 3, 11, 6, 14, 7, 15);
+    }
+    for (int i = 0; i < 8; i += 4) { /* 64-bit interleave */
+        u[i] = SH(t[i], t[i + 2], 0, 1, 8, 9, 4, 5, 12, 13);
+        u[i + 1] = SH(t[i], t[i + 2], 2, 3, 10, 11, 6, 7, 14, 15);
+        u[i + 2] = SH(t[i + 1], t[i + 3], 0, 1, 8, 9, 4, 5, 12, 13);
+        u[i + 3] = SH(t[i + 1], t[i + 3], 2, 3, 10, 11, 6, 7, 14, 15);
+    }
+    for (int j = 0; j < 4; j++) { /* the 128-bit halves: column j and column j + 4 */
+        const v8 lo = SH(u[j], u[j + 4], 0, 1, 2, 3, 8, 9, 10, 11), hi = SH(u[j], u[j + 4], 4, 5, 6, 7, 12, 13, 14, 15);
+        memcpy(out + j * a, &lo, sizeof lo);
+        memcpy(out + (j + 4) * a, &hi, sizeof hi);
+    }
+}
+#endif
+
 static void transpose(const float *restrict W, int64_t a, int64_t b, float *restrict out) {
-    for (int64_t t = 0; t < a; t++)
+    int64_t t0 = 0, c0 = 0;
+#ifdef SH
+    for (; t0 + 8 <= a; t0 += 8)
+        for (c0 = 0; c0 + 8 <= b; c0 += 8) transpose8(W + t0 * b + c0, b, out + c0 * a + t0, a);
+    c0 = b - b % 8;
+    for (int64_t t = 0; t < t0; t++) /* the columns past the last whole block, of the blocked rows */
+        for (int64_t c = c0; c < b; c++) out[c * a + t] = W[t * b + c];
+#endif
+    for (int64_t t = t0; t < a; t++)
         for (int64_t c = 0; c < b; c++) out[c * a + t] = W[t * b + c];
 }
 
@@ -379,7 +441,7 @@ int auv_fit_run(const auv_fit *f) {
         return 1;
     const int64_t P = lo.P, W = lo.width, L = lo.L, bs = f->batch < f->n ? f->batch : f->n;
     scratch s;
-    const int64_t padn = 8 * (W > bs ? W : bs);
+    const int64_t padn = PADW * (W > bs ? W : bs);
     float *mem = malloc(sizeof(float) * (size_t)(3 * P + 5 * P + P + L * bs * W + 2 * bs * W + W * W + padn +
                                                  f->n * (f->dims[0] + f->dims[L])));
     s.order = malloc(sizeof(int32_t) * (size_t)f->n);
@@ -419,9 +481,9 @@ int auv_predict(const auv_net *net, const float *x, int64_t n, float *mean, floa
     layout lo;
     if (make_layout(net->members, net->layers, net->dims, &lo) || n < 0) return 1;
     const int64_t E = net->members, L = lo.L, W = lo.width, dl = net->dims[L];
-    float *mem = malloc(sizeof(float) * (size_t)(2 * PB * W + 8 * W + E * PB * dl));
+    float *mem = malloc(sizeof(float) * (size_t)(2 * PB * W + PADW * W + E * PB * dl));
     if (!mem) return 2;
-    float *h1 = mem, *h2 = h1 + PB * W, *pad = h2 + PB * W, *outs = pad + 8 * W;
+    float *h1 = mem, *h2 = h1 + PB * W, *pad = h2 + PB * W, *outs = pad + PADW * W;
     FTZ_ON();
     for (int64_t r0 = 0; r0 < n; r0 += PB) {
         const int64_t rows = n - r0 < PB ? n - r0 : PB;
