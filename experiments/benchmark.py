@@ -135,6 +135,23 @@ class Row:
         return re.sub(r"[^A-Za-z0-9_.=-]+", "_", self.spec).strip("_")
 
 
+def with_setting(row: Row, key: str, value: str) -> Row:
+    """``row`` with one more setting (its label in the one spelling of :func:`parse_row`)."""
+    settings = dict(row.settings)
+    settings[key] = value
+    inner = ", ".join(f"{k}={v}" for k, v in settings.items())
+    return parse_row(f"{row.controller}({inner})")
+
+
+def repeat_of(label: str) -> tuple[str, int]:
+    """(the label of the row a repeat row repeats, the repeat's number; 0: not a repeat)."""
+    m = re.search(r"(?:, )?repeat=(\d+)", label)
+    if not m:
+        return label, 0
+    base = (label[: m.start()] + label[m.end() :]).replace("(, ", "(").replace("()", "")
+    return base, int(m.group(1))
+
+
 def split_specs(text: str | Sequence[str]) -> list[str]:
     """'a,b(x=1,y=2),c' -> ['a', 'b(x=1,y=2)', 'c'] (commas inside parentheses stay)."""
     if isinstance(text, str):
@@ -264,10 +281,19 @@ def summarise(results: dict[tuple[str, str], dict], rows: Sequence[Row], case_li
         return math.nan if v is None else float(v)
 
     # a row's oracle and nominal row: of its planner, with its planner settings
-    oracles = {planner_key(r): r.label for r in rows if kind(r.controller) == "truth"}
-    nominals = {planner_key(r): r.label for r in rows if kind(r.controller) == "nominal"}
+    oracles: dict = {}
+    for r in rows:
+        if kind(r.controller) == "truth":
+            oracles.setdefault(planner_key(r), r.label)
+    nominals: dict = {}
+    for r in rows:  # the first nominal row of a planner (not its ukf-physics twin) is the learned rows' reference
+        if kind(r.controller) == "nominal":
+            nominals.setdefault(planner_key(r), r.label)
     pid = next((r.label for r in rows if r.controller == "pid" and not r.settings), None)
     all_oracles = [r.label for r in rows if kind(r.controller) == "truth"]
+    # the rows a practitioner without a learned controller runs (nominal models, PID; on either estimator): a
+    # learned row is compared with the best of them per case
+    practitioner = [r.label for r in rows if kind(r.controller) in ("nominal", "baseline")]
     table = []
     for label in labels:
         row = by_row[label]
@@ -295,7 +321,14 @@ def summarise(results: dict[tuple[str, str], dict], rows: Sequence[Row], case_li
             pv = np.array([rmse(k, pid) for k in keys])
             ok = np.isfinite(own) & np.isfinite(pv)
             entry["beats_pid"] = float(np.mean(own[ok] < pv[ok])) if ok.any() else math.nan
+            # a ratio of the mean RMSEs (below_pid_mean) and the mean of the per-case ratios (pid_ratio_mean)
             entry["below_pid_mean"] = 1 - _mean(own[ok]) / _mean(pv[ok]) if ok.any() else math.nan
+            entry["pid_ratio_mean"] = _mean(own[ok] / pv[ok]) if ok.any() else math.nan
+        if practitioner and label not in practitioner:
+            bp = np.array([np.nanmin([rmse(k, q) for q in practitioner]) for k in keys])
+            ok = np.isfinite(own) & np.isfinite(bp)
+            entry["beats_practitioner"] = float(np.mean(own[ok] < bp[ok])) if ok.any() else math.nan
+            entry["practitioner_ratio_mean"] = _mean(own[ok] / bp[ok]) if ok.any() else math.nan
         if pk in nominals and nominals[pk] != label:
             entry["nominal_row"] = nominals[pk]
             nv = np.array([rmse(k, nominals[pk]) for k in keys])
@@ -317,6 +350,8 @@ def summarise(results: dict[tuple[str, str], dict], rows: Sequence[Row], case_li
     for i, a in enumerate(labels):
         for b in labels[i + 1 :]:
             ra, rb = by_row[a], by_row[b]
+            if repeat_of(a)[1] or repeat_of(b)[1]:
+                continue  # a repeat is not a setting: its spread is the runs' own (``repeats`` below)
             if kind(ra.controller) != "learned" or kind(rb.controller) != "learned":
                 continue
             if planner(ra.controller) != planner(rb.controller):
@@ -342,7 +377,40 @@ def summarise(results: dict[tuple[str, str], dict], rows: Sequence[Row], case_li
     for pair, p_adj in zip(pairs, holm([q["p"] for q in pairs])):
         pair["p_holm"] = p_adj
         pair["significant"] = bool(p_adj < 0.05)
-    return {"rows": table, "pairs": pairs, "sanity": sanity(results, rows, case_list, oracles, nominals)}
+    return {
+        "rows": table,
+        "pairs": pairs,
+        "repeats": repeat_spread(table, labels, keys, rmse),
+        "sanity": sanity(results, rows, case_list, oracles, nominals),
+    }
+
+
+def repeat_spread(table: list[dict], labels: Sequence[str], keys: Sequence[str], rmse) -> list[dict]:
+    """Per row with repeat rows: the mean ratios of the run and its repeats, their range, and over the cases
+    the median of each case's RMSE range across the runs relative to its mean (the run-to-run spread)."""
+    runs: dict[str, list[str]] = {}
+    for label in labels:
+        base, k = repeat_of(label)
+        if k:
+            runs.setdefault(base, [base] if base in labels else []).append(label)
+    by_label = {e["row"]: e for e in table}
+    out = []
+    for base, group in runs.items():
+        ratios = [by_label[g]["ratio_best_mean"] for g in group]
+        r = np.array([[rmse(k, g) for g in group] for k in keys])
+        ok = np.isfinite(r).all(axis=1)
+        rel = (r[ok].max(axis=1) - r[ok].min(axis=1)) / r[ok].mean(axis=1) if ok.any() else np.array([math.nan])
+        out.append(
+            {
+                "row": base,
+                "runs": group,
+                "ratio_best": ratios,
+                "ratio_best_range": float(max(ratios) - min(ratios)),
+                "case_spread_median": float(np.median(rel)),
+                "case_spread_p90": float(np.quantile(rel, 0.9)),
+            }
+        )
+    return out
 
 
 def sanity(results, rows, case_list, oracles: dict, nominals: dict) -> dict:

@@ -43,12 +43,26 @@ from .config import (
     opt,
     run_options,
     to_toml,
+    within,
 )
 from .executors import Reporter
 from .tables import render_table
 
 OWN = ("controller", "strategy", "scenario", "seed", "reference", "params", "duration", "warmup", "data")
-DEFAULT_ROWS = ("mppi", "linear", "oracle", "oracle-linear", "nominal", "nominal-linear", "pid")
+# the rows a practitioner without online learning runs come twice: on the default estimator (the UKF on a model
+# learned online) and on ukf-physics (the vehicle file's plant, fixed Q: nothing learned anywhere)
+DEFAULT_ROWS = (
+    "mppi",
+    "linear",
+    "oracle",
+    "oracle-linear",
+    "nominal",
+    "nominal-linear",
+    "pid",
+    "nominal(estimator=ukf-physics)",
+    "nominal-linear(estimator=ukf-physics)",
+    "pid(estimator=ukf-physics)",
+)
 
 
 def _fields() -> list:
@@ -75,6 +89,15 @@ def _fields() -> list:
             "strategies",
             tuple[str, ...],
             opt(("fifo",), "buffer strategies of the learned rows", choices=online_strategies),
+        ),
+        (
+            "repeats",
+            int,
+            opt(
+                0,
+                "repeat runs of each learned row (another learner seed on the same cases: the run-to-run spread)",
+                check=within(0, 5, why="repeats of every learned row"),
+            ),
         ),
         ("seeds", tuple[Seed, ...] | None, opt(None, "seeds (default: the split's)")),
         ("references", tuple[str, ...] | None, opt(None, "only these of the split's references (default: all)")),
@@ -189,6 +212,9 @@ def plan(cfg) -> tuple[list[bm.Case], list[tuple[bm.Row, str | None]], str | Non
             rows += [(row, s) for s in cfg.strategies]
         else:
             rows.append((row, None))
+    for row, strategy in [(r, s) for r, s in rows if bm.kind(r.controller) == "learned"]:
+        for k in range(1, cfg.repeats + 1):
+            rows.append((bm.with_setting(row, "repeat", str(k)), strategy))
     # a row with planner settings of its own gets the oracle and nominal rows with the same settings,
     # when the plain ones are asked for (a ratio to an oracle that plans differently would mislead)
     labels = {r.label for r, _ in rows}
@@ -371,6 +397,9 @@ SUMMARY_KEYS = (
     "ratio_best_ci",
     "beats_pid",
     "below_pid_mean",
+    "pid_ratio_mean",
+    "beats_practitioner",
+    "practitioner_ratio_mean",
     "beats_nominal",
     "beats_nominal_off_nominal",
     "solve_ms_median",
@@ -400,7 +429,9 @@ def summary_table(summary: dict) -> tuple[list[str], list[list[str]]]:
         "÷ own oracle [95% CI]",
         "÷ best oracle [95% CI]",
         "beats PID",
-        "vs PID (mean)",
+        "÷ PID (per case)",
+        "beats best practitioner",
+        "÷ best practitioner (per case)",
         "beats nominal",
         "median solve ms",
         "real-time x",
@@ -414,9 +445,9 @@ def summary_table(summary: dict) -> tuple[list[str], list[list[str]]]:
                 _ci(r, "ratio"),
                 _ci(r, "ratio_best"),
                 _pct(r.get("beats_pid")),
-                "—"
-                if r.get("below_pid_mean") is None or not math.isfinite(r["below_pid_mean"])
-                else f"{-100 * r['below_pid_mean']:+.0f}%",
+                _f(r.get("pid_ratio_mean"), 2),
+                _pct(r.get("beats_practitioner")),
+                _f(r.get("practitioner_ratio_mean"), 2),
                 _pct(r.get("beats_nominal")),
                 _f(r["solve_ms_median"], 1),
                 _f(r["realtime_factor_median"], 1),
@@ -434,8 +465,32 @@ def render_md(summary: dict, head, body, cfg, n_cases: int) -> str:
         f"RMSE total after the first {cfg.warmup:g} s of {cfg.duration:g} s runs (u, v, r pooled). Ratios: mean over "
         "cases of the row's RMSE over the case's oracle of the same planner (own) or the best oracle row of the "
         "case; 95% cluster bootstrap intervals, the (reference, scenario) groups resampled with their seeds. "
-        "'beats': share of cases with a lower RMSE; 'vs PID': the mean RMSE against PID's over the same cases.",
+        "'beats': share of cases with a lower RMSE; '÷ PID': the mean over cases of the row's RMSE over PID's; "
+        "'best practitioner': per case the best of the rows with no learned controller (nominal models and PID, "
+        "on either estimator).",
     ]
+    if summary.get("repeats"):
+        out += [
+            "",
+            "Repeat runs (another learner seed on the same cases, --repeats): the mean ratio to the best oracle of "
+            "each run, and over the cases the median (90th percentile) of a case's RMSE range across the runs "
+            "relative to its mean:",
+            "",
+            render_table(
+                ["row", "÷ best oracle, each run", "range", "case spread median", "case spread p90"],
+                [
+                    [
+                        r["row"],
+                        ", ".join(f"{x:.3f}" for x in r["ratio_best"]),
+                        f"{r['ratio_best_range']:.3f}",
+                        _pct(r["case_spread_median"]),
+                        _pct(r["case_spread_p90"]),
+                    ]
+                    for r in summary["repeats"]
+                ],
+                markdown=True,
+            ),
+        ]
     if summary["pairs"]:
         out += [
             "",

@@ -19,14 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from dynamics.data import SPLITS, DataError, estimate_sampling_period, load_csv, load_dagon, make_split
+from dynamics.data import SPLITS, DataError, estimate_sampling_period, load_csv, load_dagon, make_split, sequential
 from dynamics.io import atomic_write_json
 from dynamics.metrics import r2_per_output
 from dynamics.plant import calibration as cal
 from dynamics.plant.params import load_vehicle
 
 from .cli import CLIError, check_out_dir, check_out_file, command_settings
-from .config import add_options, check_fields, ge, gt, opt
+from .config import ConfigError, add_options, check_fields, ge, gt, opt, within
 
 AXES = ("u", "v", "r")
 
@@ -54,6 +54,12 @@ class CalibrateConfig:
         None, "folder for calibration.json and calibration.png (default: beside --out)", metavar="DIR", run=False
     )
     split: str = opt("subsampled_sequential", "fit on its train rows, report on its test rows", choices=SPLITS.names)
+    train_fraction: float | None = opt(
+        None,
+        "sequential only: the share of the log's first rows it fits on (default 0.6; the next 20% are left out, "
+        "the rest reported on)",
+        check=within(0.05, 0.95),
+    )
     segment: int = opt(2000, "rows per free-run segment", check=ge(10))
     surge_mass: float | None = opt(
         None, "m11 [kg], fixes the force scale (default: the vehicle file's M[0][0], Dagon's 82.5)", check=gt(0)
@@ -64,6 +70,8 @@ class CalibrateConfig:
 
     def __post_init__(self) -> None:
         check_fields(self)
+        if self.train_fraction is not None and self.split != "sequential":
+            raise ConfigError("train_fraction", f"only with --split sequential (got --split {self.split})")
 
 
 def add_parser(sub) -> None:
@@ -121,7 +129,11 @@ def run(args) -> int:
     vehicle = load_vehicle(args.vehicle)
     data = load_dagon(args.data, n_thrusters=vehicle.n_thrusters)
     X, Y = data.X, data.Y
-    split = make_split(args.split, len(X))
+    if args.train_fraction is not None:
+        f = args.train_fraction
+        split = sequential(len(X), (f, min(0.2, (1 - f) / 2)))
+    else:
+        split = make_split(args.split, len(X))
     log_segment, t = optional_columns(data.source)
     dt = period(t, log_segment) if t is not None else estimate_sampling_period(data).dt
     lim = np.stack([vehicle.n_min, vehicle.n_max], 1)

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from experiments import benchmark as bm
+from experiments.benchmark_cmd import BenchmarkConfig, plan, row_label, track_config
 from experiments.cli import main
+from experiments.config import build
 
 
 def test_the_splits_share_nothing_but_nominal_and_meet_their_sizes():
@@ -224,3 +226,78 @@ def test_cluster_bootstrap_resamples_groups_and_holm_adjusts():
     adj = bm.holm(p)
     assert adj == pytest.approx([0.04, 0.09, 0.09, 0.5])  # 4 x 0.01, 3 x 0.03, max(2 x 0.04, 0.09), 0.5
     assert all(a >= q for a, q in zip(adj, p))
+
+
+def test_practitioner_rows_and_repeats_in_the_summary():
+    """The learned row is compared per case with the best row that learns nothing (nominal models and PID on
+    ukf-physics too); a repeat row is summarised as the run-to-run spread, not as a paired setting."""
+    cases = [bm.Case("test", f"ref{i}", bm.Scenario("nominal"), 10) for i in range(12)]
+    rows = [
+        bm.Row("oracle-linear", "oracle-linear"),
+        bm.Row("nominal-linear", "nominal-linear"),
+        bm.Row("nominal-linear(estimator=ukf-physics)", "nominal-linear", (("estimator", "ukf-physics"),)),
+        bm.Row("pid", "pid"),
+        bm.Row("linear / fifo", "linear"),
+        bm.Row("linear(repeat=1) / fifo", "linear", (("repeat", "1"),)),
+    ]
+    results = {}
+    for i, c in enumerate(cases):
+        o = 0.005
+        vals = {
+            "oracle-linear": o,
+            "nominal-linear": 1.5 * o,
+            "nominal-linear(estimator=ukf-physics)": (1.1 if i % 2 else 1.3) * o,  # better than the learned on half
+            "pid": 2.0 * o,
+            "linear / fifo": 1.2 * o,
+            "linear(repeat=1) / fifo": (1.2 if i % 3 else 1.32) * o,
+        }
+        for k, v in vals.items():
+            results[(c.key, k)] = {"rmse_total": v, "solve_ms_median": 1.0, "realtime_factor": 10.0}
+    s = bm.summarise(results, rows, cases)
+    by = {r["row"]: r for r in s["rows"]}
+    lin = by["linear / fifo"]
+    assert lin["nominal_row"] == "nominal-linear"  # the first nominal row, not its ukf-physics twin
+    assert lin["beats_practitioner"] == pytest.approx(0.5)
+    assert lin["practitioner_ratio_mean"] == pytest.approx(np.mean([1.2 / 1.1, 1.2 / 1.3]))
+    assert lin["pid_ratio_mean"] == pytest.approx(0.6) and lin["below_pid_mean"] == pytest.approx(0.4)
+    assert "beats_practitioner" not in by["pid"]
+    assert s["pairs"] == []  # a repeat is not paired with its run
+    (rep,) = s["repeats"]
+    assert rep["row"] == "linear / fifo" and rep["runs"] == ["linear / fifo", "linear(repeat=1) / fifo"]
+    assert rep["ratio_best"][0] == pytest.approx(1.2) and rep["ratio_best"][1] == pytest.approx(1.24)
+    assert rep["case_spread_median"] == pytest.approx(0.0)
+    assert rep["case_spread_p90"] == pytest.approx(0.12 / 1.26, rel=1e-6)
+
+
+def test_repeats_add_rows_with_another_learner_seed():
+    assert bm.repeat_of("linear(anchor=3, repeat=2) / fifo") == ("linear(anchor=3) / fifo", 2)
+    assert bm.repeat_of("linear(repeat=1) / fifo") == ("linear / fifo", 1)
+    assert bm.repeat_of("linear / fifo") == ("linear / fifo", 0)
+    cfg = build(BenchmarkConfig, {"controllers": ("linear", "oracle-linear", "pid"), "repeats": 2})
+    _, rows, _ = plan(cfg)
+    labels = [row_label(r, s) for r, s in rows]
+    assert labels == [
+        "linear / fifo",
+        "oracle-linear",
+        "pid",
+        "linear(repeat=1) / fifo",
+        "linear(repeat=2) / fifo",
+    ]
+    case = bm.cases("tune", False, True)[0]
+    a = track_config(cfg, case, rows[0][0], "fifo", None)
+    b = track_config(cfg, case, rows[3][0], "fifo", None)
+    assert (a.learner.repeat, b.learner.repeat) == (0, 1) and a.seed == b.seed
+
+
+def test_a_repeat_draws_another_learner_on_the_same_case():
+    from dynamics.learned.online import LearnerSettings, build_learner
+
+    X = np.random.default_rng(0).normal(size=(40, 6))
+    Y = X[:, :3] * 0.1
+    preds = []
+    for repeat in (0, 0, 1):
+        learner = build_learner(LearnerSettings(repeat=repeat), seed=3)
+        learner.model.fit(X, Y, max_epochs=2)
+        preds.append(learner.model.predict(X[:5])[0])
+    np.testing.assert_array_equal(preds[0], preds[1])  # the same run twice: the same numbers
+    assert np.abs(preds[0] - preds[2]).max() > 1e-6  # a repeat: another draw

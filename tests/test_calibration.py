@@ -76,6 +76,21 @@ def test_calibrate_command_writes_params_and_report(dagon_csv, tmp_path, capsys)
     assert "one-step R2 (held out)" in capsys.readouterr().out
 
 
+def test_calibrate_on_the_first_rows_of_a_log(dagon_csv, tmp_path, capsys):
+    """--split sequential --train-fraction F fits on the log's first F of the rows only (a held-out
+    estimation then evaluates after them); the fraction without the sequential split is refused."""
+    out = tmp_path / "p36.toml"
+    args = ["calibrate", "--data", str(dagon_csv), "--out", str(out), "--max-nfev", "2", "--segment", "3000"]
+    assert main([*args, "--split", "sequential", "--train-fraction", "0.36"]) == 0
+    rep = json.loads((tmp_path / "calibration.json").read_text())
+    n = len(np.loadtxt(dagon_csv, delimiter=",", skiprows=1, usecols=0))
+    assert rep["split"] == "sequential" and rep["fit_rows"] == round(0.36 * n)
+    capsys.readouterr()
+    assert main([*args, "--train-fraction", "0.36"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--train-fraction" in err[0] and "sequential" in err[0]
+
+
 def test_simulate_then_replay_round_trip(tmp_path, capsys):
     log = tmp_path / "log.csv"
     assert main(["simulate", "--duration", "60", "--seed", "1", "--out", str(log)]) == 0

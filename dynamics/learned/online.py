@@ -322,6 +322,12 @@ class LearnerSettings:
         "torch (the reference)",
         choices=ENGINES,
     )
+    repeat: int = opt(
+        0,
+        "a repeat of the run: another draw of the learner's initial weights, shuffles and strategy, the case "
+        "(reference, noise, sensors) unchanged; 0 is the run itself",
+        check=within(0, 1000, why="repeats"),
+    )
 
     def __post_init__(self) -> None:
         lower(self, "strategy", "uq", "engine")
@@ -350,6 +356,8 @@ def build_learner(
     from .presets import default_params, model_preset
 
     uq, strategy = settings.uq, settings.strategy
+    if settings.repeat:  # another learner on the same case: its own seed, drawn from (seed, repeat)
+        seed = int(np.random.SeedSequence([seed, settings.repeat, 11]).generate_state(1)[0] >> 1)
     if prior not in PRIORS:
         raise ValueError(f"prior must be one of {', '.join(PRIORS)}, got {prior!r}")
     from ..plant.equations import Plant
