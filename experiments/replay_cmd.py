@@ -13,7 +13,7 @@ from dynamics.learned.buffers import STRATEGIES
 from dynamics.learned.engine import ENGINES
 from dynamics.learned.models import MODELS, ModelConfig, for_model
 from dynamics.learned.online import SCALINGS, make_stream
-from dynamics.learned.presets import default_params, model_preset
+from dynamics.learned.presets import default_params, model_preset, preset_file, preset_names
 from dynamics.plant.params import check_vehicle, load_vehicle
 
 from . import tables
@@ -96,9 +96,11 @@ class ReplayConfig:
     samples: int | None = opt(None, "model: stochastic passes (dropout, flipout)", check=ge(2))
     presets: str | None = opt(
         None,
-        "TOML file of presets per [uq.strategy] table (model hyperparameters and the strategy's p / t / "
-        "q, e.g. auv tune's best.toml); the model options given here still win",
-        metavar="TOML",
+        "presets per [uq.strategy] table (model hyperparameters and the strategy's p / t / q): a TOML file "
+        "(e.g. auv tune's best.toml) or a shipped one's name: 'paper' (the paper's code's per-strategy "
+        "settings for the ensemble; its row is --presets paper --units raw); the model options given "
+        "here still win",
+        metavar="TOML|NAME",
     )
     out: str = opt("runs/replay", "output folder", run=False)
     workers: int | None = opt(None, "parallel runs (default: CPU cores; 0 = in this process)", check=ge(0), run=False)
@@ -153,16 +155,19 @@ PRESET_MODEL_KEYS = (
 PRESET_PARAM_KEYS = ("p", "t", "q")
 
 
-def load_presets(path: str) -> dict[tuple[str, str], tuple[dict, dict]]:
-    """{(uq, strategy): (model keyword arguments, strategy parameters)} from a presets file: tables
-    [uq.strategy] of ModelConfig fields and p / t / q. A wrong name, key or value is a one-line error."""
+def load_presets(spec: str) -> dict[tuple[str, str], tuple[dict, dict]]:
+    """{(uq, strategy): (model keyword arguments, strategy parameters)} from a presets file (a path or a
+    shipped one's name): tables [uq.strategy] of ModelConfig fields and p / t / q. A wrong name, key or
+    value is a one-line error."""
     import tomllib
 
+    path = str(preset_file(spec))
     try:
         with open(path, "rb") as f:
             doc = tomllib.load(f)
     except OSError as exc:
-        raise CLIError(f"--presets: cannot read {path!r}: {exc.strerror}") from None
+        shipped = ", ".join(preset_names())
+        raise CLIError(f"--presets: cannot read {path!r}: {exc.strerror} (shipped presets: {shipped})") from None
     except tomllib.TOMLDecodeError as exc:
         raise CLIError(f"{path}: {exc}") from None
     out: dict[tuple[str, str], tuple[dict, dict]] = {}

@@ -35,6 +35,7 @@ def run_main(capsys, *argv):
         (["--limit", "0"], "--limit: must be a finite number >= 1"),
         (["--hidden", "0,4"], "--hidden: must be a finite number > 0 (got 0)"),
         (["--scaling", "log"], "--scaling: unknown name 'log'"),
+        (["--presets", "nosuch"], "--presets: cannot read 'nosuch': No such file or directory (shipped presets: paper"),
         (["--bogus"], "unrecognized arguments: --bogus"),
     ],
 )
@@ -275,6 +276,52 @@ def test_model_presets_per_strategy_and_explicit_overrides(dagon_csv):
     assert all(sp.model["hidden"] == [4, 4] and sp.model["patience"] == 7 for sp in o.values())
     assert o["threshold"].params == {"t": 0.03} and o["riro"].params == {"p": 0.3}  # dropout's paper p
     assert o["fifo"].uq == "dropout"
+
+
+def test_shipped_paper_presets_validate_and_say_where_each_value_comes_from():
+    import fnmatch
+    import tomllib
+
+    from dynamics.learned.models import ModelConfig
+    from dynamics.learned.presets import model_preset, preset_file, preset_names
+    from experiments.paper import PAPER_STRATEGIES
+    from experiments.replay_cmd import load_presets
+
+    assert "paper" in preset_names()
+    path = preset_file("paper")
+    root = Path(__file__).resolve().parents[1]
+    package_data = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    rel = path.relative_to(root / "dynamics" / "learned").as_posix()
+    assert any(fnmatch.fnmatch(rel, g) for g in package_data["dynamics.learned"])  # shipped with the package
+    presets = load_presets("paper")
+    assert {s for uq, s in presets if uq == "ensemble"} == set(PAPER_STRATEGIES)
+    for (uq, strategy), (model, _) in presets.items():
+        ModelConfig(**{**model_preset(uq, strategy), **model})
+    assert presets[("ensemble", "fifo")][0] == {
+        "hidden": [64, 64, 64],
+        "lr": 1e-4,
+        "batch_size": 2,
+        "patience": 5,
+        "max_epochs": 100,
+        "members": 10,
+    }
+    assert presets[("ensemble", "riro")][1] == {"p": 0.2}
+    assert presets[("ensemble", "threshold")][1] == {"t": 0.0156}
+    assert presets[("ensemble", "threshold-greedy")][1] == {"t": 0.0228}
+    assert "standardise" not in str(presets)  # the units stay --units' (the paper's row adds --units raw)
+    for line in path.read_text().splitlines():  # every value says whether it was read or assumed
+        if "=" in line and not line.lstrip().startswith("#"):
+            assert "# read" in line or "# assumed" in line, line
+
+
+def test_replay_presets_paper_reaches_the_run(capsys, dagon_csv, tmp_path):
+    argv = ["replay", "--data", str(dagon_csv), "--strategy", "fifo", "--presets", "paper", "--units", "raw"]
+    argv += ["--limit", "3", "--max-epochs", "2", "--workers", "0", "--no-progress", "--out", str(tmp_path)]
+    code, _, err = run_main(capsys, *argv)
+    assert code == 0, err
+    model = json.loads((tmp_path / "ensemble/fifo/seed0/summary.json").read_text())["config"]["model"]
+    assert model["lr"] == 1e-4 and model["batch_size"] == 2 and model["hidden"] == [64, 64, 64]  # the file's
+    assert model["max_epochs"] == 2 and model["standardise"] is False  # the options given still win
 
 
 def test_dask_scheduler_runs_the_same_sweep(capsys, dagon_csv, tmp_path):

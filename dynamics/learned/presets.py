@@ -14,8 +14,12 @@ hyperparameters for dropout and flipout). Offline trains once, until early stopp
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 from .buffers import STRATEGIES
+
+# shipped presets files (``auv replay --presets NAME``): paper.toml, the paper's own training settings
+PRESET_DIR = Path(__file__).with_name("preset_files")
 
 # p (RIRO) and t (thresholds) the paper ran dropout and flipout with; the ensemble's are the classes' defaults
 UQ_PARAMS: dict[str, dict[str, dict]] = {
@@ -46,3 +50,17 @@ def default_params(uq: str, strategy: str) -> dict:
 def model_preset(uq: str, strategy: str) -> dict:
     """ModelConfig keyword arguments of the preset for this uq and strategy."""
     return {**BASE_PRESET, **MODEL_PRESETS.get(strategy, {})}
+
+
+def preset_names() -> tuple[str, ...]:
+    """The shipped presets files, by the name ``--presets`` takes."""
+    return tuple(sorted(p.stem for p in PRESET_DIR.glob("*.toml")))
+
+
+def preset_file(spec: str) -> Path:
+    """The presets file ``spec`` names: a file of that path, else a shipped one's name (``paper``).
+    The path is returned as given where neither exists (reading it then fails)."""
+    p = Path(spec)
+    if not p.is_file() and spec.lower() in preset_names():
+        return PRESET_DIR / f"{spec.lower()}.toml"
+    return p
