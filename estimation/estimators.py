@@ -72,6 +72,13 @@ class UKFSettings:
         0.0, "unscented transform: kappa", check=within(-2, 100, why="3 + kappa > 0 for the 3 states"), cli=False
     )
     cross_update: bool = opt(False, "a partial measurement also corrects the unmeasured components", cli=False)
+    residual_shrink: float = opt(
+        0.0,
+        "with a physics prior: the learned filter's residual weighted by m^2 / (m^2 + k s^2) per axis (its mean m, "
+        "its members' spread s; 0: the residual as it is)",
+        check=within(0, 100, why="a weight on the members' variance"),
+        metavar="K",
+    )
 
     def __post_init__(self) -> None:
         for name in ("g", "floor_g", "dropout_inflation"):
@@ -91,6 +98,7 @@ class UKFSettings:
             beta=self.ut_beta,
             kappa=self.ut_kappa,
             cross_update=self.cross_update,
+            residual_shrink=self.residual_shrink,
         )
         kw.update({k: v for k, v in overrides.items() if v is not None})
         return EstimatorContext(dt=dt, R=R, model=model, plant=plant, **kw)  # type: ignore[arg-type]
@@ -115,6 +123,7 @@ class EstimatorContext:
     kappa: float = 0.0
     cross_update: bool = False  # False: a partial measurement corrects only its own components
     central_mean: bool = False  # the predicted mean from the central sigma point (estimation.ukf)
+    residual_shrink: float = 0.0  # the learned filter's residual weighted by its members' agreement (process.py)
 
     def Q(self, g=None) -> np.ndarray:
         g = self.g if g is None else np.asarray(g, dtype=float)
@@ -223,6 +232,7 @@ class LearnedQ(_UKFEstimator):
             q_floor=ctx.Q(ctx.floor_g),
             inflation=ctx.inflation,
             dropout_inflation=ctx.dropout_inflation,
+            shrink=ctx.residual_shrink,
         )
         super().__init__(ctx, proc, None)
 

@@ -11,6 +11,10 @@ u the N thruster commands held over the step.
   that is not: the model's error is correlated in time, so over a run of steps with no correction
   it adds up faster than a white per-step variance says; the scale is calibrated
   (``estimation.tuning``).
+  With ``shrink`` = k > 0 and a model with a physics prior (``predict_parts``: the nominal plant's
+  acceleration f, the residual's mean m and spread s), the mean is f + w m, w = m^2 / (m^2 + k s^2) per
+  axis: the residual counts where its members agree on it and fades toward the physics where they do
+  not (the posterior mean of a residual with a zero-mean prior of variance m^2 observed with noise k s^2).
 - ``PlantProcess``: one RK4 step of the vehicle's plant (the --vehicle file; nominal conditions).
 - ``RandomWalk``: nu stays (no model).
 """
@@ -33,6 +37,7 @@ class LearnedProcess:
         inflation=1.0,
         dropout_inflation=1.0,
         weights: np.ndarray | None = None,
+        shrink: float = 0.0,
     ) -> None:
         if q not in Q_MODES:
             raise ValueError(f"learned process noise: q must be one of {', '.join(Q_MODES)}, got {q!r}")
@@ -43,6 +48,7 @@ class LearnedProcess:
         self.bias = np.zeros(3)  # [3] an acceleration added to the model (the offset-free MPC's disturbance)
         self.q_floor = np.zeros((3, 3)) if q_floor is None else np.asarray(q_floor, dtype=float)
         self.weights = weights  # Wc of the sigma points, for q="sigma"
+        self.shrink = float(shrink) if hasattr(model, "predict_parts") else 0.0
         self.last_std = np.full(3, np.nan)  # sigma(x_hat, u) of the last call [3]
 
     @property
@@ -53,7 +59,11 @@ class LearnedProcess:
         S = len(sigmas)
         u = np.asarray(u, dtype=float)
         X = np.concatenate([sigmas, np.broadcast_to(u, (S, len(u)))], 1)
-        mean, std = self.model.predict(X)  # [S, 3] each: the members' mean and spread, one batched call
+        if self.shrink > 0:
+            f, m, std = self.model.predict_parts(X)  # [S, 3] each: nominal, residual mean and spread
+            mean = f + m * (m * m / (m * m + self.shrink * std * std + 1e-30))
+        else:
+            mean, std = self.model.predict(X)  # [S, 3] each: the members' mean and spread, one batched call
         var = std**2
         self.last_std = np.sqrt(var[0])
         nxt = sigmas + dt * (mean + self.bias)

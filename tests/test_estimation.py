@@ -170,6 +170,43 @@ def test_learned_process_noise_is_the_model_variance_plus_floor(model):
         LearnedProcess(model, q="magic")
 
 
+def test_the_shrunk_residual_counts_where_its_members_agree():
+    """residual_shrink k: the mean is f + w m, w = m^2 / (m^2 + k s^2) per axis: a residual its members agree on
+    (m >> s) is kept, one they disagree on (s >> m) fades toward the physics; a model without a prior ignores k."""
+
+    class Parts:
+        fitted = True
+
+        def predict_parts(self, X):
+            n = len(X)
+            f = np.tile([0.1, 0.2, 0.3], (n, 1))
+            m = np.tile([0.05, 0.05, 0.0], (n, 1))
+            s = np.tile([0.0005, 0.5, 0.1], (n, 1))  # u: sure, v: unsure, r: no residual at all
+            return f, m, s
+
+        def predict(self, X):
+            f, m, s = self.predict_parts(X)
+            return f + m, s
+
+    sig = np.zeros((7, 3))
+    u = np.zeros(3)
+    plain, _ = LearnedProcess(Parts())(sig, 1.0, u)
+    np.testing.assert_allclose(plain[0], [0.15, 0.25, 0.3])
+    shrunk, Q = LearnedProcess(Parts(), shrink=1.0)(sig, 1.0, u)
+    w = 0.05**2 / (0.05**2 + np.array([0.0005, 0.5]) ** 2)
+    np.testing.assert_allclose(shrunk[0], [0.1 + 0.05 * w[0], 0.2 + 0.05 * w[1], 0.3])
+    assert shrunk[0, 0] == pytest.approx(0.15, abs=1e-5) and shrunk[0, 1] == pytest.approx(0.2, abs=1e-3)
+    np.testing.assert_allclose(np.diag(Q), [0.0005**2, 0.5**2, 0.1**2])  # the spread is the process noise still
+
+    class NoPrior:
+        fitted = True
+
+        def predict(self, X):
+            return np.full((len(X), 3), 0.5), np.full((len(X), 3), 1.0)
+
+    np.testing.assert_allclose(LearnedProcess(NoPrior(), shrink=1.0)(sig, 1.0, u)[0], 0.5)
+
+
 def test_every_estimator_is_registered_and_stays_finite(model, rng):
     plant = Plant(dagon())
     ctx = EstimatorContext(dt=plant.dt, R=np.diag([2.5e-5, 2.5e-5, 9e-6]), model=model, plant=plant)

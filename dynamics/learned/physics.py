@@ -129,6 +129,16 @@ class PhysicsResidual:
         m, s = self.base.predict(X)
         return f + m, s
 
+    def predict_parts(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(the nominal plant's acceleration, the residual's mean, its spread) [..., 3] each; predict's mean
+        is their first two summed."""
+        X = np.asarray(X, dtype=float)
+        f = self.nominal(X)
+        if not self.base.fitted:
+            return f, np.zeros_like(f), np.zeros_like(f)
+        m, s = self.base.predict(X)
+        return f, m, s
+
     def sample(self, X: np.ndarray) -> np.ndarray:
         X = np.asarray(X, dtype=float)
         f = self.nominal(X)
