@@ -14,7 +14,8 @@ u the N thruster commands held over the step.
   With ``shrink`` = k > 0 and a model with a physics prior (``predict_parts``: the nominal plant's
   acceleration f, the residual's mean m and spread s), the mean is f + w m, w = m^2 / (m^2 + k s^2) per
   axis: the residual counts where its members agree on it and fades toward the physics where they do
-  not (the posterior mean of a residual with a zero-mean prior of variance m^2 observed with noise k s^2).
+  not (the posterior mean of a residual with a zero-mean prior of variance m^2 observed with noise k s^2);
+  its variance adds w (1 - w) m^2 to the members' s^2, the spread between the two hypotheses.
 - ``PlantProcess``: one RK4 step of the vehicle's plant (the --vehicle file; nominal conditions).
 - ``RandomWalk``: nu stays (no model).
 """
@@ -61,10 +62,13 @@ class LearnedProcess:
         X = np.concatenate([sigmas, np.broadcast_to(u, (S, len(u)))], 1)
         if self.shrink > 0:
             f, m, std = self.model.predict_parts(X)  # [S, 3] each: nominal, residual mean and spread
-            mean = f + m * (m * m / (m * m + self.shrink * std * std + 1e-30))
+            w = m * m / (m * m + self.shrink * std * std + 1e-30)
+            mean = f + w * m
+            # the doubt about which is right, the physics alone or with the residual, weighed w : 1 - w
+            var = std**2 + w * (1 - w) * m * m
         else:
             mean, std = self.model.predict(X)  # [S, 3] each: the members' mean and spread, one batched call
-        var = std**2
+            var = std**2
         self.last_std = np.sqrt(var[0])
         nxt = sigmas + dt * (mean + self.bias)
         if self.q == "fixed":

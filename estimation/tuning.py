@@ -9,11 +9,12 @@ filters replaces a len(G_GRID)^3 grid. The RMSE is taken outside the record's DV
 
 The learned variance is an uncalibrated signal; its scale on steps with no measurement of an axis,
 c [3] (Q = diag(c dt^2 sigma^2) + Q_floor there), is the smallest of C_GRID whose 2-sigma band
-covers the truth on 90% of the calibration record's dropout steps, per axis (variance calibration,
-as temperature scaling is for classifiers). On measured steps the scale is 1. The c candidates
-run in the same pass as the floor grid, so they use the default floor (estimators.DEFAULT_FLOOR_G),
-not the floor that pass picks; the two are close on the Dagon records, and the coverage reported
-by ``auv estimate`` is measured on the test record with the pair actually used.
+covers the truth on ``coverage`` (99% by default) of the calibration record's dropout steps, per
+axis (variance calibration, as temperature scaling is for classifiers). On measured steps the scale
+is 1. The c candidates run in the same pass as the floor grid, so they use the default floor
+(estimators.DEFAULT_FLOOR_G), not the floor that pass picks; the two are close on the Dagon records,
+and the coverage reported by ``auv estimate`` is measured on the test record with the pair actually
+used.
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ from .runner import run_filters
 
 G_GRID = tuple(float(x) for x in np.logspace(-3.5, -1, 15))  # m/s^2 (rad/s^2 for r), steps of 1.5x
 C_GRID = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)  # inflation of the learned variance
-COVERAGE = 0.9
+# the calibration's coverage target: 90% missed the 90% bar on the test records of the estimation tune cases (the
+# calibration record's dropouts were easier than a test record's), 99% met it on more of them (docs/estimation.md)
+COVERAGE = 0.99
 
 
 def tune_fixed_q(
@@ -37,6 +40,7 @@ def tune_fixed_q(
     stream=None,
     warmup: float = 30.0,
     grid=G_GRID,
+    coverage: float = COVERAGE,
 ) -> dict[str, np.ndarray]:
     """{estimator name: g [3]} minimising the per-axis RMSE after ``warmup`` s on ``record``."""
     filters = {f"{n}@{i}": make_estimator(n, context(n, np.full(3, g), 1.0)) for n in names for i, g in enumerate(grid)}
@@ -69,7 +73,7 @@ def tune_fixed_q(
             for i, c in enumerate(C_GRID):
                 r = res[f"c@{i}"]
                 e = np.abs(r["x"][inside, j] - record.truth[inside, j])
-                if np.mean(e <= 2 * np.sqrt(r["P"][inside, j, j])) >= COVERAGE:
+                if np.mean(e <= 2 * np.sqrt(r["P"][inside, j, j])) >= coverage:
                     out["dropout_inflation"][j] = c
                     break
     return out

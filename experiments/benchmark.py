@@ -415,8 +415,10 @@ def repeat_spread(table: list[dict], labels: Sequence[str], keys: Sequence[str],
 
 def sanity(results, rows, case_list, oracles: dict, nominals: dict) -> dict:
     """Is the instrument right? Per (reference, scenario), averaged over seeds: each oracle at least as
-    good as the nominal and learned rows of its planner; under a fault, the oracle's RMSE after the
-    event below the nominal row's."""
+    good as the nominal and learned rows of its planner that act on the same estimator (an oracle plans
+    on the true plant, and acts on the estimate of the rows it bounds); under a fault, the oracle's RMSE
+    after the event below the nominal row's."""
+    by_label = {r.label: r for r in rows}
     groups: dict[tuple[str, str], list[str]] = {}
     for c in case_list:
         groups.setdefault((c.reference, c.scenario.name), []).append(c.key)
@@ -430,9 +432,12 @@ def sanity(results, rows, case_list, oracles: dict, nominals: dict) -> dict:
 
         for p, o in oracles.items():
             ov = avg(o)
+            o_est = dict(by_label[o].settings).get("estimator")
             for r in rows:
                 if r.label == o or planner_key(r) != p or kind(r.controller) not in ("learned", "nominal"):
                     continue
+                if dict(r.settings).get("estimator") != o_est:
+                    continue  # another estimator: the oracle is not its bound (the physics filter on nominal cases)
                 rv = avg(r.label)
                 if np.isfinite(ov) and np.isfinite(rv) and rv < ov * (1 - TIE):
                     beaten.append(

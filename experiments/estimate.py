@@ -30,11 +30,11 @@ from estimation.estimators import ESTIMATORS, EstimatorContext, UKFSettings, mak
 from estimation.metrics import consistency, nees
 from estimation.runner import Record, run_filters
 
-from .config import ConfigError, Seed, check_fields, ge, gt, opt
+from .config import ConfigError, Seed, check_fields, ge, gt, opt, within
 
 # of a seed's summary.json; a summary of another schema is not reused (3: the learner's and filters' tables; 4: the
-# vehicle in the run's config)
-SCHEMA = 4
+# vehicle in the run's config; 5: the residual's shrink and the dropout coverage target)
+SCHEMA = 5
 SOURCES = ("sim", "log", "dagon")  # dagon: the former name of log (the real Dagon log is the default --data)
 MODES = ("online", "pretrained", "physics")
 
@@ -86,6 +86,13 @@ class EstimateConfig:
     )
     duration: float | None = opt(None, "seconds (default: sim 600, dagon the whole log)", check=gt(0))
     calibration: float = opt(600.0, "seconds of the calibration record (the Q grid and the dropout scale)", check=gt(0))
+    dropout_coverage: float = opt(
+        0.99,
+        "the calibration's target: the learned filter's dropout scale is the smallest whose 2-sigma band covers the "
+        "truth on this share of the calibration record's dropout steps",
+        check=within(0.5, 0.999, why="a share of steps"),
+        metavar="SHARE",
+    )
     seed: tuple[Seed, ...] = opt((0,), "one seed or a comma list")
     data: str | None = opt(
         None,
@@ -110,8 +117,10 @@ class EstimateConfig:
         metavar="SECONDS",
     )
     learner: LearnerSettings = table(lambda: LearnerSettings(strategy="reservoir"), "the online learner")
-    # the central image by default here (auv track's filter: the weighted mean)
-    ukf: UKFSettings = table(lambda: UKFSettings(ut_mean=False), "the filters")
+    # the central image by default here (auv track's filter: the weighted mean); the physics model's residual
+    # weighed by its members' agreement (k = 1, chosen on the estimation tune cases: docs/estimation.md; auv
+    # track's filter keeps the residual as it is, the closed loop's defaults were chosen with it)
+    ukf: UKFSettings = table(lambda: UKFSettings(ut_mean=False, residual_shrink=1.0), "the filters")
     out: str = opt("runs/estimate", "output folder", run=False)
     format: str = opt(
         "csv",
@@ -191,6 +200,7 @@ class EstimateConfig:
             vehicle=self.vehicle,
             params=self.params,
             calibration=self.calibration,
+            dropout_coverage=self.dropout_coverage,
             warmup=self.eval_from,
             learner=self.learner,
             ukf=self.ukf,
@@ -212,6 +222,7 @@ class RunConfig:
     vehicle: str
     params: str | None
     calibration: float
+    dropout_coverage: float
     warmup: float
     learner: LearnerSettings
     ukf: UKFSettings
@@ -325,7 +336,7 @@ def run_estimate(cfg: RunConfig, progress: Callable[[int, int], None] | None = N
         def context(name, gg, c):
             return filter_context(cfg, plant, cstream.learner.model if cstream else None, name, gg, c)
 
-        g = tune_fixed_q(cal, tuned, context, cstream, warmup=cfg.warmup)
+        g = tune_fixed_q(cal, tuned, context, cstream, warmup=cfg.warmup, coverage=cfg.dropout_coverage)
     rec = make_record(cfg, truth, cfg.seed)
     stream = make_stream(cfg, cfg.seed, plant) if needs_model else None
     model = stream.learner.model if stream else None

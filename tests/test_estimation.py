@@ -196,7 +196,8 @@ def test_the_shrunk_residual_counts_where_its_members_agree():
     w = 0.05**2 / (0.05**2 + np.array([0.0005, 0.5]) ** 2)
     np.testing.assert_allclose(shrunk[0], [0.1 + 0.05 * w[0], 0.2 + 0.05 * w[1], 0.3])
     assert shrunk[0, 0] == pytest.approx(0.15, abs=1e-5) and shrunk[0, 1] == pytest.approx(0.2, abs=1e-3)
-    np.testing.assert_allclose(np.diag(Q), [0.0005**2, 0.5**2, 0.1**2])  # the spread is the process noise still
+    # the members' spread plus the doubt between the two hypotheses, w (1 - w) m^2
+    np.testing.assert_allclose(np.diag(Q), [0.0005**2, 0.5**2, 0.1**2] + np.r_[w * (1 - w) * 0.05**2, 0.0], rtol=1e-9)
 
     class NoPrior:
         fitted = True
@@ -296,6 +297,8 @@ def test_estimate_command_on_the_real_log(tmp_path, dagon_csv, capsys):
         (["estimate", "--dvl-dropout", "abc"], "--dvl-dropout: expected START:LENGTH"),
         (["estimate", "--dvl-dropout", "10:-1"], "need START >= 0 and LENGTH > 0"),
         (["estimate", "--estimator", "kalman"], "--estimator: unknown name 'kalman'"),
+        (["estimate", "--dropout-coverage", "1.2"], "--dropout-coverage: must be"),
+        (["estimate", "--residual-shrink", "-1"], "--residual-shrink: must be"),
         (["estimate", "--duration", "100", "--dvl-dropout", "200:20"], "beyond the run's 100 s"),
         (["estimate", "--dvl-dropout", "700:20"], "beyond the run's 600 s"),
         (["estimate", "--seed", "-1"], "--seed: must be an integer in [0, 4294967295] (a seed: 32 bits) (got -1)"),
@@ -326,3 +329,40 @@ def test_eval_from_sets_where_the_metrics_start(tmp_path):
     dt = 0.2524
     assert abs(steps[10] - (60 - 10) / dt) <= 2 and abs(steps[40] - (60 - 40) / dt) <= 2
     assert main(["estimate", "--duration", "60", "--eval-from", "60"]) == 2
+
+
+def test_the_dropout_scale_meets_the_calibration_coverage_target(model):
+    """c is the smallest of C_GRID whose 2-sigma band covers the calibration record's dropout steps on the
+    target share: a higher target never gives a smaller c, and the chosen c meets its target there."""
+    from estimation.runner import Record, run_filters
+    from estimation.tuning import tune_fixed_q
+
+    rng = np.random.default_rng(5)
+    dt, T = 0.25, 1200
+    plant = Plant(dagon())
+    t = dt * np.arange(T)
+    n = np.stack([6 * np.sin(0.05 * t), 5 * np.sin(0.07 * t + 1), 4 * np.sin(0.03 * t + 2)], 1)
+    truth = np.zeros((T, 3))
+    for k in range(T - 1):  # the plant the model was fitted to, with a disturbance it does not know
+        a = plant.accel(truth[k][None], n[k][None])[0] + 0.01 * rng.standard_normal(3)
+        truth[k + 1] = truth[k] + dt * a
+    z = truth + 0.005 * rng.standard_normal((T, 3))
+    drop = ((t % 60) >= 40) & (t > 60)
+    z[drop, :2] = np.nan  # the DVL out 20 s in every 60
+    rec = Record(t, truth, n, z, drop, dt)
+    Rm = np.diag([2.5e-5, 2.5e-5, 2.5e-5])
+
+    def ctx(name, g, c):
+        kw = {} if c is None else {"dropout_inflation": np.broadcast_to(c, (3,))}
+        return EstimatorContext(dt=dt, R=Rm, model=model, floor_g=np.full(3, 1e-3) if g is None else g, **kw)
+
+    lo = tune_fixed_q(rec, ["ukf-learned-q"], ctx, warmup=60, coverage=0.5)["dropout_inflation"]
+    hi = tune_fixed_q(rec, ["ukf-learned-q"], ctx, warmup=60, coverage=0.99)["dropout_inflation"]
+    assert np.all(hi[:2] >= lo[:2]) and np.any(hi[:2] > lo[:2])
+    assert hi[2] == 1.0  # the gyro is never missing: its scale is never used
+    est = make_estimator("ukf-learned-q", ctx("ukf-learned-q", None, hi))
+    r = run_filters(rec, {"f": est}, None)["f"]
+    inside = drop & (t >= 60)
+    for j in range(2):
+        e = np.abs(r["x"][inside, j] - truth[inside, j])
+        assert np.mean(e <= 2 * np.sqrt(r["P"][inside, j, j])) >= 0.99 or hi[j] == 64.0
