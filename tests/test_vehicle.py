@@ -440,3 +440,29 @@ def test_from_a_bag_to_a_tracking_run(tmp_path):
     assert main([*argv, "--warmup", "20", "--no-progress", "--out", str(tmp_path / "track")]) == 0
     trk = json.loads((tmp_path / "track" / "summary.json").read_text())
     assert math.isfinite(trk["rmse_total"]) and trk["rmse_u"] < 0.05 and trk["rmse_v"] < 0.05
+
+
+def test_the_wrong_prior_family_is_shipped_as_made_and_split():
+    """The shipped wrong-* variants are what dynamics.plant.family makes; tune and test share no member and
+    each kind of error (mass, damping, a reversed thruster, the layout, several at once) is in both."""
+    import math
+
+    from dynamics.plant import family
+    from dynamics.plant.params import PlantParams, dagon, variant_dir
+
+    base = dagon()
+    for m in family.FAMILY:
+        shipped = (variant_dir() / f"{m.name}.toml").read_text()
+        assert shipped == family.make(m).to_toml(family.header(m)), m.name  # python -m dynamics.plant.family
+        PlantParams.load(m.name)  # a variant of Dagon by name
+    tune, test = ({m.name for m in family.members(s)} for s in ("tune", "test"))
+    assert tune and test and not tune & test and tune | test == {m.name for m in family.FAMILY}
+    for split in ("tune", "test"):
+        kinds = {m.name.split("-")[1] for m in family.members(split)}
+        assert {"mass", "damping", "reversed", "mix"} <= kinds and kinds & {"swapped", "rotated"}
+    heavy = family.make(next(m for m in family.FAMILY if m.name == "wrong-mass-x3"))
+    np.testing.assert_allclose(heavy.M, 3 * base.M)
+    rev = family.make(next(m for m in family.FAMILY if m.name == "wrong-reversed-2"))
+    t0, t1 = base.thrusters[1], rev.thrusters[1]
+    assert math.isclose(math.cos(t1.alpha), -math.cos(t0.alpha), abs_tol=1e-12) and t1.arm == -t0.arm
+    assert rev.thrusters[0] == base.thrusters[0] and rev.thrusters[2] == base.thrusters[2]
