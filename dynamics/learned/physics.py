@@ -122,11 +122,7 @@ class PhysicsResidual:
         )
 
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        X = np.asarray(X, dtype=float)
-        f = self.nominal(X)
-        if not self.base.fitted:
-            return f, np.zeros_like(f)
-        m, s = self.base.predict(X)
+        f, m, s = self.predict_parts(X)
         return f + m, s
 
     def predict_parts(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
