@@ -413,6 +413,14 @@ def repeat_spread(table: list[dict], labels: Sequence[str], keys: Sequence[str],
     return out
 
 
+def estimator_of(row: Row) -> str:
+    """The estimator a row acts on: its own setting, else auv track's default."""
+    from .closed_loop import TrackConfig
+
+    default = TrackConfig.__dataclass_fields__["estimator"].default
+    return str(dict(row.settings).get("estimator", default)).lower()
+
+
 def sanity(results, rows, case_list, oracles: dict, nominals: dict) -> dict:
     """Is the instrument right? Per (reference, scenario), averaged over seeds: each oracle at least as
     good as the nominal and learned rows of its planner that act on the same estimator (an oracle plans
@@ -432,11 +440,11 @@ def sanity(results, rows, case_list, oracles: dict, nominals: dict) -> dict:
 
         for p, o in oracles.items():
             ov = avg(o)
-            o_est = dict(by_label[o].settings).get("estimator")
+            o_est = estimator_of(by_label[o])
             for r in rows:
                 if r.label == o or planner_key(r) != p or kind(r.controller) not in ("learned", "nominal"):
                     continue
-                if dict(r.settings).get("estimator") != o_est:
+                if estimator_of(r) != o_est:
                     continue  # another estimator: the oracle is not its bound (the physics filter on nominal cases)
                 rv = avg(r.label)
                 if np.isfinite(ov) and np.isfinite(rv) and rv < ov * (1 - TIE):

@@ -301,3 +301,8 @@ def test_a_repeat_draws_another_learner_on_the_same_case():
         preds.append(learner.model.predict(X[:5])[0])
     np.testing.assert_array_equal(preds[0], preds[1])  # the same run twice: the same numbers
     assert np.abs(preds[0] - preds[2]).max() > 1e-6  # a repeat: another draw
+
+
+def test_a_row_on_the_default_estimator_spelt_out_is_on_the_oracles_estimator():
+    assert bm.estimator_of(bm.parse_row("nominal(estimator=ukf-learned-q)")) == bm.estimator_of(bm.parse_row("oracle"))
+    assert bm.estimator_of(bm.parse_row("nominal(estimator=ukf-physics)")) == "ukf-physics"
