@@ -32,9 +32,12 @@ def run_filters(
     filters: Mapping[str, Any],
     stream: MeasuredLearning | None,
     progress: Callable[[int, int], None] | None = None,
+    prior_weight: np.ndarray | None = None,
 ) -> dict[str, dict[str, np.ndarray]]:
     """Step every filter along the record (and the learner, if any) -> per filter x [T, 3],
-    P [T, 3, 3], nis [T], nz [T]."""
+    P [T, 3, 3], nis [T], nz [T]. ``prior_weight`` [T, 3], if given, gets the learned model's weight
+    of its physics prior per output after each step (an evidence-weighted model's; left as it is for
+    another)."""
     T = len(rec.t)
     out = {
         k: {"x": np.zeros((T, 3)), "P": np.zeros((T, 3, 3)), "nis": np.full(T, np.nan), "nz": np.zeros(T, int)}
@@ -52,6 +55,9 @@ def run_filters(
         if stream is not None:
             stream.push_measurement(rec.z[k])
             stream.push_command(rec.n[k])
+            weights = getattr(stream.learner.model, "weights_now", None)
+            if prior_weight is not None and weights is not None:
+                prior_weight[k] = weights
         if progress is not None:
             progress(k + 1, T)
     return out

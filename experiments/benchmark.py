@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dynamics.plant.family import members as family_members
 from mpc.base import CONTROLLERS
 
 from .config import split_list
@@ -90,6 +91,18 @@ SPLITS = {
         log_reference="dagon",
     ),
 }
+# the wrong-prior family (dynamics/plant/family.py): simulated vehicles the Dagon file gets grossly wrong; the
+# tune members on two of the tune split's references and seeds, the test members on two of the test split's
+SPLITS["wrong-tune"] = Split(
+    references=("survey", "steps"),
+    scenarios=tuple(_s(m.name, "nominal", m.name) for m in family_members("tune")),
+    seeds=(0, 1),
+)
+SPLITS["wrong-test"] = Split(
+    references=("random-smooth", "zigzag"),
+    scenarios=tuple(_s(m.name, "nominal", m.name) for m in family_members("test")),
+    seeds=(10, 11),
+)
 
 
 @dataclass(frozen=True)
@@ -329,6 +342,13 @@ def summarise(results: dict[tuple[str, str], dict], rows: Sequence[Row], case_li
             ok = np.isfinite(own) & np.isfinite(bp)
             entry["beats_practitioner"] = float(np.mean(own[ok] < bp[ok])) if ok.any() else math.nan
             entry["practitioner_ratio_mean"] = _mean(own[ok] / bp[ok]) if ok.any() else math.nan
+        alts = prior_alternatives(row, rows)
+        if alts:  # a row on the default prior beside the same row on each single prior
+            bq = np.array([np.nanmin([rmse(k, q) for q in alts]) for k in keys])
+            ok = np.isfinite(own) & np.isfinite(bq)
+            entry["prior_rows"] = alts
+            entry["prior_ratio_mean"] = _mean(own[ok] / bq[ok]) if ok.any() else math.nan
+            entry["prior_ratio_max"] = float(np.max(own[ok] / bq[ok])) if ok.any() else math.nan
         if pk in nominals and nominals[pk] != label:
             entry["nominal_row"] = nominals[pk]
             nv = np.array([rmse(k, nominals[pk]) for k in keys])
@@ -383,6 +403,30 @@ def summarise(results: dict[tuple[str, str], dict], rows: Sequence[Row], case_li
         "repeats": repeat_spread(table, labels, keys, rmse),
         "sanity": sanity(results, rows, case_list, oracles, nominals),
     }
+
+
+SINGLE_PRIORS = ("physics", "none")  # the two models the default prior (auto) weighs against each other
+
+
+def prior_alternatives(row: Row, rows: Sequence[Row]) -> list[str]:
+    """The rows that are ``row`` (a learned row on the default prior) with ``prior`` set to each single
+    prior; empty unless all of them are there."""
+    if kind(row.controller) != "learned" or any(k == "prior" for k, _ in row.settings) or repeat_of(row.label)[1]:
+        return []
+    want = {p: tuple(sorted((*row.settings, ("prior", p)))) for p in SINGLE_PRIORS}
+
+    def strategy(label: str) -> str:  # a learned row's label ends in " / STRATEGY" (row_label)
+        return label.rpartition(" / ")[2] if " / " in label else ""
+
+    found = {
+        p: r.label
+        for r in rows
+        for p, st in want.items()
+        if r.controller == row.controller
+        and tuple(sorted(r.settings)) == st
+        and strategy(r.label) == strategy(row.label)
+    }
+    return [found[p] for p in SINGLE_PRIORS] if len(found) == len(SINGLE_PRIORS) else []
 
 
 def repeat_spread(table: list[dict], labels: Sequence[str], keys: Sequence[str], rmse) -> list[dict]:

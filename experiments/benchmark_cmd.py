@@ -72,7 +72,8 @@ def _fields() -> list:
             str,
             opt(
                 "tune",
-                "which cases: tune (the default: where settings are chosen) or test (held out: only to report)",
+                "which cases: tune (the default: where settings are chosen) or test (held out: only to report); "
+                "wrong-tune and wrong-test: the wrong-prior family's members (dynamics/plant/family.py)",
                 choices=tuple(bm.SPLITS),
             ),
         ),
@@ -469,6 +470,23 @@ def render_md(summary: dict, head, body, cfg, n_cases: int) -> str:
         "'best practitioner': per case the best of the rows with no learned controller (nominal models and PID, "
         "on either estimator).",
     ]
+    with_priors = [r for r in summary["rows"] if r.get("prior_rows")]
+    if with_priors:
+        out += [
+            "",
+            "The default prior (auto: the physics model and one with no prior, weighed by the stream's evidence) "
+            "against the better of the same row on each single prior, per case (its RMSE over the lower of the "
+            "two):",
+            "",
+            render_table(
+                ["row", "single-prior rows", "÷ better prior, mean", "÷ better prior, worst case"],
+                [
+                    [r["row"], ", ".join(r["prior_rows"]), _f(r["prior_ratio_mean"], 3), _f(r["prior_ratio_max"], 3)]
+                    for r in with_priors
+                ],
+                markdown=True,
+            ),
+        ]
     if summary.get("repeats"):
         out += [
             "",

@@ -37,6 +37,7 @@ from typing import Annotated
 import numpy as np
 import torch
 
+from dynamics.learned.evidence import EvidenceSettings, prior_weight_summary
 from dynamics.learned.online import PRIORS, LearnerSettings, OnlineLearner, build_learner, default_anchor
 from dynamics.learned.targets import MeasuredLearning
 from dynamics.plant import scenarios
@@ -56,8 +57,9 @@ from mpc.references import make_reference, window
 from .config import build, flat_fields, identity
 
 # of a run's summary.json; a summary of another schema is not reused (5: each part's settings a table; 6: the
-# vehicle, --vehicle, in the run's identity, and n1..nN columns for its N thrusters)
-SCHEMA = 6
+# vehicle, --vehicle, in the run's identity, and n1..nN columns for its N thrusters; 7: --prior auto the default,
+# the prior_weight column and summary keys)
+SCHEMA = 7
 
 
 # a run's length: at most a day (345,600 steps of 0.25 s: 70 MB of time series, about an hour of wall time)
@@ -68,7 +70,8 @@ Duration = Annotated[float, within(0, MAX_DURATION, lo_open=True, why="simulated
 @dataclass(frozen=True)
 class TrackConfig:
     """The settings of one ``auv track`` run (its identity: every field with ``run`` True). Each part's
-    own settings are a table: ``[learner]``, ``[linear]``, ``[mppi]``, ``[cem]``, ``[pid]``, ``[ukf]``."""
+    own settings are a table: ``[learner]``, ``[evidence]``, ``[linear]``, ``[mppi]``, ``[cem]``, ``[pid]``,
+    ``[ukf]``."""
 
     controller: str = opt("linear", "the controller", choices=CONTROLLERS.names)
     scenario: str = opt("nominal", f"scenario preset ({', '.join(scenarios.preset_names())}), a TOML file, or a+b")
@@ -94,8 +97,10 @@ class TrackConfig:
     duration: Duration = opt(300.0, "simulated seconds")
     seed: Seed = opt(0, "seed of every random draw of the run")
     prior: str = opt(
-        "physics",
-        "the learned model's start: physics (the calibrated plant plus a residual learned online), none "
+        "auto",
+        "the learned model's start: auto (the physics model and one with random weights, learning from the same "
+        "buffer, averaged by how well each predicted the points it had not yet trained on: docs/evidence.md), "
+        "physics (the calibrated plant plus a residual learned online), none "
         "(random weights and an excitation phase) or log (pretrained on the log at --data: the real Dagon log "
         "by default; dagon is the same)",
         choices=(*PRIORS, "log"),
@@ -103,8 +108,8 @@ class TrackConfig:
     anchor: float | None = opt(
         None,
         "pull of each online fit's weight matrices back toward the first model's (L2-SP, biases free; 0: "
-        "none; with --prior physics the first fit is pulled toward a zero output layer, later ones toward it) "
-        "(default: the prior's own: physics 10, none and dagon 0)",
+        "none; with --prior physics or auto the physics residual's first fit is pulled toward a zero output layer, "
+        "later ones toward it) (default: the prior's own: physics and auto 10, none and dagon 0)",
         check=ge(0),
     )
     data: str | None = opt(
@@ -122,6 +127,7 @@ class TrackConfig:
     )
     # fifo: the lowest tracking error on the benchmark's tune split
     learner: LearnerSettings = table(LearnerSettings, "the online learner")
+    evidence: EvidenceSettings = table(EvidenceSettings, "the default prior's model average (--prior auto)")
     linear: LinearSettings = table(LinearSettings, "the linearised QP: linear, oracle-linear, nominal-linear")
     mppi: MPPISettings = table(MPPISettings, "MPPI: mppi, oracle, nominal")
     cem: CEMSettings = table(CEMSettings, "CEM: cem, oracle-cem, nominal-cem")
@@ -283,6 +289,9 @@ COLUMNS = (  # every column but the commands (see :func:`columns`)
     "retrained",
     "solve_ms",
     "estimate_ms",
+    "prior_weight_u",
+    "prior_weight_v",
+    "prior_weight_r",
 )
 
 
@@ -344,7 +353,9 @@ class ClosedLoop:
         learning = None
         if cfg.learned or ESTIMATORS.get(cfg.estimator).needs_model:
             anchor = default_anchor(cfg.prior) if cfg.anchor is None else cfg.anchor
-            learner = build_learner(cfg.learner, cfg.seed, cfg.prior, cfg.data, anchor=anchor, plant=nominal)
+            learner = build_learner(
+                cfg.learner, cfg.seed, cfg.prior, cfg.data, anchor=anchor, plant=nominal, evidence=cfg.evidence
+            )
             learning = MeasuredLearning(learner, dt, warm=not learner.fitted, anchor=anchor)
         model = learner.model if learner is not None else None
         controller = make_controller(
@@ -352,10 +363,13 @@ class ClosedLoop:
         )
         if controller_hook is not None:
             controller = controller_hook(controller)
-        # a learned controller with no prior drives the plant open loop until its first fit
+        # a learned controller with no prior, or one that weighs its prior, drives the plant open loop until
+        # its first fit (the evidence between the two models needs commands the controller did not choose)
         excite_steps = int(round(cfg.excitation / dt))
         excitation = (
-            excitation_signal(T, nominal, cfg.seed) if cfg.learned and (cfg.prior == "none" or excite_steps) else None
+            excitation_signal(T, nominal, cfg.seed)
+            if cfg.learned and (cfg.prior in ("none", "auto") or excite_steps)
+            else None
         )
         estimator = make_estimator(cfg.estimator, cfg.ukf.context(dt, scen.sensors.R, model, nominal))
         return cls(
@@ -441,6 +455,9 @@ class ClosedLoop:
         if info.uncertainty is not None and len(info.uncertainty):
             c["unc"][k] = float(info.uncertainty[0])
         c["solve_ms"][k] = info.solve_ms
+        weights = getattr(self.learner.model, "weights_now", None) if self.learner is not None else None
+        if weights is not None:  # the evidence-weighted model's weight of its physics prior, per output
+            c["prior_weight_u"][k], c["prior_weight_v"][k], c["prior_weight_r"][k] = weights
         self.status[k] = info.status
 
     def advance(self, cmd: np.ndarray) -> None:
@@ -525,6 +542,7 @@ def summarise(cfg: TrackConfig, cols, limits: Limits, learner, events, wall) -> 
         if learner is not None
         else float("nan"),
         "retrains": int(learner.retrains) if learner is not None else 0,
+        **prior_weight_summary(t, np.stack([cols[f"prior_weight_{a}"] for a in "uvr"], 1), cfg.warmup),
         "fallbacks": events["fallbacks"],
         "nan_estimates": events["nan_estimates"],
         "wall_s": wall,

@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from dynamics.learned.evidence import EvidenceSettings, prior_weight_summary
 from dynamics.learned.online import LearnerSettings, build_learner
 from dynamics.learned.targets import MeasuredLearning
 from dynamics.plant import scenarios
@@ -33,10 +34,11 @@ from estimation.runner import Record, run_filters
 from .config import ConfigError, Seed, check_fields, ge, gt, opt, within
 
 # of a seed's summary.json; a summary of another schema is not reused (3: the learner's and filters' tables; 4: the
-# vehicle in the run's config; 5: the residual's shrink and the dropout coverage target)
-SCHEMA = 5
+# vehicle in the run's config; 5: the residual's shrink and the dropout coverage target; 6: the [evidence] table and
+# --model auto's prior weights)
+SCHEMA = 6
 SOURCES = ("sim", "log", "dagon")  # dagon: the former name of log (the real Dagon log is the default --data)
-MODES = ("online", "pretrained", "physics")
+MODES = ("online", "pretrained", "physics", "auto")
 
 
 def parse_dropouts(text: str | None) -> tuple[tuple[float, float], ...] | None:
@@ -76,7 +78,9 @@ class EstimateConfig:
     model: str = opt(
         "online",
         "online: learned along the record from random weights; physics: the calibrated plant plus a residual "
-        "learned along the record; pretrained: on the real log's first 60% (dagon: tested on the rest)",
+        "learned along the record; auto: both, on one buffer, averaged by how well each predicted the points it "
+        "had not yet trained on (auv track's default model: docs/evidence.md); pretrained: on the real log's first "
+        "60% (dagon: tested on the rest)",
         choices=MODES,
     )
     dvl_dropout: str | None = opt(
@@ -117,6 +121,7 @@ class EstimateConfig:
         metavar="SECONDS",
     )
     learner: LearnerSettings = table(lambda: LearnerSettings(strategy="reservoir"), "the online learner")
+    evidence: EvidenceSettings = table(EvidenceSettings, "the model average of --model auto")
     # the central image by default here (auv track's filter: the weighted mean); the physics model's residual
     # weighed by its members' agreement (k = 1, chosen on the estimation tune cases: docs/estimation.md; auv
     # track's filter keeps the residual as it is, the closed loop's defaults were chosen with it)
@@ -203,6 +208,7 @@ class EstimateConfig:
             dropout_coverage=self.dropout_coverage,
             warmup=self.eval_from,
             learner=self.learner,
+            evidence=self.evidence,
             ukf=self.ukf,
         )
 
@@ -225,6 +231,7 @@ class RunConfig:
     dropout_coverage: float
     warmup: float
     learner: LearnerSettings
+    evidence: EvidenceSettings
     ukf: UKFSettings
 
     def to_dict(self) -> dict:
@@ -286,7 +293,7 @@ def make_stream(cfg: RunConfig, seed: int, plant: Plant | None = None) -> Measur
     """The learner along a record; ``plant`` the vehicle's model (the physics prior's; None: --vehicle's)."""
     plant = Plant(load_vehicle(cfg.vehicle)) if plant is None else plant
     train_rows = None
-    prior = "physics" if cfg.model == "physics" else "none"
+    prior = cfg.model if cfg.model in ("physics", "auto") else "none"
     if cfg.model == "pretrained":
         from dynamics.data import load_dagon, sequential
 
@@ -295,7 +302,7 @@ def make_stream(cfg: RunConfig, seed: int, plant: Plant | None = None) -> Measur
     # no anchor, with the physics prior too: in the filter the residual's own spread is the process noise, and
     # an anchored residual (the closed loop's default) covered the truth in the log's DVL dropouts on 86-89%
     # of the steps instead of 97-98% (docs/estimation.md)
-    learner = build_learner(cfg.learner, seed, prior, cfg.data, train_rows, plant=plant)
+    learner = build_learner(cfg.learner, seed, prior, cfg.data, train_rows, plant=plant, evidence=cfg.evidence)
     return MeasuredLearning(learner, plant.dt, warm=not learner.fitted)
 
 
@@ -343,8 +350,12 @@ def run_estimate(cfg: RunConfig, progress: Callable[[int, int], None] | None = N
     filters = {
         n: make_estimator(n, filter_context(cfg, plant, model, n, g.get(n), g.get("dropout_inflation"))) for n in names
     }
-    res = run_filters(rec, filters, stream, progress)
+    weights = np.full((len(rec.t), 3), np.nan)
+    res = run_filters(rec, filters, stream, progress, prior_weight=weights)
     cols = {"t": rec.t, "dropout": rec.dropout.astype(int)}
+    if np.isfinite(weights).any():  # the evidence-weighted model (--model auto): its prior's weight per output
+        for j, a in enumerate("uvr"):
+            cols[f"prior_weight_{a}"] = weights[:, j]
     for j, a in enumerate("uvr"):
         cols[f"true_{a}"] = rec.truth[:, j]
         cols[f"z_{a}"] = rec.z[:, j]
@@ -370,4 +381,6 @@ def run_estimate(cfg: RunConfig, progress: Callable[[int, int], None] | None = N
         summary[n] = m
     if stream is not None:
         summary["retrains"] = stream.learner.retrains
+        if np.isfinite(weights).any():
+            summary.update(prior_weight_summary(rec.t, weights, cfg.warmup))
     return cols, summary

@@ -269,6 +269,47 @@ def test_practitioner_rows_and_repeats_in_the_summary():
     assert rep["case_spread_p90"] == pytest.approx(0.12 / 1.26, rel=1e-6)
 
 
+def test_the_default_prior_is_compared_per_case_with_the_better_single_prior():
+    cases = [bm.Case("wrong-test", "zigzag", bm.Scenario(f"m{i}", "nominal", f"m{i}"), 10) for i in range(4)]
+    rows = [
+        bm.Row("linear / fifo", "linear"),
+        bm.Row("linear(prior=physics) / fifo", "linear", (("prior", "physics"),)),
+        bm.Row("linear(prior=none) / fifo", "linear", (("prior", "none"),)),
+        bm.Row("linear(prior=none) / riro", "linear", (("prior", "none"),)),
+    ]
+    rmse = {  # per case: default, physics, none (riro: never the better)
+        0: (0.010, 0.008, 0.020),
+        1: (0.012, 0.200, 0.010),
+        2: (0.009, 0.010, 0.011),
+        3: (0.010, 0.500, 0.008),
+    }
+    results = {}
+    for i, c in enumerate(cases):
+        for row, v in zip(rows, (*rmse[i], 1.0)):
+            results[(c.key, row.label)] = {"rmse_total": v}
+    by = {r["row"]: r for r in bm.summarise(results, rows, cases)["rows"]}
+    lin = by["linear / fifo"]
+    assert lin["prior_rows"] == ["linear(prior=physics) / fifo", "linear(prior=none) / fifo"]
+    ratios = [0.010 / 0.008, 0.012 / 0.010, 0.009 / 0.010, 0.010 / 0.008]
+    assert lin["prior_ratio_mean"] == pytest.approx(np.mean(ratios))
+    assert lin["prior_ratio_max"] == pytest.approx(max(ratios))
+    assert "prior_rows" not in by["linear(prior=none) / fifo"]  # a single-prior row is not compared
+
+
+def test_the_wrong_prior_splits_are_the_familys_members():
+    from dynamics.plant.family import members
+
+    for split in ("tune", "test"):
+        cs = bm.cases(f"wrong-{split}", have_data=False)
+        assert {c.scenario.params for c in cs} == {m.name for m in members(split)}
+        assert all(c.scenario.scenario == "nominal" and c.scenario.variant for c in cs)
+    tune, test = bm.cases("wrong-tune", False), bm.cases("wrong-test", False)
+    assert not {c.reference for c in tune} & {c.reference for c in test}
+    assert not {c.seed for c in tune} & {c.seed for c in test}
+    assert {c.reference for c in tune} <= set(bm.SPLITS["tune"].references)
+    assert {c.reference for c in test} <= set(bm.SPLITS["test"].references)
+
+
 def test_repeats_add_rows_with_another_learner_seed():
     assert bm.repeat_of("linear(anchor=3, repeat=2) / fifo") == ("linear(anchor=3) / fifo", 2)
     assert bm.repeat_of("linear(repeat=1) / fifo") == ("linear / fifo", 1)

@@ -143,7 +143,9 @@ def test_track_golden_deterministic(tmp_path, controller):
     check_exact(f"track-{controller}", got, rtol=RTOL if controller == "pid" else 1e-3)
 
 
-@pytest.mark.parametrize("controller, prior", [("linear", "none"), ("linear", "physics"), ("mppi", "none")])
+@pytest.mark.parametrize(
+    "controller, prior", [("linear", "none"), ("linear", "physics"), ("linear", "auto"), ("mppi", "none")]
+)
 def test_track_golden_learning(tmp_path, controller, prior):
     """Learning in the loop: three seeds, their RMSEs as a sample."""
     extra = ["--samples", "256", "--horizon", "10"] if controller == "mppi" else []

@@ -77,8 +77,10 @@ class DenseParams:
     x_std: np.ndarray
     y_mean: np.ndarray
     y_std: np.ndarray
-    # a physics-informed model: the plant whose nominal accelerations are added to the ensemble's
+    # a physics-informed model: the plant whose nominal accelerations are added to the ensemble's, times
+    # nominal_weight (a number, or one per output [3]: the evidence-weighted model's weights of its prior)
     nominal: Any = None
+    nominal_weight: Any = 1.0
 
 
 @runtime_checkable
@@ -287,6 +289,20 @@ class _NetModel:
         """Mean over the outputs of the predictive std: [N]."""
         return self.predict(X)[1].mean(axis=1)
 
+    def weights(self) -> torch.Tensor:
+        """A copy of the present weights, for :meth:`predict_at` later (the scaling is frozen at the first fit)."""
+        return self.trainer.theta.clone()
+
+    def predict_at(self, theta: torch.Tensor, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict` with the weights ``theta`` (from :meth:`weights`); the present weights are kept."""
+        live = self.trainer.theta
+        saved = live.clone()
+        live.copy_(theta)
+        try:
+            return self.predict(X)
+        finally:
+            live.copy_(saved)
+
     @property
     def fitted(self) -> bool:
         """Whether a first fit has set the scaling (before it the model cannot predict)."""
@@ -388,8 +404,11 @@ def for_model(name: str, config: ModelConfig) -> ModelConfig:
 
 
 def base_models() -> tuple[str, ...]:
-    """The plain uncertainty models (the physics model wraps one of them as its residual)."""
-    return tuple(n for n in MODELS.names() if n != "physics")
+    """The plain uncertainty models (the physics and evidence models wrap them: ``wraps_base`` on their
+    classes)."""
+    from . import evidence, physics  # noqa: F401  (registers them)
+
+    return tuple(n for n in MODELS.names() if not getattr(MODELS.get(n), "wraps_base", False))
 
 
 def make_model(
@@ -397,6 +416,6 @@ def make_model(
 ) -> UncertaintyModel:
     """Build a registered model by name (``ensemble``, ``dropout``, ``flipout``, ``physics`` with
     ``base=`` one of the others); ``kw`` goes to the model's constructor."""
-    if name == "physics":
-        from . import physics  # noqa: F401  (registers it)
+    if name not in MODELS.names():
+        from . import evidence, physics  # noqa: F401  (registers them)
     return MODELS.create(name, d_in, d_out, config, seed, **kw)

@@ -84,6 +84,9 @@ class OnlineLearner:
         """:meth:`observe` without the retrain (the point stored or not, its slot)."""
         buf = self.buffer
         buf.seen += 1
+        weigh = getattr(self.model, "weigh", None)
+        if weigh is not None and self.fitted:  # a model that learns from its own prediction of the point
+            weigh(x, y)
         u = float(self.model.uncertainty(x[None, :])[0]) if self.fitted else float("nan")
         if not buf.full:
             slot: int | None = buf.size
@@ -287,7 +290,7 @@ def offline_result(model: UncertaintyModel, stream: Stream, rows: list, report, 
 
 
 # -- building a learner --------------------------------------------------------------------------------
-PRIORS = ("none", "dagon", "physics")
+PRIORS = ("auto", "none", "dagon", "physics")
 
 
 def _strategies() -> tuple[str, ...]:
@@ -299,8 +302,9 @@ def _models() -> tuple[str, ...]:
 
 
 # The anchor of each prior by default (chosen on the benchmark's tune split, docs/benchmark.md): the
-# physics residual is pulled toward zero (the calibrated plant), the others are free
-DEFAULT_ANCHOR = {"none": 0.0, "dagon": 0.0, "physics": 10.0}
+# physics residual is pulled toward zero (the calibrated plant), the others are free (auto: its physics
+# model's residual, the free model is not anchored)
+DEFAULT_ANCHOR = {"auto": 10.0, "none": 0.0, "dagon": 0.0, "physics": 10.0}
 
 
 def default_anchor(prior: str) -> float:
@@ -342,13 +346,17 @@ def build_learner(
     train_rows: np.ndarray | None = None,
     anchor: float = 0.0,
     plant=None,
+    evidence=None,
 ) -> OnlineLearner:
     """An :class:`OnlineLearner` of ``settings`` on a fresh model with the presets of its strategy
     (``dynamics.learned.presets``). ``prior``: ``none`` (random weights), ``dagon`` (fitted first, 30
     epochs, on the real log's rows ``train_rows``, default the paper's train split; with ``anchor`` > 0
     later fits are anchored there), ``physics`` (the calibrated plant plus a residual learned online:
-    ``dynamics.learned.physics``). ``plant``: the vehicle's model (a :class:`dynamics.plant.equations.Plant`;
-    None: the calibrated Dagon): the physics prior's nominal plant, and its N thrusters give the
+    ``dynamics.learned.physics``), ``auto`` (that model and one with random weights, on the same buffer,
+    averaged by the stream's evidence: ``dynamics.learned.evidence``, with ``evidence`` its
+    :class:`~dynamics.learned.evidence.EvidenceSettings`, None the defaults). ``plant``: the vehicle's
+    model (a :class:`dynamics.plant.equations.Plant`; None: the calibrated Dagon): the physics prior's
+    nominal plant, and its N thrusters give the
     inputs (u, v, r, n1..nN), d_in = 3 + N. The ``dagon`` prior is fitted on the log at ``data`` (the real
     Dagon log by default, or one written by ``auv ingest``): its thruster columns must be the vehicle's."""
     from .buffers import make_strategy
@@ -366,8 +374,11 @@ def build_learner(
     plant = Plant(dagon()) if plant is None else plant
     d_in = 3 + plant.params.n_thrusters
     config = for_model(uq, ModelConfig(**{**model_preset(uq, strategy), "engine": settings.engine}))
-    if prior == "physics":
-        model = make_model("physics", d_in, 3, config, seed=seed, base=uq, plant=plant)
+    if prior in ("physics", "auto"):
+        kw = {} if prior == "physics" else {"settings": evidence}
+        model = make_model(
+            "physics" if prior == "physics" else "evidence", d_in, 3, config, seed=seed, base=uq, plant=plant, **kw
+        )
         # the first fit is pulled toward a zero output layer (the closed loop's MeasuredLearning then
         # re-anchors at that first fit: later fits are pulled toward it)
         model.set_anchor(anchor)

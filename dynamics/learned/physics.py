@@ -61,6 +61,8 @@ class PhysicsResidual:
     """F_nominal + R with R a ``base`` model (``ensemble``, ``dropout``, ``flipout``) of ``config``; the
     inputs are (u, v, r, n1..nN) for the plant's N thrusters (d_in = 3 + N)."""
 
+    wraps_base = True  # not a plain uncertainty model: it wraps one (``base``)
+
     def __init__(
         self,
         d_in: int,
@@ -134,6 +136,17 @@ class PhysicsResidual:
             return f, np.zeros_like(f), np.zeros_like(f)
         m, s = self.base.predict(X)
         return f, m, s
+
+    def weights(self):
+        """The residual's weights now (None before its first fit or for a base without them)."""
+        take = getattr(self.base, "weights", None)
+        return take() if take is not None and self.base.fitted else None
+
+    def predict_at(self, theta, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict` with the residual's weights ``theta`` (from :meth:`weights`)."""
+        X = np.asarray(X, dtype=float)
+        m, s = self.base.predict_at(theta, X)  # type: ignore[attr-defined]
+        return self.nominal(X) + m, s
 
     def sample(self, X: np.ndarray) -> np.ndarray:
         X = np.asarray(X, dtype=float)
