@@ -49,7 +49,7 @@ class EvidenceSettings:
     )
     evidence_memory: float = opt(
         0.98,
-        "per point: the forgetting factor of the log odds and of each model's error estimate",
+        "per point: the forgetting factor of the log odds (toward the prior's; 1: none)",
         check=within(0, 1, lo_open=True, why="a factor per point"),
     )
     evidence_lead: int = opt(
@@ -66,6 +66,10 @@ class EvidenceSettings:
 
     def __post_init__(self) -> None:
         check_fields(self)
+
+
+# per point: the forgetting factor of each model's recent squared error (about the last 50 points)
+ERROR_MEMORY = 0.98
 
 
 def _log_density(y: np.ndarray, m: np.ndarray, var: np.ndarray, dof: float) -> np.ndarray:
@@ -149,11 +153,13 @@ class EvidenceWeighted:
         # each model's recent squared error [2, d_out]: the noise its predictive density adds to its members'
         # spread (an ensemble that agrees with itself is not taken at its word)
         err = np.stack([(y - mp) ** 2, (y - mf) ** 2])
-        mem = s.evidence_memory
-        self.noise_var = err + 1e-12 if self.noise_var is None else mem * self.noise_var + (1 - mem) * err
+        self.noise_var = (
+            err + 1e-12 if self.noise_var is None else ERROR_MEMORY * self.noise_var + (1 - ERROR_MEMORY) * err
+        )
         nv = np.maximum(self.noise_var, 1e-12)
         dof = s.evidence_dof
         delta = _log_density(y, mp, sp**2 + nv[0], dof) - _log_density(y, mf, sf**2 + nv[1], dof)
+        mem = s.evidence_memory
         lo = self.log_odds0 + mem * (self.log_odds - self.log_odds0) + delta
         self.log_odds = np.clip(lo, -s.evidence_clip, s.evidence_clip)
         self.scored += 1
