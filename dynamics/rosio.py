@@ -155,7 +155,19 @@ def track_topics(cols: Mapping[str, Any]) -> list[Topic]:
         Topic("/controller/solve_ms", "float", ("solve_ms",)),
         Topic("/controller/status", "string", ("status",)),
         Topic("/estimator/estimate_ms", "float", ("estimate_ms",)),
+        *prior_weight_topic(cols),
     ]
+
+
+PRIOR_WEIGHT_COLUMNS = ("prior_weight_u", "prior_weight_v", "prior_weight_r")
+
+
+def prior_weight_topic(cols: Mapping[str, Any]) -> list[Topic]:
+    """/learner/prior_weight (u, v, r) where the run's model weighs its prior (--prior auto, --model auto)."""
+    have = all(c in cols for c in PRIOR_WEIGHT_COLUMNS) and any(
+        np.isfinite(np.asarray(cols[c], dtype=float)).any() for c in PRIOR_WEIGHT_COLUMNS
+    )
+    return [Topic("/learner/prior_weight", "array", PRIOR_WEIGHT_COLUMNS)] if have else []
 
 
 def estimate_topics(cols: Mapping[str, Any]) -> list[Topic]:
@@ -170,6 +182,7 @@ def estimate_topics(cols: Mapping[str, Any]) -> list[Topic]:
     ]
     if numbered(cols, "n"):
         out.append(Topic("/thrusters/input", "array", numbered(cols, "n")))
+    out += prior_weight_topic(cols)
     names = [c[: -len(":u")] for c in cols if c.endswith(":u")]
     for n in names:
         topic = f"/estimate/{ros_name(n)}"

@@ -119,6 +119,9 @@ def print_summary(s: dict) -> None:
         (f"estimate RMSE ({c['estimator']})", s["estimate_rmse_total"]),
         ("estimate ms (median)", s["estimate_ms_median"]),
     ]
+    if s.get("prior_weight_mean") is not None:  # the evidence-weighted model (--prior auto)
+        rows.append(("prior weight u, v, r (mean)", ", ".join(f"{s[f'prior_weight_{a}_mean']:.2f}" for a in "uvr")))
+        rows.append(("prior weight u, v, r (final)", ", ".join(f"{s[f'prior_weight_{a}_final']:.2f}" for a in "uvr")))
     if "after_fault_rmse_total" in s:
         rows.append((f"RMSE total, 60 s after t={s['fault_time']:g}", s["after_fault_rmse_total"]))
 
