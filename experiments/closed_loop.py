@@ -57,8 +57,8 @@ from mpc.references import make_reference, window
 from .config import build, flat_fields, identity
 
 # of a run's summary.json; a summary of another schema is not reused (5: each part's settings a table; 6: the
-# vehicle, --vehicle, in the run's identity, and n1..nN columns for its N thrusters; 7: --prior auto the default,
-# the prior_weight column and summary keys)
+# vehicle, --vehicle, in the run's identity, and n1..nN columns for its N thrusters; 7: the [evidence] table,
+# the prior_weight columns and summary keys of --prior auto)
 SCHEMA = 7
 
 
@@ -97,10 +97,10 @@ class TrackConfig:
     duration: Duration = opt(300.0, "simulated seconds")
     seed: Seed = opt(0, "seed of every random draw of the run")
     prior: str = opt(
-        "auto",
-        "the learned model's start: auto (the physics model and one with random weights, learning from the same "
-        "buffer, averaged by how well each predicted the points it had not yet trained on: docs/evidence.md), "
-        "physics (the calibrated plant plus a residual learned online), none "
+        "physics",
+        "the learned model's start: physics (the calibrated plant plus a residual learned online), auto (that "
+        "model and one with random weights on the same buffer, averaged by how well each predicted the points it "
+        "had not yet trained on, after an excitation phase: docs/evidence.md), none "
         "(random weights and an excitation phase) or log (pretrained on the log at --data: the real Dagon log "
         "by default; dagon is the same)",
         choices=(*PRIORS, "log"),

@@ -143,11 +143,12 @@ def test_bad_settings_are_refused(bad):
 
 
 def test_auv_track_records_the_prior_weight_per_output(tmp_path):
-    """The default model (--prior auto): the time series and summary.json hold its prior's weight."""
+    """--prior auto: the time series, summary.json and the MCAP topics hold its prior's weight per output."""
+    from dynamics.rosio import track_topics
     from experiments.closed_loop import TrackConfig, run_track
 
-    cols, s = run_track(TrackConfig.of(duration=45.0, warmup=10.0, out=str(tmp_path)))
-    assert s["config"]["prior"] == "auto"
+    cols, s = run_track(TrackConfig.of(prior="auto", duration=45.0, warmup=10.0, out=str(tmp_path)))
+    assert "/learner/prior_weight" in {t.name for t in track_topics(cols)}
     w = np.stack([cols[f"prior_weight_{a}"] for a in "uvr"], 1)
     assert np.all(np.isfinite(w)) and np.all((w >= 0) & (w <= 1))
     first = np.argmax(np.isfinite(cols["stored"]))  # the first point offered after the buffer's first fit
@@ -159,3 +160,6 @@ def test_auv_track_records_the_prior_weight_per_output(tmp_path):
     assert 0 <= s["prior_weight_mean"] <= 1
     for a in "uvr":
         assert s[f"prior_weight_{a}_final"] == pytest.approx(w[-1, "uvr".index(a)])
+    physics_cols, physics = run_track(TrackConfig.of(prior="physics", duration=20.0, warmup=5.0, out=str(tmp_path)))
+    assert np.isnan(physics_cols["prior_weight_u"]).all() and physics["prior_weight_mean"] is None
+    assert "/learner/prior_weight" not in {t.name for t in track_topics(physics_cols)}
