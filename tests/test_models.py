@@ -36,7 +36,7 @@ def test_shapes_and_units(uq, rng):
 
 
 def test_registry_lists_the_models_whatever_was_imported_first():
-    assert set(MODELS.names()) == {"ensemble", "dropout", "flipout", "physics"}
+    assert set(MODELS.names()) == {"ensemble", "dropout", "flipout", "physics", "evidence"}
     assert set(base_models()) == {"ensemble", "dropout", "flipout"}  # what a physics residual can be
 
 

@@ -81,6 +81,32 @@ def _tune(out: Path, dagon_csv, trials: int, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
+def _running_trial(db: Path) -> int | None:
+    """The number of a trial of ``db`` that is running with every RIRO parameter drawn, read through a
+    read-only sqlite connection: opening the study through Optuna while the tune process creates it would
+    race its schema set-up (both writing the alembic version: seen once as a UNIQUE constraint failure)."""
+    import sqlite3
+
+    if not db.exists():
+        return None
+    try:
+        con = sqlite3.connect(f"file:{db.resolve()}?mode=ro", uri=True, timeout=1.0)
+        try:
+            rows = con.execute(
+                "SELECT t.number, p.param_name FROM trials t JOIN trial_params p ON p.trial_id = t.trial_id "
+                "WHERE t.state = 'RUNNING'"
+            ).fetchall()
+        finally:
+            con.close()
+    except sqlite3.Error:  # the tables are not there yet, or the file is being written
+        return None
+    params: dict[int, set] = {}
+    for number, name in rows:
+        params.setdefault(number, set()).add(name)
+    done = [n for n, names in params.items() if names == RIRO_PARAMS]
+    return done[0] if done else None
+
+
 def _kill_while_a_trial_runs(out: Path, dagon_csv):
     """Start ``auv tune`` into ``out`` and kill -9 it while a trial runs; that trial as stored after the
     kill, or None if it finished between the last look and the kill (a race of the test, not the tool)."""
@@ -90,21 +116,17 @@ def _kill_while_a_trial_runs(out: Path, dagon_csv):
     # on CI's shared cores); the look ends when a trial is seen running or the process has ended
     while seen is None and proc.poll() is None:
         time.sleep(0.3)
-        if (out / "study.db").exists():
-            try:
-                running = _study(out, "ensemble-riro").get_trials(states=(TrialState.RUNNING,))
-            except Exception:  # noqa: BLE001 - the study is being created
-                continue
-            # only once all its parameters are drawn: a kill between two suggest calls would leave
-            # the trial with fewer parameters than the retry (which draws the rest afresh)
-            if running and set(running[0].params) == RIRO_PARAMS:
-                os.kill(proc.pid, signal.SIGKILL)
-                seen = running[0]
+        number = _running_trial(out / "study.db")
+        # only once all its parameters are drawn: a kill between two suggest calls would leave
+        # the trial with fewer parameters than the retry (which draws the rest afresh)
+        if number is not None:
+            os.kill(proc.pid, signal.SIGKILL)
+            seen = number
     log, _ = proc.communicate(timeout=600)  # a hang guard only: after a kill -9 it returns at once
     if seen is None:  # every trial ended between two looks: the race of the test again
         assert proc.returncode == 0, log
         return None
-    (stored,) = [t for t in _study(out, "ensemble-riro").get_trials() if t.number == seen.number]
+    (stored,) = [t for t in _study(out, "ensemble-riro").get_trials() if t.number == seen]
     return stored if stored.state == TrialState.RUNNING else None
 
 

@@ -391,7 +391,7 @@ def test_a_run_on_dagon_keeps_its_identity_but_for_the_vehicle():
     from experiments.closed_loop import SCHEMA, TrackConfig
 
     cfg = TrackConfig.of(duration=20.0, warmup=5.0)
-    assert cfg.vehicle == "dagon" and cfg.to_dict()["vehicle"] == "dagon" and SCHEMA == 6
+    assert cfg.vehicle == "dagon" and cfg.to_dict()["vehicle"] == "dagon" and SCHEMA == 7
     assert replace(cfg, vehicle=BLUEROV).to_dict() != cfg.to_dict()
 
 

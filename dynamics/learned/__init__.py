@@ -3,4 +3,6 @@ protocol (models), the rehearsal buffer and its selection strategies (buffers), 
 the paper's replay protocol (online), learning points from measurements (targets), and the presets
 that build a learner (presets)."""
 
-from . import physics as _physics  # noqa: E402, F401  (registers the physics model beside the plain three)
+# registers the physics and evidence models beside the plain three
+from . import evidence as _evidence  # noqa: E402, F401
+from . import physics as _physics  # noqa: E402, F401
