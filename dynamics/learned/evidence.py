@@ -1,17 +1,18 @@
-"""The evidence-weighted model: the physics-informed model and a model with no prior, averaged by how
-well each has predicted the stream's points before it trained on them.
+"""The evidence-weighted model: the physics-informed model and a model with no prior, averaged per
+output by how well each has predicted the stream's points before it trained on them (``--prior auto``;
+docs/evidence.md).
 
-    F(x) = w F_physics(x) + (1 - w) F_free(x),   w = P(physics is right | the stream so far)
+    F_j(x) = w_j F_physics,j(x) + (1 - w_j) F_free,j(x),   w_j = P(physics is right on output j | stream)
 
 Both models learn from the learner's one buffer (the same points, the same budget as either alone):
 ``fit`` fits each on it. Before its point is stored or trained on, every point the learner is offered
-scores both (:meth:`EvidenceWeighted.weigh`): the log predictive density of its target under each
-model's Gaussian (its mean, its members' variance plus the targets' noise), and w is the posterior
-of a Bayesian model average whose log odds forget toward the prior odds at rate ``memory`` per point
-(so a vehicle that changes, or a prior that was right only at rest, can win the weight back) and stay
-within ``clip``. The targets' noise variance per output is the recent mean squared error of the better
-model on the same points (a running mean with the same memory), so an ensemble that agrees with itself
-is not taken at its word.
+scores both (:meth:`EvidenceWeighted.weigh`), by the models as they were ``evidence_lead`` to twice that
+many points before (copies of their weights): per output, the log density of its target under a
+Student t centred on the model's mean whose squared scale is the members' variance plus that model's
+own recent mean squared error (an ensemble that agrees with itself is not taken at its word). The log
+odds forget toward the prior odds at ``evidence_memory`` per point and stay within ``evidence_clip``.
+The fill of the buffer (an open-loop excitation, ``targets.MeasuredLearning``) is scored in halves: the
+models fitted on the first half score the second.
 
 What the planners, the filter and the strategies see is one model behind the protocol:
 ``predict`` gives the mixture's mean and its variance w s_p^2 + (1 - w) s_f^2 + w (1 - w) (m_p -
