@@ -199,29 +199,28 @@ class EvidenceWeighted:
         self.free.fit(X, Y, max_epochs=max_epochs, patience=patience, batch_size=batch_size)
         return report
 
-    def _both(self, X: np.ndarray):
-        mp, sp = self.physics.predict(X)
+    def _mix(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(the nominal plant's acceleration, the physics residual's mean, the mixture's mean, its spread),
+        each [N, d_out], from one prediction of each model."""
+        f, m, sp = self.physics.predict_parts(X)
+        mp = f + m
         if not self.free.fitted:
-            return mp, sp, None, None
+            return f, m, mp, sp
         mf, sf = self.free.predict(X)
-        return mp, sp, mf, sf
+        w = self.weights_now
+        var = w * sp**2 + (1 - w) * sf**2 + w * (1 - w) * (mp - mf) ** 2
+        return f, m, w * mp + (1 - w) * mf, np.sqrt(var)
 
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        mp, sp, mf, sf = self._both(X)
-        if mf is None or sf is None:
-            return mp, sp
-        w = self.weights_now
-        mean = w * mp + (1 - w) * mf
-        var = w * sp**2 + (1 - w) * sf**2 + w * (1 - w) * (mp - mf) ** 2
-        return mean, np.sqrt(var)
+        _, _, mean, std = self._mix(X)
+        return mean, std
 
     def predict_parts(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(the part that is not the physics model's residual, w times that residual's mean, the mixture's
         spread): for w = 1 the physics model's own parts, for w = 0 the free model with no residual."""
-        f, m, _ = self.physics.predict_parts(X)
-        mix_mean, mix_std = self.predict(X)
-        w = self.weights_now
-        return mix_mean - w * m, w * m, mix_std
+        _, m, mean, std = self._mix(X)
+        wm = self.weights_now * m
+        return mean - wm, wm, std
 
     def sample(self, X: np.ndarray) -> np.ndarray:
         sp = self.physics.sample(X)
@@ -231,8 +230,6 @@ class EvidenceWeighted:
         return w * sp + (1 - w) * self.free.sample(X)
 
     def uncertainty(self, X: np.ndarray) -> np.ndarray:
-        if not self.free.fitted:
-            return self.physics.uncertainty(X)
         return self.predict(X)[1].mean(axis=1)
 
     def torch_forward(self, X: torch.Tensor) -> torch.Tensor:

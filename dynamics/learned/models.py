@@ -405,9 +405,7 @@ def for_model(name: str, config: ModelConfig) -> ModelConfig:
 
 def base_models() -> tuple[str, ...]:
     """The plain uncertainty models (the physics and evidence models wrap them: ``wraps_base`` on their
-    classes)."""
-    from . import evidence, physics  # noqa: F401  (registers them)
-
+    classes; the package's ``__init__`` registers both)."""
     return tuple(n for n in MODELS.names() if not getattr(MODELS.get(n), "wraps_base", False))
 
 
@@ -416,6 +414,4 @@ def make_model(
 ) -> UncertaintyModel:
     """Build a registered model by name (``ensemble``, ``dropout``, ``flipout``, ``physics`` with
     ``base=`` one of the others); ``kw`` goes to the model's constructor."""
-    if name not in MODELS.names():
-        from . import evidence, physics  # noqa: F401  (registers them)
     return MODELS.create(name, d_in, d_out, config, seed, **kw)
