@@ -99,8 +99,8 @@ class TrackConfig:
     prior: str = opt(
         "physics",
         "the learned model's start: physics (the calibrated plant plus a residual learned online), auto (that "
-        "model and one with random weights on the same buffer, averaged by how well each predicted the points it "
-        "had not yet trained on, after an excitation phase: docs/evidence.md), none "
+        "model with its thruster map weighed between the vehicle file's and one fitted on the buffer, by how well "
+        "each predicted the points no fit had seen: docs/evidence.md), none "
         "(random weights and an excitation phase) or log (pretrained on the log at --data: the real Dagon log "
         "by default; dagon is the same)",
         choices=(*PRIORS, "log"),
@@ -363,13 +363,10 @@ class ClosedLoop:
         )
         if controller_hook is not None:
             controller = controller_hook(controller)
-        # a learned controller with no prior, or one that weighs its prior, drives the plant open loop until
-        # its first fit (the evidence between the two models needs commands the controller did not choose)
+        # a learned controller with no prior drives the plant open loop until its first fit
         excite_steps = int(round(cfg.excitation / dt))
         excitation = (
-            excitation_signal(T, nominal, cfg.seed)
-            if cfg.learned and (cfg.prior in ("none", "auto") or excite_steps)
-            else None
+            excitation_signal(T, nominal, cfg.seed) if cfg.learned and (cfg.prior == "none" or excite_steps) else None
         )
         estimator = make_estimator(cfg.estimator, cfg.ukf.context(dt, scen.sensors.R, model, nominal))
         return cls(

@@ -78,8 +78,9 @@ class EstimateConfig:
     model: str = opt(
         "online",
         "online: learned along the record from random weights; physics: the calibrated plant plus a residual "
-        "learned along the record; auto: both, on one buffer, averaged by how well each predicted the points it "
-        "had not yet trained on (auv track's default model: docs/evidence.md); pretrained: on the real log's first "
+        "learned along the record; auto: that model with its thruster map weighed between the vehicle file's and "
+        "one fitted on the buffer, by how well each predicted the points no fit had seen (docs/evidence.md); "
+        "pretrained: on the real log's first "
         "60% (dagon: tested on the rest)",
         choices=MODES,
     )

@@ -65,8 +65,7 @@ def dense_jacobians(params: DenseParams, X: torch.Tensor, U: torch.Tensor):
         F = y.mean(0)
         if params.nominal is not None:
             Fn, Jn = _nominal_jacobians(params.nominal, xu)
-            wn = torch.as_tensor(params.nominal_weight, dtype=F.dtype)  # a number, or one per output [3]
-            F, J = F + wn * Fn, J + wn.reshape(-1, 1) * Jn
+            F, J = F + Fn, J + Jn
     return F, J[:, :, :3], J[:, :, 3:]
 
 
@@ -319,10 +318,9 @@ def fused_rollout(
         from dynamics.plant.equations import NOMINAL
 
         Q, D1, D2, _, _ = nominal.folded(NOMINAL, U)
-        wn = torch.as_tensor(params.nominal_weight, dtype=U.dtype) * dt  # a number, or one per output [3]
-        WqT = (torch.cat([Q, D1, D2], 0) * wn).T.contiguous()  # [3, 15]
+        WqT = (torch.cat([Q, D1, D2], 0) * dt).T.contiguous()  # [3, 15]
         # the thrust part depends on the commands only: every step's at once, F_nominal(0, u)
-        Tn = nominal.accel_batch(torch.zeros(K * H, 3, dtype=U.dtype), U.reshape(K * H, N)) * wn
+        Tn = nominal.accel_batch(torch.zeros(K * H, 3, dtype=U.dtype), U.reshape(K * H, N)) * dt
         Tn = Tn.reshape(K, H, 3).permute(1, 2, 0).contiguous()  # [H, 3, K]
     out = torch.empty(E, H + 1, 3, K)
     out[:, 0] = x

@@ -1,13 +1,14 @@
-"""The evidence-weighted model: the physics model and one with no prior, averaged by their predictions
-of points neither had trained on."""
+"""The default prior's model (--prior auto): the physics model whose thruster map is weighed between the
+vehicle file's and the buffer's by their predictions of points no fit had seen."""
 
 import numpy as np
 import pytest
 import torch
 
-from dynamics.learned.evidence import EvidenceSettings, EvidenceWeighted
+from dynamics.learned.evidence import EvidenceSettings, EvidenceWeighted, InputMapHypotheses, with_input_map
 from dynamics.learned.models import ModelConfig
 from dynamics.learned.online import LearnerSettings, build_learner
+from dynamics.learned.physics import PhysicsResidual
 from dynamics.plant.equations import Plant
 from dynamics.plant.params import PlantParams, dagon
 from dynamics.settings import ConfigError
@@ -25,16 +26,17 @@ def points(truth: Plant, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return X, Y
 
 
+def file_map(plant: Plant) -> np.ndarray:
+    return plant._np["B"].T @ plant._np["Minv"].T  # [N, 3] accelerations per unit thrust
+
+
 def stream_weights(truth: Plant, steps: int = 160) -> np.ndarray:
-    """The default learner (``--prior auto``) on Dagon's file, fed points of ``truth``: P(physics) per
-    output after each offered point [steps, 3]."""
-    settings = LearnerSettings(buffer=40, max_epochs=5)
-    learner = build_learner(settings, seed=0, prior="auto", anchor=10.0)
-    X, Y = points(truth, 40 + steps, seed=1)
-    learner.warm_start(X[:40], Y[:40])
-    learner.model.fit(learner.buffer.X, learner.buffer.Y, max_epochs=200, patience=20)
+    """The default learner (``--prior auto``) on Dagon's file, fed points of ``truth``: the weight of the
+    file's input map per output after each offered point [steps, 3]."""
+    learner = build_learner(LearnerSettings(buffer=40, max_epochs=5), seed=0, prior="auto", anchor=10.0)
+    X, Y = points(truth, steps, seed=1)
     out = []
-    for x, y in zip(X[40:], Y[40:]):
+    for x, y in zip(X, Y):
         learner.observe(x, y)
         out.append(learner.model.weights_now.copy())
     return np.array(out)
@@ -50,52 +52,80 @@ def weights_on() -> dict[str, np.ndarray]:
 
 def test_the_prior_weight_stays_high_on_dagon_and_falls_where_a_thruster_is_reversed(weights_on):
     right, wrong = weights_on["dagon"], weights_on["wrong-reversed-1"]
-    # on Dagon the file is the truth: the physics model keeps the weight on every output
+    # on Dagon the file is the truth: its input map keeps the weight on every output
     assert right[-40:].mean(0).min() > 0.9
-    # thruster 1 reversed: its thrust is mostly along u, where the anchored residual cannot overturn it, so
-    # the u output moves to the free model
-    assert wrong[-40:, 0].mean() < 0.05
-    assert wrong[-40:].mean() < right[-40:].mean() - 0.3
+    # thruster 1 reversed: it drives u and r the other way, and the file's map loses both; v (thruster 3's,
+    # drawn right) keeps most of it
+    assert wrong[-40:, 0].mean() < 0.05 and wrong[-40:, 2].mean() < 0.05
+    assert wrong[-40:].mean() < right[-40:].mean() - 0.5
 
 
-def test_the_weight_is_one_until_the_free_model_is_fitted_and_then_starts_at_the_prior():
-    m = EvidenceWeighted(6, 3, CFG, seed=0, settings=EvidenceSettings(prior_weight=0.8))
-    np.testing.assert_array_equal(m.weights_now, np.ones(3))
-    X, Y = points(Plant(dagon()), 60, seed=0)
-    m.fit(X, Y, max_epochs=3)
-    np.testing.assert_allclose(m.weights_now, 0.8)
+def test_the_data_hypothesis_finds_a_reversed_thrusters_map_and_the_files_gain_stays_positive():
+    truth = Plant(PlantParams.load("wrong-reversed-1"))
+    maps = InputMapHypotheses(Plant(dagon()), inertia=5.0)
+    X, Y = points(truth, 100, seed=2)
+    for _ in range(40):  # the fits of one buffer: each a proximal step from the last
+        maps.fit(X, Y)
+    G = file_map(truth)
+    np.testing.assert_allclose(maps.G_data, G, atol=0.1 * np.abs(G).max())
+    assert np.sign(maps.G_data[0, 0]) == np.sign(G[0, 0]) == -np.sign(maps.G_file[0, 0])
+    gain = maps.a_file[-1] / maps.h_scale
+    assert np.all(gain >= 0.1 - 1e-12)  # the file's map flipped is not the file's hypothesis
+    mf, md = maps.predict(X)
+    assert np.mean((md - Y) ** 2) < 0.3 * np.mean((mf - Y) ** 2)  # the data's map predicts far better
 
 
-def fitted_mixture(weights) -> EvidenceWeighted:
+def test_with_input_map_replaces_only_the_thrust_map():
+    plant = Plant(dagon())
+    X, _ = points(plant, 30, seed=0)
+    np.testing.assert_allclose(
+        with_input_map(plant, file_map(plant)).accel_batch(X[:, :3], X[:, 3:]),
+        plant.accel_batch(X[:, :3], X[:, 3:]),
+        atol=1e-14,
+    )
+    G = np.random.default_rng(0).normal(0, 0.02, file_map(plant).shape)
+    other = with_input_map(plant, G)
+    n = X[:, 3:]
+    gains = other.accel_batch(np.zeros((30, 3)), n) - other.accel_batch(np.zeros((30, 3)), np.zeros_like(n))
+    from dynamics.learned.evidence import thruster_gains
+
+    np.testing.assert_allclose(gains, thruster_gains(plant, n) @ G, atol=1e-14)
+    np.testing.assert_allclose(  # damping, Coriolis and lift as before
+        other.accel_batch(X[:, :3], np.zeros_like(n)), plant.accel_batch(X[:, :3], np.zeros_like(n)), atol=1e-14
+    )
+
+
+def fitted(weights) -> EvidenceWeighted:
     m = EvidenceWeighted(6, 3, CFG, seed=0)
-    X, Y = points(Plant(PlantParams.load("heavy")), 200, seed=0)
-    m.fit(X, Y, max_epochs=40)
+    X, Y = points(Plant(PlantParams.load("wrong-reversed-1")), 200, seed=0)
     m.log_odds = np.log(np.asarray(weights) / (1 - np.asarray(weights)))
+    m.fit(X, Y, max_epochs=40)
     return m
 
 
-def test_the_mixture_is_the_weighted_mean_and_its_spread_holds_the_doubt_between_the_models():
+def test_the_nominal_plant_mixes_the_two_maps_and_the_spread_holds_the_doubt_between_them():
     w = np.array([0.7, 0.2, 0.95])
-    m = fitted_mixture(w)
+    m = fitted(w)
+    G = w * m.maps.G_file + (1 - w) * m.maps.G_data
+    np.testing.assert_allclose(file_map(m.plant), G, atol=1e-12)  # the fit's nominal plant
     X, _ = points(Plant(dagon()), 50, seed=3)
-    mp, sp = m.physics.predict(X)
-    mf, sf = m.free.predict(X)
+    f, r, s = m.predict_parts(X)
+    np.testing.assert_allclose(f, m.plant.accel_batch(X[:, :3], X[:, 3:]), atol=1e-12)
+    _, sr = m.base.predict(X)
+    mf, md = m.maps.predict(X)
+    np.testing.assert_allclose(s**2, sr**2 + w * (1 - w) * (mf - md) ** 2, rtol=1e-9)
+    assert np.all(s > sr)  # the maps disagree on every point of a reversed thruster
     mean, std = m.predict(X)
-    np.testing.assert_allclose(mean, w * mp + (1 - w) * mf, atol=1e-12)
-    # the members' variances weighed, plus the spread between the two models' means
-    np.testing.assert_allclose(std**2, w * sp**2 + (1 - w) * sf**2 + w * (1 - w) * (mp - mf) ** 2, rtol=1e-9)
-    assert np.all(std**2 > w * sp**2 + (1 - w) * sf**2)  # the models disagree somewhere on every point
+    np.testing.assert_allclose(mean, f + r, atol=1e-12)
     np.testing.assert_allclose(m.uncertainty(X), std.mean(1))
-    xt = torch.tensor(np.repeat(X[None, :9], m.copies, 0), dtype=torch.float32)
-    np.testing.assert_allclose(m.torch_forward(xt).mean(0).numpy(), mean[:9], rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(m.sample(X[:9]).mean(0), mean[:9], rtol=1e-4, atol=1e-5)
-    f, r, s = m.predict_parts(X)  # the filter's parts: what is not the physics residual, and w times it
-    np.testing.assert_allclose(f + r, mean, atol=1e-12)
-    np.testing.assert_allclose(s, std)
+    # at weight 1 the model's nominal plant is the file's: --prior physics's
+    one = fitted([1 - 1e-12] * 3)
+    dagon_accel = Plant(dagon()).accel_batch(X[:, :3], X[:, 3:])
+    np.testing.assert_allclose(one.plant.accel_batch(X[:, :3], X[:, 3:]), dagon_accel, atol=1e-12)
 
 
-def test_the_planners_fused_rollout_and_written_out_jacobians_are_the_mixtures():
-    m = fitted_mixture([0.6, 0.3, 0.9])
+def test_the_planners_fused_rollout_and_written_out_jacobians_are_the_models():
+    m = fitted([0.6, 0.3, 0.9])
     pred = LearnedPredictor(m, 0.25)
     rng = np.random.default_rng(4)
     U = torch.tensor(rng.uniform(-8, 8, (5, 6, 3)), dtype=torch.float32)
@@ -109,21 +139,32 @@ def test_the_planners_fused_rollout_and_written_out_jacobians_are_the_mixtures()
         torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-5)
 
 
-def test_a_point_is_scored_by_the_models_as_they_were_before_the_last_fits():
+def test_a_point_is_scored_by_the_fits_as_they_were_lead_points_before():
     m = EvidenceWeighted(6, 3, CFG, seed=0, settings=EvidenceSettings(evidence_lead=5))
-    X, Y = points(Plant(dagon()), 80, seed=0)
-    m.fit(X[:40], Y[:40], max_epochs=3)
-    for i in range(40, 45):  # the first `lead` points: no model `lead` points old yet
+    X, Y = points(Plant(PlantParams.load("wrong-reversed-1")), 80, seed=0)
+    m.fit(X[:40], Y[:40], max_epochs=1)
+    for i in range(40, 45):  # the first `lead` points: no fit `lead` points old yet
         m.weigh(X[i], Y[i])
         m.fit(X[: i + 1], Y[: i + 1], max_epochs=1)
     assert m.scored == 0
     taken = m._newer  # taken at the first of those points: it scores the next ones
     assert taken is not None
-    live = m.free.predict(X[50:51])[0]
+    live = m.maps.params()
     m.weigh(X[45], Y[45])
     assert m.scored == 1 and m._older is taken
-    assert not np.allclose(m.free.predict_at(taken[1], X[50:51])[0], live)  # the old weights are not the live ones
-    np.testing.assert_array_equal(m.free.predict(X[50:51])[0], live)  # and scoring with them kept the live ones
+    assert not np.allclose(taken[1], live[1])  # the scoring fit is not the live one
+    np.testing.assert_array_equal(m.maps.params()[1], live[1])  # and scoring kept the live one
+    assert np.all(m.log_odds[[0, 2]] < m.log_odds0)  # thruster 1 reversed: evidence against the file on u, r
+
+
+def test_physics_is_the_same_model_with_the_files_map():
+    """--prior physics and --prior auto share the residual (the same class, seed and training)."""
+    X, Y = points(Plant(dagon()), 100, seed=5)
+    a, b = PhysicsResidual(6, 3, CFG, seed=3), EvidenceWeighted(6, 3, CFG, seed=3)
+    b.log_odds = np.full(3, 50.0)  # the file's map for certain
+    a.fit(X, Y, max_epochs=5)
+    b.fit(X, Y, max_epochs=5)
+    np.testing.assert_allclose(a.predict(X)[0], b.predict(X)[0], atol=1e-6)
 
 
 @pytest.mark.parametrize(
@@ -134,6 +175,7 @@ def test_a_point_is_scored_by_the_models_as_they_were_before_the_last_fits():
         dict(evidence_clip=0.0),
         dict(evidence_lead=-1),
         dict(evidence_dof=0.0),
+        dict(map_inertia=0.0),
     ],
 )
 def test_bad_settings_are_refused(bad):
@@ -151,12 +193,8 @@ def test_auv_track_records_the_prior_weight_per_output(tmp_path):
     assert "/learner/prior_weight" in {t.name for t in track_topics(cols)}
     w = np.stack([cols[f"prior_weight_{a}"] for a in "uvr"], 1)
     assert np.all(np.isfinite(w)) and np.all((w >= 0) & (w <= 1))
-    first = np.argmax(np.isfinite(cols["stored"]))  # the first point offered after the buffer's first fit
-    # the physics model alone until the free model's first fit, on the first half of the buffer's fill ...
-    assert np.all(w[:50] == 1.0)
-    # ... whose second half is held out and scored: the weight moves before the first stream point
-    assert np.any(w[:first] < 1.0)
-    assert (cols["status"][:first] == "open-loop").all()  # the excitation until the buffer's first fit
+    assert np.all(w[:5] == pytest.approx(0.999))  # the prior's weight until the first scored point
+    assert not (cols["status"] == "open-loop").any()  # no excitation: the loop is closed from the start
     assert 0 <= s["prior_weight_mean"] <= 1
     for a in "uvr":
         assert s[f"prior_weight_{a}_final"] == pytest.approx(w[-1, "uvr".index(a)])

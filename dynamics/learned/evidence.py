@@ -1,51 +1,63 @@
-"""The evidence-weighted model: the physics-informed model and a model with no prior, averaged per
-output by how well each has predicted the stream's points before it trained on them (``--prior auto``;
-docs/evidence.md).
+"""The default prior (``--prior auto``): the physics-informed model whose thruster map is weighed
+against the stream's evidence (docs/evidence.md).
 
-    F_j(x) = w_j F_physics,j(x) + (1 - w_j) F_free,j(x),   w_j = P(physics is right on output j | stream)
+    F(nu, n) = A_file(nu) + g(n) G + R(nu, n),   G[:, j] = w_j G_file[:, j] + (1 - w_j) G_data[:, j]
 
-Both models learn from the learner's one buffer (the same points, the same budget as either alone):
-``fit`` fits each on it. Before its point is stored or trained on, every point the learner is offered
-scores both (:meth:`EvidenceWeighted.weigh`), by the models as they were ``evidence_lead`` to twice that
-many points before (copies of their weights): per output, the log density of its target under a
-Student t centred on the model's mean whose squared scale is the members' variance plus that model's
-own recent mean squared error (an ensemble that agrees with itself is not taken at its word). The log
-odds forget toward the prior odds at ``evidence_memory`` per point and stay within ``evidence_clip``.
-The fill of the buffer (an open-loop excitation, ``targets.MeasuredLearning``) is scored in halves: the
-models fitted on the first half score the second.
+A_file is the vehicle file's plant with no thrust (damping, Coriolis, lift, bias), g(n) [N] the thrust of
+each thruster from its speed, G [N, 3] the accelerations per unit thrust (the file's: B^T M^-T), R the
+residual ensemble of ``--prior physics`` (``dynamics.learned.physics``). The file's input map is where a
+rough vehicle file is grossly wrong (a thruster mounted reversed or elsewhere, masses guessed), and where
+a residual learned on the controller's own data cannot see it: at one operating point the residual
+absorbs a wrong thrust, and what other commands would do is counterfactual. So the input map is
+re-identified on the buffer and the file's is kept in proportion to the evidence for it:
 
-What the planners, the filter and the strategies see is one model behind the protocol:
-``predict`` gives the mixture's mean and its variance w s_p^2 + (1 - w) s_f^2 + w (1 - w) (m_p -
-m_f)^2, the last term the doubt about which model is right; ``sample`` and ``torch_forward`` pair
-member e of one with member e of the other (weighted); ``dense_params`` writes both ensembles as one
-of twice the width (block-diagonal hidden layers, the weights in the last) with the nominal plant's
-share w, so the planners' fused rollout runs on it. Until the free model's first fit, w = 1 (the
-physics model alone).
+- **Two linear hypotheses** of the targets with the thrust-free plant taken out, z = y - A_file(nu), on
+  the learner's buffer (the same points as the residual): *file*: z = psi(nu) a + (g(n) G_file) diag(k),
+  with a gain k >= 0.1 per output (the targets are slopes over several samples, so a fast axis's
+  effective gain is below the plant's; a gain is not a new map); *data*: z = psi(nu) a' + g(n) G_data;
+  psi(nu) = (nu, |nu| nu, 1) in both (the part of the plant's error that is not the input map, so it
+  does not decide between them). Each fit solves both by least squares,
+  pulled toward the last fit by ``map_inertia`` pseudo-points (in standardised features): directions the
+  buffer does not excite (a thruster held at one speed) keep what earlier points showed, instead of
+  falling back to the file.
+- **The evidence**: every point offered to the learner, before it is stored or trained on, scores both
+  hypotheses as they were ``evidence_lead`` to twice that many points before: per output, a Student t
+  log density with each hypothesis' own recent mean squared error as its squared scale. The log odds of
+  the file per output forget toward the prior odds at ``evidence_memory`` per point and stay within
+  ``evidence_clip``; w_j is their logistic (``weights_now``, reported every step).
+- **One model behind the protocol**: the nominal plant of every fit is the file's with the input map G
+  (its B replaced), so ``dense_params``, the planners' fused rollout and Jacobians, ``predict_parts`` and
+  ``--residual-shrink`` work as for ``--prior physics``. ``predict``'s spread adds the doubt about which
+  input map is right, w (1 - w) (m_file - m_data)^2 per output, so the strategies, the sampling MPC and
+  the UKF's process noise carry it.
+
+One ensemble, one buffer: the cost over ``--prior physics`` is two small least-squares solves per fit
+and two linear predictions per point.
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from ..plant.equations import Plant
 from ..settings import check_fields, gt, opt, within
-from .models import MODELS, DenseParams, ModelConfig, UncertaintyModel, make_model
-from .physics import PhysicsResidual
+from .models import MODELS, ModelConfig
+from .physics import VELOCITY_SCALE, NominalAccel, PhysicsResidual
 from .training import FitReport
 
 
 @dataclass(frozen=True)
 class EvidenceSettings:
-    """The default prior's model average (``--prior auto``; the table ``[evidence]``); chosen on the
-    wrong-prior family's tune members and the benchmark's tune split (docs/evidence.md)."""
+    """The default prior's weighing of the vehicle file's input map (``--prior auto``; the table
+    ``[evidence]``); chosen on the wrong-prior family's tune members and Dagon (docs/evidence.md)."""
 
     prior_weight: float = opt(
-        0.9,
-        "P(physics prior) before any evidence, and where the log odds forget toward",
+        0.999,
+        "P(the file's input map is right) before any evidence, and where the log odds forget toward",
         check=within(0, 1, lo_open=True, hi_open=True, why="a probability"),
     )
     evidence_memory: float = opt(
@@ -54,37 +66,130 @@ class EvidenceSettings:
         check=within(0, 1, lo_open=True, why="a factor per point"),
     )
     evidence_lead: int = opt(
-        40,
-        "points between the models that score a point and the present ones (a point is scored by the models as "
+        10,
+        "points between the fits that score a point and the present ones (a point is scored by the fits as "
         "they were LEAD to 2 LEAD points before it; 0: as they are)",
         check=within(0, 100_000, integer=True, why="points"),
         metavar="LEAD",
     )
     # the targets (slopes through six noisy measurements) have heavy tails at a manoeuvre's start, where a
-    # Gaussian would rule a right model out on one point
+    # Gaussian would rule a right hypothesis out on one point
     evidence_dof: float = opt(4.0, "degrees of freedom of the Student t predictive density", check=gt(0))
-    evidence_clip: float = opt(12.0, "bound on |log odds|: neither model is ever ruled out for good", check=gt(0))
+    evidence_clip: float = opt(30.0, "bound on |log odds|: neither input map is ever ruled out for good", check=gt(0))
+    map_inertia: float = opt(
+        5.0,
+        "pseudo-points pulling each least-squares fit of the input map toward the last one (standardised "
+        "features); what the buffer does not excite stays as earlier points showed",
+        check=gt(0),
+    )
 
     def __post_init__(self) -> None:
         check_fields(self)
 
 
-# per point: the forgetting factor of each model's recent squared error (about the last 50 points)
+# per point: the forgetting factor of each hypothesis' recent squared error (about the last 50 points)
 ERROR_MEMORY = 0.98
+# the pull of each fit toward the file's input map (and no correction of the rest), as a share of the
+# inertia: what nothing has ever excited drifts back to the file over a few hundred fits
+FILE_PULL = 0.01
+
+
+# the least gain per output of the file's hypothesis on its own map
+GAIN_MIN = 0.1
 
 
 def _log_density(y: np.ndarray, m: np.ndarray, var: np.ndarray, dof: float) -> np.ndarray:
     """log p(y) per output: Student's t with ``dof`` degrees of freedom, location m and squared scale
-    var (the normalising constant in dof is left out: it cancels between two models)."""
+    var (the normalising constant in dof is left out: it cancels between two hypotheses)."""
     return -0.5 * np.log(var) - 0.5 * (dof + 1) * np.log1p((y - m) ** 2 / (dof * var))
 
 
-@MODELS.register("evidence")
-class EvidenceWeighted:
-    """w ``physics`` + (1 - w) ``base`` (both of ``config``, the physics model's residual a ``base``
-    too); inputs (u, v, r, n1..nN)."""
+def thruster_gains(plant: Plant, n: np.ndarray) -> np.ndarray:
+    """g(n) [..., N]: each thruster's thrust (N) at speeds n [..., N] (the plant's asymmetric quadratic)."""
+    k = plant._np["k"]
+    na = np.abs(n)
+    return np.where(n >= 0, k[:, 0] * n + k[:, 1] * n * na, k[:, 2] * n + k[:, 3] * n * na)
 
-    wraps_base = True  # not a plain uncertainty model: it wraps two (``base``)
+
+def with_input_map(plant: Plant, G: np.ndarray) -> Plant:
+    """The plant with its accelerations per unit thrust G [N, 3] (B replaced by M G^T; M, damping, lift,
+    bias and the thrusters' curves, limits and lags kept)."""
+    p = copy.copy(plant)
+    p._np = {**plant._np, "B": plant._np["M"] @ G.T}
+    p._torch, p._scalar_cache, p._mass_cache = {}, {}, {}
+    return p
+
+
+class InputMapHypotheses:
+    """The file's and the data's input map as linear regressions of z = y - A_file(nu) (see the module
+    docstring), in standardised features; ``fit`` is one proximal least-squares step on a buffer."""
+
+    def __init__(self, plant: Plant, inertia: float) -> None:
+        self.plant, self.inertia = plant, float(inertia)
+        MinvT = plant._np["Minv"].T
+        self.G_file = plant._np["B"].T @ MinvT  # [N, 3]
+        p = plant.params
+        g_max = np.abs(thruster_gains(plant, np.stack([p.n_min, p.n_max]).astype(float))).max(0)
+        self.g_scale = np.maximum(g_max / 2, 1e-9)  # [N]
+        self.n_psi = 7
+        # the rest's corrections (psi) start at 0, the data's map at the file's
+        self.Gs = self.G_file * self.g_scale[:, None]  # the file's map per standardised thrust
+        self.h_scale = np.maximum(np.abs(self.Gs).sum(0), 1e-12)  # [3]
+        self.theta0 = np.vstack([np.zeros((self.n_psi, 3)), self.Gs])
+        # the file's: the rest's corrections, then the gain on its map (1: as drawn)
+        self.a_file0 = np.vstack([np.zeros((self.n_psi, 3)), self.h_scale[None]])
+        self.a_file = self.a_file0.copy()
+        self.theta = self.theta0.copy()
+        self.fitted = False
+
+    def features(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(psi [K, 7], g(n) standardised [K, N], z's thrust-free plant A_file [K, 3]) of rows X [K, 3 + N]."""
+        nu, n = X[:, :3], X[:, 3:]
+        psi = np.hstack([nu / VELOCITY_SCALE, np.abs(nu) * nu / VELOCITY_SCALE**2, np.ones((len(X), 1))])
+        return psi, thruster_gains(self.plant, n) / self.g_scale, self.plant.accel_batch(nu, np.zeros_like(n))
+
+    def fit(self, X: np.ndarray, Y: np.ndarray) -> None:
+        psi, g, A = self.features(X)
+        z = Y - A
+        k, e = self.inertia, FILE_PULL
+        # the file's hypothesis, per output: the rest and a gain on the file's map (the targets are slopes
+        # over several samples, so a fast axis's effective gain is below the plant's; a gain is not a new map)
+        h = g @ self.Gs / self.h_scale  # [K, 3]
+        for a in range(3):
+            P = np.hstack([psi, h[:, a : a + 1]])
+            H = P.T @ P + k * (1 + e) * np.eye(P.shape[1])
+            rhs = P.T @ z[:, a] + k * self.a_file[:, a] + k * e * self.a_file0[:, a]
+            sol = np.linalg.solve(H, rhs)
+            lo = GAIN_MIN * self.h_scale[a]
+            if sol[-1] < lo:  # the gain is bounded below: the file's map flipped is not the file's map
+                sol[-1] = lo
+                sol[:-1] = np.linalg.solve(H[:-1, :-1], rhs[:-1] - H[:-1, -1] * lo)
+            self.a_file[:, a] = sol
+        # the data's: the rest and the input map
+        Phi = np.hstack([psi, g])
+        H = Phi.T @ Phi + k * (1 + e) * np.eye(Phi.shape[1])
+        self.theta = np.linalg.solve(H, Phi.T @ z + k * self.theta + k * e * self.theta0)
+        self.fitted = True
+
+    @property
+    def G_data(self) -> np.ndarray:
+        return self.theta[self.n_psi :] / self.g_scale[:, None]
+
+    def params(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.a_file.copy(), self.theta.copy()
+
+    def predict(self, X: np.ndarray, params=None) -> tuple[np.ndarray, np.ndarray]:
+        """(the file's, the data's) predictions of y [K, 3] each, by ``params`` (from :meth:`params`) or now."""
+        a_file, theta = (self.a_file, self.theta) if params is None else params
+        psi, g, A = self.features(X)
+        h = g @ self.Gs / self.h_scale
+        return A + psi @ a_file[:-1] + h * a_file[-1], A + np.hstack([psi, g]) @ theta
+
+
+@MODELS.register("evidence")
+class EvidenceWeighted(PhysicsResidual):
+    """The physics model (``base`` residual of ``config``) whose input map is the evidence-weighted mix
+    of the file's and the buffer's; inputs (u, v, r, n1..nN)."""
 
     def __init__(
         self,
@@ -96,94 +201,60 @@ class EvidenceWeighted:
         plant: Plant | None = None,
         settings: EvidenceSettings | None = None,
     ) -> None:
-        self.physics = PhysicsResidual(d_in, d_out, config, seed=seed, base=base, plant=plant)
-        free_seed = int(np.random.SeedSequence([seed, 27]).generate_state(1)[0] >> 1)
-        self.free: UncertaintyModel = make_model(base, d_in, d_out, config, seed=free_seed)
-        if self.free.copies != self.physics.copies:
-            raise ValueError("evidence: the two models must have as many copies")
-        self.config = self.physics.config
-        self.plant = self.physics.plant
+        super().__init__(d_in, d_out, config, seed=seed, base=base, plant=plant)
+        self.file = self.plant
         self.settings = settings or EvidenceSettings()
+        self.maps = InputMapHypotheses(self.file, self.settings.map_inertia)
         self.log_odds0 = float(np.log(self.settings.prior_weight / (1 - self.settings.prior_weight)))
-        self.log_odds = np.full(d_out, self.log_odds0)  # [d_out]: one average per output
-        self.noise_var: np.ndarray | None = None  # [2, d_out] each model's recent squared error
+        self.log_odds = np.full(d_out, self.log_odds0)  # [d_out]: one weight per output
+        self.noise_var: np.ndarray | None = None  # [2, d_out] each hypothesis' recent squared error
         self.scored = 0
-        self.offered = 0  # points offered since the free model's first fit
-        # the weights that score a point: (physics residual's, free model's), taken `lead` points apart
-        self._older: tuple | None = None
+        self.offered = 0
+        self._older: tuple | None = None  # the fits that score a point, taken `lead` points apart
         self._newer: tuple | None = None
+        self.w_fit = np.ones(d_out)  # the weights of the last fit's nominal plant
 
     # -- the weight ----------------------------------------------------------------------------------
     @property
     def weights_now(self) -> np.ndarray:
-        """P(physics) per output [d_out]: 1 until the free model's first fit."""
-        if not self.free.fitted:
-            return np.ones_like(self.log_odds)
+        """P(the file's input map is right) per output [d_out]."""
         return 1.0 / (1.0 + np.exp(-self.log_odds))
 
     @property
     def weight(self) -> float:
-        """P(physics), the mean over the outputs."""
         return float(self.weights_now.mean())
 
     def weigh(self, x: np.ndarray, y: np.ndarray, present: bool = False) -> None:
-        """Score a point (x [d_in], y [d_out]) neither model has trained on, and update the weight: by
-        the models as they were ``lead`` to 2 ``lead`` points ago, or as they are (``present``: a
-        held-out point of a fill whose models do not change meanwhile)."""
-        if not self.free.fitted:
+        """Score a point (x [d_in], y [d_out]) no fit has seen, and update the weight: by the fits as
+        they were ``lead`` to 2 ``lead`` points ago, or as they are (``present``)."""
+        if not self.maps.fitted:
             return
         lead = 0 if present else self.settings.evidence_lead
-        if lead and self.offered % lead == 0:  # the scoring weights move on every `lead` points
-            self._older, self._newer = self._newer, self._snapshot()
+        if lead and self.offered % lead == 0:  # the scoring fits move on every `lead` points
+            self._older, self._newer = self._newer, self.maps.params()
         self.offered += 0 if present else 1
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             return
-        X = np.asarray(x, dtype=float)[None]
-        if lead == 0:
-            mp, sp = self.physics.predict(X)
-            mf, sf = self.free.predict(X)
-        elif self._older is None:
-            return  # no model `lead` points old yet
-        else:
-            mp, sp = self.physics.predict_at(self._older[0], X)
-            mf, sf = self.free.predict_at(self._older[1], X)  # type: ignore[attr-defined]
-        mp, sp, mf, sf = mp[0], sp[0], mf[0], sf[0]
-        if not (np.all(np.isfinite(mp)) and np.all(np.isfinite(mf))):
-            return
+        if lead and self._older is None:
+            return  # no fit `lead` points old yet
+        mf, md = self.maps.predict(np.asarray(x, dtype=float)[None], None if lead == 0 else self._older)
+        mf, md = mf[0], md[0]
         s = self.settings
-        # each model's recent squared error [2, d_out]: the noise its predictive density adds to its members'
-        # spread (an ensemble that agrees with itself is not taken at its word)
-        err = np.stack([(y - mp) ** 2, (y - mf) ** 2])
-        self.noise_var = (
-            err + 1e-12 if self.noise_var is None else ERROR_MEMORY * self.noise_var + (1 - ERROR_MEMORY) * err
-        )
+        err = np.stack([(y - mf) ** 2, (y - md) ** 2])
+        old = err + 1e-12 if self.noise_var is None else self.noise_var
+        self.noise_var = ERROR_MEMORY * old + (1 - ERROR_MEMORY) * err
         nv = np.maximum(self.noise_var, 1e-12)
-        dof = s.evidence_dof
-        delta = _log_density(y, mp, sp**2 + nv[0], dof) - _log_density(y, mf, sf**2 + nv[1], dof)
-        mem = s.evidence_memory
-        lo = self.log_odds0 + mem * (self.log_odds - self.log_odds0) + delta
+        delta = _log_density(y, mf, nv[0], s.evidence_dof) - _log_density(y, md, nv[1], s.evidence_dof)
+        lo = self.log_odds0 + s.evidence_memory * (self.log_odds - self.log_odds0) + delta
         self.log_odds = np.clip(lo, -s.evidence_clip, s.evidence_clip)
         self.scored += 1
 
-    def _snapshot(self) -> tuple | None:
-        wp = self.physics.weights()
-        take = getattr(self.free, "weights", None)
-        wf = take() if take is not None else None
-        return None if wp is None or wf is None else (wp, wf)
+    def input_map(self, w: np.ndarray | None = None) -> np.ndarray:
+        """G [N, 3]: per output the file's and the data's maps mixed by the weight (now by default)."""
+        w = self.weights_now if w is None else w
+        return w * self.maps.G_file + (1 - w) * self.maps.G_data
 
     # -- the protocol ----------------------------------------------------------------------------------
-    @property
-    def fitted(self) -> bool:
-        return True  # the physics model predicts from the start
-
-    @property
-    def copies(self) -> int:
-        return self.physics.copies
-
-    @property
-    def rollbacks(self) -> int:
-        return self.physics.rollbacks + self.free.rollbacks
-
     def fit(
         self,
         X: np.ndarray,
@@ -193,121 +264,45 @@ class EvidenceWeighted:
         batch_size: int | None = None,
         on_epoch: Callable[[int], None] | None = None,
     ) -> FitReport:
-        report = self.physics.fit(
-            X, Y, max_epochs=max_epochs, patience=patience, batch_size=batch_size, on_epoch=on_epoch
-        )
-        self.free.fit(X, Y, max_epochs=max_epochs, patience=patience, batch_size=batch_size)
-        return report
+        X, Y = np.asarray(X, dtype=float), np.asarray(Y, dtype=float)
+        self.maps.fit(X, Y)
+        self.w_fit = self.weights_now.copy()
+        self.plant = with_input_map(self.file, self.input_map(self.w_fit))
+        self.nominal = NominalAccel(self.plant)
+        return super().fit(X, Y, max_epochs=max_epochs, patience=patience, batch_size=batch_size, on_epoch=on_epoch)
 
-    def _mix(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(the nominal plant's acceleration, the physics residual's mean, the mixture's mean, its spread),
-        each [N, d_out], from one prediction of each model."""
-        f, m, sp = self.physics.predict_parts(X)
-        mp = f + m
-        if not self.free.fitted:
-            return f, m, mp, sp
-        mf, sf = self.free.predict(X)
-        w = self.weights_now
-        var = w * sp**2 + (1 - w) * sf**2 + w * (1 - w) * (mp - mf) ** 2
-        return f, m, w * mp + (1 - w) * mf, np.sqrt(var)
-
-    def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        _, _, mean, std = self._mix(X)
-        return mean, std
+    def _doubt(self, X: np.ndarray) -> np.ndarray:
+        """w (1 - w) (m_file - m_data)^2 [K, d_out]: the variance of the mixture of the two input maps."""
+        if not self.maps.fitted:
+            return np.zeros((len(X), 3))
+        mf, md = self.maps.predict(X)
+        w = self.w_fit
+        return w * (1 - w) * (mf - md) ** 2
 
     def predict_parts(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(the part that is not the physics model's residual, w times that residual's mean, the mixture's
-        spread): for w = 1 the physics model's own parts, for w = 0 the free model with no residual."""
-        _, m, mean, std = self._mix(X)
-        wm = self.weights_now * m
-        return mean - wm, wm, std
-
-    def sample(self, X: np.ndarray) -> np.ndarray:
-        sp = self.physics.sample(X)
-        if not self.free.fitted:
-            return sp
-        w = self.weights_now
-        return w * sp + (1 - w) * self.free.sample(X)
+        """(the nominal plant's acceleration, the residual's mean, the spread with the doubt about the
+        input map) [..., 3] each."""
+        X = np.asarray(X, dtype=float)
+        f, m, s = super().predict_parts(X)
+        flat = X.reshape(-1, X.shape[-1])
+        doubt = self._doubt(flat).reshape(s.shape)
+        return f, m, np.sqrt(s**2 + doubt)
 
     def uncertainty(self, X: np.ndarray) -> np.ndarray:
         return self.predict(X)[1].mean(axis=1)
 
-    def torch_forward(self, X: torch.Tensor) -> torch.Tensor:
-        yp = self.physics.torch_forward(X)
-        if not self.free.fitted:
-            return yp
-        w = torch.as_tensor(self.weights_now, dtype=X.dtype)
-        return w * yp + (1 - w) * self.free.torch_forward(X)
-
-    def dense_params(self) -> DenseParams | None:
-        """Both ensembles as one of twice the width: member e's hidden units are the physics residual's
-        member e's, then the free model's (block-diagonal middle layers, the standardisations folded into
-        the first and last layers), its output w (nominal + residual_e) + (1 - w) free_e; None where either
-        is not a fitted dense ensemble (then ``torch_forward``)."""
-        pp = self.physics.dense_params()
-        if not self.free.fitted:
-            return pp
-        pf = self.free.dense_params()
-        if pp is None or pf is None or len(pp.layers) != len(pf.layers):
-            return None
-        w = self.weights_now
-        return combine(pp, pf, w)
-
-    def set_anchor(self, decay: float, bias_decay: float = 0.0) -> None:
-        """The physics model's residual is anchored (toward zero, then its first fit); the free model is not."""
-        self.physics.set_anchor(decay, bias_decay)
-
     # -- what a run reports -----------------------------------------------------------------------------
     def state(self) -> dict:
-        return {"prior_weight": self.weights_now.tolist(), "scored": self.scored, "log_odds": self.log_odds.tolist()}
-
-
-def _unscaled(p: DenseParams) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """The layers of ``p`` with its input and output standardisation folded in (original units)."""
-    f = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
-    xm, xs, ym, ys = f(p.x_mean), f(p.x_std), f(p.y_mean), f(p.y_std)
-    (W1, b1), *rest = p.layers
-    layers = [(W1 / xs[:, None], b1 - ((xm / xs) @ W1).unsqueeze(1))]
-    layers += list(rest)
-    WL, bL = layers[-1]
-    layers[-1] = (WL * ys, bL * ys + ym)
-    return layers
-
-
-def combine(pp: DenseParams, pf: DenseParams, w: np.ndarray) -> DenseParams:
-    """One dense ensemble computing w (physics residual + nominal) + (1 - w) free, member by member."""
-    a, b = _unscaled(pp), _unscaled(pf)
-    wt = torch.as_tensor(np.asarray(w), dtype=torch.float32)  # [d_out]
-    layers = []
-    L = len(a)
-    for i, ((Wa, ba), (Wb, bb)) in enumerate(zip(a, b)):
-        E = Wa.shape[0]
-        if i == 0:  # the same inputs into both halves
-            W = torch.cat([Wa, Wb], 2)
-            bias = torch.cat([ba, bb], 2)
-        elif i < L - 1:  # block-diagonal
-            W = torch.zeros(E, Wa.shape[1] + Wb.shape[1], Wa.shape[2] + Wb.shape[2])
-            W[:, : Wa.shape[1], : Wa.shape[2]] = Wa
-            W[:, Wa.shape[1] :, Wa.shape[2] :] = Wb
-            bias = torch.cat([ba, bb], 2)
-        else:  # the weighted sum of the two outputs
-            W = torch.cat([wt * Wa, (1 - wt) * Wb], 1)
-            bias = wt * ba + (1 - wt) * bb
-        layers.append((W, bias))
-    d_in, d_out = a[0][0].shape[1], a[-1][0].shape[2]
-    return DenseParams(
-        layers,
-        np.zeros(d_in),
-        np.ones(d_in),
-        np.zeros(d_out),
-        np.ones(d_out),
-        nominal=pp.nominal,
-        nominal_weight=np.asarray(w, dtype=float),
-    )
+        return {
+            "prior_weight": self.weights_now.tolist(),
+            "scored": self.scored,
+            "log_odds": self.log_odds.tolist(),
+            "input_map": self.input_map().tolist(),
+        }
 
 
 def prior_weight_summary(t: np.ndarray, w: np.ndarray, warmup: float) -> dict:
-    """The evidence-weighted model's weight of its physics prior (w [T, 3], per output): after the
+    """The default model's weight of its vehicle file's input map (w [T, 3], per output): after the
     warm-up its mean over the outputs and steps, per output its mean and its last value (NaN for a
     model with no such weight)."""
     keep = (t >= warmup) & np.isfinite(w).all(1)

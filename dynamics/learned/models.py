@@ -77,10 +77,8 @@ class DenseParams:
     x_std: np.ndarray
     y_mean: np.ndarray
     y_std: np.ndarray
-    # a physics-informed model: the plant whose nominal accelerations are added to the ensemble's, times
-    # nominal_weight (a number, or one per output [3]: the evidence-weighted model's weights of its prior)
+    # a physics-informed model: the plant whose nominal accelerations are added to the ensemble's
     nominal: Any = None
-    nominal_weight: Any = 1.0
 
 
 @runtime_checkable

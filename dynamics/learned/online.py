@@ -352,8 +352,8 @@ def build_learner(
     (``dynamics.learned.presets``). ``prior``: ``none`` (random weights), ``dagon`` (fitted first, 30
     epochs, on the real log's rows ``train_rows``, default the paper's train split; with ``anchor`` > 0
     later fits are anchored there), ``physics`` (the calibrated plant plus a residual learned online:
-    ``dynamics.learned.physics``), ``auto`` (that model and one with random weights, on the same buffer,
-    averaged by the stream's evidence: ``dynamics.learned.evidence``, with ``evidence`` its
+    ``dynamics.learned.physics``), ``auto`` (that model with its thruster map weighed between the file's
+    and the buffer's by the stream's evidence: ``dynamics.learned.evidence``, with ``evidence`` its
     :class:`~dynamics.learned.evidence.EvidenceSettings`, None the defaults). ``plant``: the vehicle's
     model (a :class:`dynamics.plant.equations.Plant`; None: the calibrated Dagon): the physics prior's
     nominal plant, and its N thrusters give the

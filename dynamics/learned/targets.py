@@ -46,9 +46,7 @@ class Offer:
 class MeasuredLearning:
     """Feeds an :class:`OnlineLearner` from measurements. With ``warm`` (a model with no prior), the
     first ``capacity`` points fill the buffer and one long fit (up to 500 epochs, not capped by the
-    real-time budget) starts the model; after that each point goes to the strategy. A model that weighs
-    evidence (``weigh``: ``dynamics.learned.evidence``) is fitted on the first half of the fill and
-    scores each point of the second half before any fit has seen it. ``anchor`` > 0
+    real-time budget) starts the model; after that each point goes to the strategy. ``anchor`` > 0
     then pulls the later fits toward the weights of that first fit (``Trainer.set_anchor``)."""
 
     def __init__(self, learner: OnlineLearner, dt: float, warm: bool, anchor: float = 0.0) -> None:
@@ -72,12 +70,6 @@ class MeasuredLearning:
         k = len(self.z_hist) - 4
         L = self.learner
         if self.warm and not L.fitted:
-            weigh = getattr(L.model, "weigh", None)
-            half = L.buffer.capacity // 2
-            if weigh is not None and len(self._wx) >= half:
-                if len(self._wx) == half:  # a model that weighs evidence: fitted on the first half ...
-                    L.model.fit(np.array(self._wx), np.array(self._wy), max_epochs=500, patience=20)
-                weigh(x, y, present=True)  # ... scored on the second, before it trains on it
             self._wx.append(x)
             self._wy.append(y)
             if len(self._wx) == L.buffer.capacity:
