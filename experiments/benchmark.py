@@ -405,7 +405,7 @@ def summarise(results: dict[tuple[str, str], dict], rows: Sequence[Row], case_li
     }
 
 
-SINGLE_PRIORS = ("physics", "none")  # the two models the default prior (auto) weighs against each other
+SINGLE_PRIORS = ("physics", "none")  # the single priors the default (auto) is compared with
 
 
 def prior_alternatives(row: Row, rows: Sequence[Row]) -> list[str]:

@@ -97,7 +97,7 @@ class TrackConfig:
     duration: Duration = opt(300.0, "simulated seconds")
     seed: Seed = opt(0, "seed of every random draw of the run")
     prior: str = opt(
-        "physics",
+        "auto",
         "the learned model's start: physics (the calibrated plant plus a residual learned online), auto (that "
         "model with its thruster map weighed between the vehicle file's and one fitted on the buffer, by how well "
         "each predicted the points no fit had seen: docs/evidence.md), none "
@@ -127,7 +127,7 @@ class TrackConfig:
     )
     # fifo: the lowest tracking error on the benchmark's tune split
     learner: LearnerSettings = table(LearnerSettings, "the online learner")
-    evidence: EvidenceSettings = table(EvidenceSettings, "the default prior's model average (--prior auto)")
+    evidence: EvidenceSettings = table(EvidenceSettings, "the weighing of the file's thruster map (--prior auto)")
     linear: LinearSettings = table(LinearSettings, "the linearised QP: linear, oracle-linear, nominal-linear")
     mppi: MPPISettings = table(MPPISettings, "MPPI: mppi, oracle, nominal")
     cem: CEMSettings = table(CEMSettings, "CEM: cem, oracle-cem, nominal-cem")

@@ -122,7 +122,7 @@ class EstimateConfig:
         metavar="SECONDS",
     )
     learner: LearnerSettings = table(lambda: LearnerSettings(strategy="reservoir"), "the online learner")
-    evidence: EvidenceSettings = table(EvidenceSettings, "the model average of --model auto")
+    evidence: EvidenceSettings = table(EvidenceSettings, "the weighing of the file's thruster map of --model auto")
     # the central image by default here (auv track's filter: the weighted mean); the physics model's residual
     # weighed by its members' agreement (k = 1, chosen on the estimation tune cases: docs/estimation.md; auv
     # track's filter keeps the residual as it is, the closed loop's defaults were chosen with it)

@@ -1,5 +1,5 @@
 """The figure of one ``auv track`` run: reference vs actual per axis with the model's uncertainty band,
-thrust (and, with ``--prior auto``, the physics prior's weight per output), the points stored so far and
+thrust (and, with ``--prior auto``, the weight of the file's thruster map per output), the points stored so far and
 the solve time (on a log axis: the first solve, which builds the QP, takes a second or more)."""
 
 from __future__ import annotations
@@ -42,11 +42,11 @@ def track_figure(cols: dict, path: Path, summary: dict) -> None:
     axes[3].legend(loc="upper right", fontsize=8)
     weights = [np.asarray(cols.get(f"prior_weight_{x}", []), dtype=float) for x in "uvr"]
     if all(len(w) == len(t) for w in weights) and any(np.isfinite(w).any() for w in weights):
-        ax3 = axes[3].twinx()  # --prior auto: the physics prior's weight per output
+        ax3 = axes[3].twinx()  # --prior auto: the weight of the file's thruster map per output
         for w, x, style in zip(weights, "uvr", ("-", "--", ":")):
             ax3.plot(t, w, color="k", ls=style, lw=0.9, alpha=0.7, label=f"prior weight {x}")
         ax3.set_ylim(-0.05, 1.05)
-        ax3.set_ylabel("physics prior's weight")
+        ax3.set_ylabel("file's map weight")
         ax3.legend(loc="lower right", fontsize=8)
     stored = np.asarray(cols["stored"], dtype=float) == 1
     solve = np.asarray(cols["solve_ms"], dtype=float)

@@ -302,8 +302,7 @@ def _models() -> tuple[str, ...]:
 
 
 # The anchor of each prior by default (chosen on the benchmark's tune split, docs/benchmark.md): the
-# physics residual is pulled toward zero (the calibrated plant), the others are free (auto: its physics
-# model's residual, the free model is not anchored)
+# physics residual is pulled toward zero (the calibrated plant; auto's residual too), the others are free
 DEFAULT_ANCHOR = {"auto": 10.0, "none": 0.0, "dagon": 0.0, "physics": 10.0}
 
 
