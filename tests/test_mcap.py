@@ -125,6 +125,7 @@ def test_track_writes_its_time_series_as_a_bag(tmp_path, capsys):
         "/learner/uncertainty",
         "/learner/stored",
         "/learner/retrained",
+        "/learner/prior_weight",  # the default prior (auto) weighs its file's thruster map
         "/controller/solve_ms",
         "/controller/status",
         "/estimator/estimate_ms",
@@ -140,6 +141,7 @@ def test_track_writes_its_time_series_as_a_bag(tmp_path, capsys):
     pred = check_twist(bag, "/model/prediction/twist", t, c["pred_u"], c["pred_v"], c["pred_r"])
     assert len(pred) > 60  # the linear MPC predicts at (nearly) every step
     check_array(bag, "/thrusters/command", t, c, ("n1", "n2", "n3"))
+    check_array(bag, "/learner/prior_weight", t, c, ("prior_weight_u", "prior_weight_v", "prior_weight_r"))
     for topic, col in [
         ("/model/uncertainty", "unc"),
         ("/learner/uncertainty", "uncertainty_in"),

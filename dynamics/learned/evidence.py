@@ -113,10 +113,22 @@ def thruster_gains(plant: Plant, n: np.ndarray) -> np.ndarray:
 
 def with_input_map(plant: Plant, G: np.ndarray) -> Plant:
     """The plant with its accelerations per unit thrust G [N, 3] (B replaced by M G^T; M, damping, lift,
-    bias and the thrusters' curves, limits and lags kept)."""
+    bias and the thrusters' curves, limits and lags kept). The folded matrices and constants ``plant``
+    has computed are carried over with the new B (only the thrust map changes: a fit a step)."""
+    import torch
+
     p = copy.copy(plant)
-    p._np = {**plant._np, "B": plant._np["M"] @ G.T}
-    p._torch, p._scalar_cache, p._mass_cache = {}, {}, {}
+    B = plant._np["M"] @ G.T
+    p._np = {**plant._np, "B": B}
+    p._scalar_cache, p._mass_cache, p._torch = {}, {}, {}
+    for key, val in plant._torch.items():
+        if key[0] == "fold":  # (Q, D1, D2, M^-T, B^T) in the key's array type
+            BT = B.T if key[2] == "np" else torch.as_tensor(B.T, dtype=key[2])
+            p._torch[key] = (*val[:4], BT)
+        elif isinstance(key[0], torch.dtype):  # the constants as tensors of (dtype, device)
+            p._torch[key] = {**val, "B": torch.as_tensor(B, dtype=key[0], device=key[1])}
+        else:  # the thrusters' limits and lags
+            p._torch[key] = val
     return p
 
 
@@ -267,7 +279,7 @@ class EvidenceWeighted(PhysicsResidual):
         X, Y = np.asarray(X, dtype=float), np.asarray(Y, dtype=float)
         self.maps.fit(X, Y)
         self.w_fit = self.weights_now.copy()
-        self.plant = with_input_map(self.file, self.input_map(self.w_fit))
+        self.plant = with_input_map(self.plant, self.input_map(self.w_fit))  # the last fit's caches kept
         self.nominal = NominalAccel(self.plant)
         return super().fit(X, Y, max_epochs=max_epochs, patience=patience, batch_size=batch_size, on_epoch=on_epoch)
 
