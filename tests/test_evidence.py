@@ -77,6 +77,7 @@ def test_the_data_hypothesis_finds_a_reversed_thrusters_map_and_the_files_gain_s
 
 def test_with_input_map_replaces_only_the_thrust_map():
     plant = Plant(dagon())
+    plant.allocation()  # caches the file's pseudo-inverse: the new plant must not keep it
     X, _ = points(plant, 30, seed=0)
     np.testing.assert_allclose(
         with_input_map(plant, file_map(plant)).accel_batch(X[:, :3], X[:, 3:]),
@@ -85,6 +86,7 @@ def test_with_input_map_replaces_only_the_thrust_map():
     )
     G = np.random.default_rng(0).normal(0, 0.02, file_map(plant).shape)
     other = with_input_map(plant, G)
+    np.testing.assert_allclose(other.allocation(), np.linalg.pinv(plant._np["M"] @ G.T), atol=1e-12)
     n = X[:, 3:]
     gains = other.accel_batch(np.zeros((30, 3)), n) - other.accel_batch(np.zeros((30, 3)), np.zeros_like(n))
     from dynamics.learned.evidence import thruster_gains

@@ -28,8 +28,9 @@ re-identified on the buffer and the file's is kept in proportion to the evidence
 - **One model behind the protocol**: the nominal plant of every fit is the file's with the input map G
   (its B replaced), so ``dense_params``, the planners' fused rollout and Jacobians, ``predict_parts`` and
   ``--residual-shrink`` work as for ``--prior physics``. ``predict``'s spread adds the doubt about which
-  input map is right, w (1 - w) (m_file - m_data)^2 per output, so the strategies, the sampling MPC and
-  the UKF's process noise carry it.
+  input map is right, w (1 - w) (m_file - m_data)^2 per output, so the selection strategies'
+  uncertainty and the UKF's process noise carry it (the planners' rollouts do not: their spread is the
+  residual members' around the one weighed map).
 
 One ensemble, one buffer: the cost over ``--prior physics`` is two small least-squares solves per fit
 and two linear predictions per point.
@@ -117,16 +118,17 @@ def with_input_map(plant: Plant, G: np.ndarray) -> Plant:
     has computed are carried over with the new B (only the thrust map changes: a fit a step)."""
     import torch
 
-    p = copy.copy(plant)
+    p = copy.copy(plant)  # its ``params`` stay the file's (their B is not this plant's): use the plant's own
     B = plant._np["M"] @ G.T
-    p._np = {**plant._np, "B": B}
+    p._np = {k: v for k, v in plant._np.items() if k != "Bpinv"} | {"B": B}  # allocation()'s cache dropped
     p._scalar_cache, p._mass_cache, p._torch = {}, {}, {}
     for key, val in plant._torch.items():
         if key[0] == "fold":  # (Q, D1, D2, M^-T, B^T) in the key's array type
             BT = B.T if key[2] == "np" else torch.as_tensor(B.T, dtype=key[2])
             p._torch[key] = (*val[:4], BT)
         elif isinstance(key[0], torch.dtype):  # the constants as tensors of (dtype, device)
-            p._torch[key] = {**val, "B": torch.as_tensor(B, dtype=key[0], device=key[1])}
+            kept = {k: v for k, v in val.items() if k != "Bpinv"}
+            p._torch[key] = kept | {"B": torch.as_tensor(B, dtype=key[0], device=key[1])}
         else:  # the thrusters' limits and lags
             p._torch[key] = val
     return p
@@ -236,15 +238,15 @@ class EvidenceWeighted(PhysicsResidual):
     def weight(self) -> float:
         return float(self.weights_now.mean())
 
-    def weigh(self, x: np.ndarray, y: np.ndarray, present: bool = False) -> None:
+    def weigh(self, x: np.ndarray, y: np.ndarray) -> None:
         """Score a point (x [d_in], y [d_out]) no fit has seen, and update the weight: by the fits as
-        they were ``lead`` to 2 ``lead`` points ago, or as they are (``present``)."""
+        they were ``lead`` to 2 ``lead`` points ago (0: as they are)."""
         if not self.maps.fitted:
             return
-        lead = 0 if present else self.settings.evidence_lead
+        lead = self.settings.evidence_lead
         if lead and self.offered % lead == 0:  # the scoring fits move on every `lead` points
             self._older, self._newer = self._newer, self.maps.params()
-        self.offered += 0 if present else 1
+        self.offered += 1
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             return
         if lead and self._older is None:
@@ -293,7 +295,7 @@ class EvidenceWeighted(PhysicsResidual):
 
     def predict_parts(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(the nominal plant's acceleration, the residual's mean, the spread with the doubt about the
-        input map) [..., 3] each."""
+        input map) [K, 3] each for rows X [K, d_in]."""
         X = np.asarray(X, dtype=float)
         f, m, s = super().predict_parts(X)
         flat = X.reshape(-1, X.shape[-1])
@@ -309,7 +311,7 @@ class EvidenceWeighted(PhysicsResidual):
             "prior_weight": self.weights_now.tolist(),
             "scored": self.scored,
             "log_odds": self.log_odds.tolist(),
-            "input_map": self.input_map().tolist(),
+            "input_map": self.input_map(self.w_fit).tolist(),  # the last fit's nominal plant's
         }
 
 
