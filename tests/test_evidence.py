@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from dynamics.learned.evidence import EvidenceSettings, EvidenceWeighted, InputMapHypotheses, with_input_map
+from dynamics.learned.evidence import EvidenceSettings, EvidenceWeighted, InputMapHypotheses
 from dynamics.learned.models import ModelConfig
 from dynamics.learned.online import LearnerSettings, build_learner
 from dynamics.learned.physics import PhysicsResidual
@@ -24,10 +24,6 @@ def points(truth: Plant, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     X = np.concatenate([rng.normal(0, [0.1, 0.05, 0.15], (n, 3)), rng.uniform(p.n_min, p.n_max, (n, p.n_thrusters))], 1)
     Y = truth.accel_batch(X[:, :3], X[:, 3:]) + rng.normal(0, 0.004, (n, 3))
     return X, Y
-
-
-def file_map(plant: Plant) -> np.ndarray:
-    return plant._np["B"].T @ plant._np["Minv"].T  # [N, 3] accelerations per unit thrust
 
 
 def stream_weights(truth: Plant, steps: int = 160) -> np.ndarray:
@@ -66,7 +62,7 @@ def test_the_data_hypothesis_finds_a_reversed_thrusters_map_and_the_files_gain_s
     X, Y = points(truth, 100, seed=2)
     for _ in range(40):  # the fits of one buffer: each a proximal step from the last
         maps.fit(X, Y)
-    G = file_map(truth)
+    G = truth.thrust_map()
     np.testing.assert_allclose(maps.G_data, G, atol=0.1 * np.abs(G).max())
     assert np.sign(maps.G_data[0, 0]) == np.sign(G[0, 0]) == -np.sign(maps.G_file[0, 0])
     gain = maps.a_file[-1] / maps.h_scale
@@ -75,23 +71,21 @@ def test_the_data_hypothesis_finds_a_reversed_thrusters_map_and_the_files_gain_s
     assert np.mean((md - Y) ** 2) < 0.3 * np.mean((mf - Y) ** 2)  # the data's map predicts far better
 
 
-def test_with_input_map_replaces_only_the_thrust_map():
+def test_with_thrust_map_replaces_only_the_thrust_map():
     plant = Plant(dagon())
     plant.allocation()  # caches the file's pseudo-inverse: the new plant must not keep it
     X, _ = points(plant, 30, seed=0)
     np.testing.assert_allclose(
-        with_input_map(plant, file_map(plant)).accel_batch(X[:, :3], X[:, 3:]),
+        plant.with_thrust_map(plant.thrust_map()).accel_batch(X[:, :3], X[:, 3:]),
         plant.accel_batch(X[:, :3], X[:, 3:]),
         atol=1e-14,
     )
-    G = np.random.default_rng(0).normal(0, 0.02, file_map(plant).shape)
-    other = with_input_map(plant, G)
+    G = np.random.default_rng(0).normal(0, 0.02, plant.thrust_map().shape)
+    other = plant.with_thrust_map(G)
     np.testing.assert_allclose(other.allocation(), np.linalg.pinv(plant._np["M"] @ G.T), atol=1e-12)
     n = X[:, 3:]
     gains = other.accel_batch(np.zeros((30, 3)), n) - other.accel_batch(np.zeros((30, 3)), np.zeros_like(n))
-    from dynamics.learned.evidence import thruster_gains
-
-    np.testing.assert_allclose(gains, thruster_gains(plant, n) @ G, atol=1e-14)
+    np.testing.assert_allclose(gains, plant.gains(n) @ G, atol=1e-14)
     np.testing.assert_allclose(  # damping, Coriolis and lift as before
         other.accel_batch(X[:, :3], np.zeros_like(n)), plant.accel_batch(X[:, :3], np.zeros_like(n)), atol=1e-14
     )
@@ -109,7 +103,7 @@ def test_the_nominal_plant_mixes_the_two_maps_and_the_spread_holds_the_doubt_bet
     w = np.array([0.7, 0.2, 0.95])
     m = fitted(w)
     G = w * m.maps.G_file + (1 - w) * m.maps.G_data
-    np.testing.assert_allclose(file_map(m.plant), G, atol=1e-12)  # the fit's nominal plant
+    np.testing.assert_allclose(m.plant.thrust_map(), G, atol=1e-12)  # the fit's nominal plant
     X, _ = points(Plant(dagon()), 50, seed=3)
     f, r, s = m.predict_parts(X)
     np.testing.assert_allclose(f, m.plant.accel_batch(X[:, :3], X[:, 3:]), atol=1e-12)

@@ -136,8 +136,7 @@ def test_single_state_fast_path_equals_the_batched_path(plant, scenario):
 
 def test_thruster_map_is_monotone_and_inverse(plant):
     n = np.linspace(-12, 13, 501)[:, None].repeat(3, 1)
-    k = plant._np["k"]
-    g = np.where(n >= 0, k[:, 0] * n + k[:, 1] * n * np.abs(n), k[:, 2] * n + k[:, 3] * n * np.abs(n))
+    g = plant.gains(n)
     assert np.all(np.diff(g, axis=0) >= 0)
     np.testing.assert_allclose(plant.thrust_inverse(g), n, atol=1e-9)
     nu = np.array([[0.2, 0.05, 0.1]])

@@ -38,7 +38,6 @@ and two linear predictions per point.
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -105,45 +104,15 @@ def _log_density(y: np.ndarray, m: np.ndarray, var: np.ndarray, dof: float) -> n
     return -0.5 * np.log(var) - 0.5 * (dof + 1) * np.log1p((y - m) ** 2 / (dof * var))
 
 
-def thruster_gains(plant: Plant, n: np.ndarray) -> np.ndarray:
-    """g(n) [..., N]: each thruster's thrust (N) at speeds n [..., N] (the plant's asymmetric quadratic)."""
-    k = plant._np["k"]
-    na = np.abs(n)
-    return np.where(n >= 0, k[:, 0] * n + k[:, 1] * n * na, k[:, 2] * n + k[:, 3] * n * na)
-
-
-def with_input_map(plant: Plant, G: np.ndarray) -> Plant:
-    """The plant with its accelerations per unit thrust G [N, 3] (B replaced by M G^T; M, damping, lift,
-    bias and the thrusters' curves, limits and lags kept). The folded matrices and constants ``plant``
-    has computed are carried over with the new B (only the thrust map changes: a fit a step)."""
-    import torch
-
-    p = copy.copy(plant)  # its ``params`` stay the file's (their B is not this plant's): use the plant's own
-    B = plant._np["M"] @ G.T
-    p._np = {k: v for k, v in plant._np.items() if k != "Bpinv"} | {"B": B}  # allocation()'s cache dropped
-    p._scalar_cache, p._mass_cache, p._torch = {}, {}, {}
-    for key, val in plant._torch.items():
-        if key[0] == "fold":  # (Q, D1, D2, M^-T, B^T) in the key's array type
-            BT = B.T if key[2] == "np" else torch.as_tensor(B.T, dtype=key[2])
-            p._torch[key] = (*val[:4], BT)
-        elif isinstance(key[0], torch.dtype):  # the constants as tensors of (dtype, device)
-            kept = {k: v for k, v in val.items() if k != "Bpinv"}
-            p._torch[key] = kept | {"B": torch.as_tensor(B, dtype=key[0], device=key[1])}
-        else:  # the thrusters' limits and lags
-            p._torch[key] = val
-    return p
-
-
 class InputMapHypotheses:
     """The file's and the data's input map as linear regressions of z = y - A_file(nu) (see the module
     docstring), in standardised features; ``fit`` is one proximal least-squares step on a buffer."""
 
     def __init__(self, plant: Plant, inertia: float) -> None:
         self.plant, self.inertia = plant, float(inertia)
-        MinvT = plant._np["Minv"].T
-        self.G_file = plant._np["B"].T @ MinvT  # [N, 3]
+        self.G_file = plant.thrust_map()  # [N, 3]
         p = plant.params
-        g_max = np.abs(thruster_gains(plant, np.stack([p.n_min, p.n_max]).astype(float))).max(0)
+        g_max = np.abs(plant.gains(np.stack([p.n_min, p.n_max]).astype(float))).max(0)
         self.g_scale = np.maximum(g_max / 2, 1e-9)  # [N]
         self.n_psi = 7
         # the rest's corrections (psi) start at 0, the data's map at the file's
@@ -160,7 +129,7 @@ class InputMapHypotheses:
         """(psi [K, 7], g(n) standardised [K, N], z's thrust-free plant A_file [K, 3]) of rows X [K, 3 + N]."""
         nu, n = X[:, :3], X[:, 3:]
         psi = np.hstack([nu / VELOCITY_SCALE, np.abs(nu) * nu / VELOCITY_SCALE**2, np.ones((len(X), 1))])
-        return psi, thruster_gains(self.plant, n) / self.g_scale, self.plant.accel_batch(nu, np.zeros_like(n))
+        return psi, self.plant.gains(n) / self.g_scale, self.plant.accel_batch(nu, np.zeros_like(n))
 
     def fit(self, X: np.ndarray, Y: np.ndarray) -> None:
         psi, g, A = self.features(X)
@@ -281,7 +250,7 @@ class EvidenceWeighted(PhysicsResidual):
         X, Y = np.asarray(X, dtype=float), np.asarray(Y, dtype=float)
         self.maps.fit(X, Y)
         self.w_fit = self.weights_now.copy()
-        self.plant = with_input_map(self.plant, self.input_map(self.w_fit))  # the last fit's caches kept
+        self.plant = self.plant.with_thrust_map(self.input_map(self.w_fit))  # the last fit's caches kept
         self.nominal = NominalAccel(self.plant)
         return super().fit(X, Y, max_epochs=max_epochs, patience=patience, batch_size=batch_size, on_epoch=on_epoch)
 

@@ -14,6 +14,7 @@ first-order lag, a rate limit and saturation, held constant inside each RK4 sub-
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 
@@ -111,12 +112,41 @@ class Plant:
         return self._torch[key]
 
     # -- forces -----------------------------------------------------------------------------------
+    def gains(self, n):
+        """g(n) [..., N]: each thruster's thrust (N) at speeds n [..., N], the asymmetric quadratic of its
+        curve (numpy or torch)."""
+        xp, k = _xp(n), self._c(n)["k"]
+        na = xp.abs(n)
+        return xp.where(n >= 0, k[:, 0] * n + k[:, 1] * n * na, k[:, 2] * n + k[:, 3] * n * na)
+
+    def thrust_map(self) -> np.ndarray:
+        """G [N, 3]: the accelerations per unit thrust of each thruster, B^T M^-T (nominal conditions)."""
+        return self._np["B"].T @ self._np["Minv"].T
+
+    def with_thrust_map(self, G: np.ndarray) -> Plant:
+        """This plant with the accelerations per unit thrust G [N, 3] (B replaced by M G^T; masses,
+        damping, lift, bias and the thrusters' curves, limits and lags kept). The folded matrices and
+        constants already computed are carried over with the new B. Its ``params`` stay this plant's
+        (their B is not the new one's): use the plant's own methods."""
+        p = copy.copy(self)
+        B = self._np["M"] @ G.T
+        p._np = {k: v for k, v in self._np.items() if k != "Bpinv"} | {"B": B}  # allocation()'s cache dropped
+        p._scalar_cache, p._mass_cache, p._torch = {}, {}, {}
+        for key, val in self._torch.items():
+            if key[0] == "fold":  # (Q, D1, D2, M^-T, B^T) in the key's array type
+                BT = B.T if key[2] == "np" else torch.as_tensor(B.T, dtype=key[2])
+                p._torch[key] = (*val[:4], BT)
+            elif isinstance(key[0], torch.dtype):  # the constants as tensors of (dtype, device)
+                kept = {k: v for k, v in val.items() if k != "Bpinv"}
+                p._torch[key] = kept | {"B": torch.as_tensor(B, dtype=key[0], device=key[1])}
+            else:  # the thrusters' limits and lags
+                p._torch[key] = val
+        return p
+
     def thrust(self, n, efficiency=None):
         """tau [..., 3] (N, N, N m) from thruster speeds n [..., N]; ``efficiency`` [N] scales each."""
         xp, c = _xp(n), self._c(n)
-        k = c["k"]
-        na = xp.abs(n)
-        g = xp.where(n >= 0, k[:, 0] * n + k[:, 1] * n * na, k[:, 2] * n + k[:, 3] * n * na)
+        g = self.gains(n)
         if efficiency is not None:
             g = g * (efficiency if xp is np else torch.as_tensor(efficiency, dtype=n.dtype, device=n.device))
         return g @ c["B"].T
@@ -378,10 +408,8 @@ class Plant:
         xp = _xp(nu)
         Q, D1, D2, MinvT, BT = self.folded(NOMINAL, nu)
         c = self._c(nu)
-        k = c["k"]
         feats = xp.concatenate([(nu[:, :, None] * nu[:, None, :]).reshape(-1, 9), nu, xp.abs(nu) * nu], 1)
-        na = xp.abs(n)
-        g = xp.where(n >= 0, k[:, 0] * n + k[:, 1] * n * na, k[:, 2] * n + k[:, 3] * n * na)
+        g = self.gains(n)
         return feats @ xp.concatenate([Q, D1, D2], 0) + (g @ BT + c["bias"]) @ MinvT
 
     def _lag_speeds(self, n, cmd, h: float, m: int, cond: Conditions):
@@ -420,7 +448,6 @@ class Plant:
         batched operations."""
         xp = _xp(nu)
         Q, D1, D2, MinvT, BT = self.folded(cond, nu)
-        k = self._c(nu)["k"]
         current = bool(np.any(cond.current != 0))
         Vx, Vy = float(cond.current[0]), float(cond.current[1])
         m = self.substeps
@@ -428,8 +455,7 @@ class Plant:
         K = nu.shape[0]
         # the thrust of every sub-step at once: n_j [m, K, N] -> T_j = (g(n_j) e B^T + bias) M^-T
         ns = self._lag_speeds(n, cmd, h, m, cond)
-        na = xp.abs(ns)
-        g = xp.where(ns >= 0, k[:, 0] * ns + k[:, 1] * ns * na, k[:, 2] * ns + k[:, 3] * ns * na)
+        g = self.gains(ns)
         if not np.all(cond.efficiency == 1):
             g = g * (cond.efficiency if xp is np else torch.as_tensor(cond.efficiency, dtype=nu.dtype))
         extra = self._np["bias"] + cond.tau_extra
