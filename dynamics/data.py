@@ -5,6 +5,11 @@ commands; N is read from the header: ``th1`` to ``thN`` present, ``thN+1`` not) 
 ``udot, vdot, rdot``. Any column order; extra columns are ignored; nothing is dropped
 silently: a malformed file is refused with ``file:line:column`` in the message. A byte-order mark,
 CRLF line ends and blank lines are accepted.
+
+A log may open with a preamble of ``# key: value`` lines before its header (:func:`read_metadata`):
+what its thruster columns hold (``thrusters: commands`` or ``thrusters: speeds``; a log without the
+line is taken as speeds, as the Dagon log records), and the recording's clock at t = 0 (``t0``, in
+seconds since the UNIX epoch), so results computed on it keep the recording's time base.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ def columns(n: int = 3) -> tuple[str, ...]:
 INPUTS = STATES + thruster_columns(3)  # the Dagon log's inputs
 COLUMNS = INPUTS + TARGETS
 ENV_VAR = "AUV_DAGON_CSV"
+THRUSTER_KINDS = ("commands", "speeds")  # what a log's th columns hold (the ``thrusters`` preamble key)
 
 
 class DataError(ValueError):
@@ -88,6 +94,8 @@ def load_csv(path: str | os.PathLike | None = None, columns: tuple[str, ...] = C
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise DataError(f"{p}: cannot read: {exc}") from None
     lines = [(n, row) for n, row in lines if any(c.strip() for c in row)]  # blank lines are not rows
+    while lines and lines[0][1][0].lstrip().startswith("#"):  # the preamble (read_metadata)
+        lines = lines[1:]
     if not lines:
         raise DataError(f"{p}: empty file (expected a header with columns {', '.join(columns)})")
     head_line, head = lines[0]
@@ -125,7 +133,9 @@ def header_thrusters(path: str | os.PathLike | None = None) -> int:
     p = resolve_path(path)
     try:
         with open(p, newline="", encoding="utf-8-sig") as f:
-            head = next((row for row in csv.reader(f) if any(c.strip() for c in row)), [])
+            rows = csv.reader(f)
+            real = (row for row in rows if any(c.strip() for c in row) and not row[0].lstrip().startswith("#"))
+            head = next(real, [])
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise DataError(f"{p}: cannot read: {exc}") from None
     names = {h.strip() for h in head}
@@ -133,6 +143,49 @@ def header_thrusters(path: str | os.PathLike | None = None) -> int:
     while f"th{n + 1}" in names:
         n += 1
     return n
+
+
+def read_metadata(path: str | os.PathLike | None = None) -> dict[str, str]:
+    """The ``# key: value`` lines before a log's header (empty for a log without them). Known keys are
+    checked: ``thrusters`` must be one of THRUSTER_KINDS and ``t0`` a finite number (a DataError naming
+    the file and line)."""
+    p = resolve_path(path)
+    out: dict[str, str] = {}
+    try:
+        with open(p, encoding="utf-8-sig") as f:
+            for k, line in enumerate(f, start=1):
+                text = line.strip()
+                if not text:
+                    continue
+                if not text.startswith("#"):
+                    break
+                key, sep, value = text[1:].partition(":")
+                if not sep:
+                    continue  # a plain comment
+                key, value = key.strip(), value.strip()
+                if key == "thrusters" and value not in THRUSTER_KINDS:
+                    raise DataError(f"{p}:{k}: thrusters: expected one of {', '.join(THRUSTER_KINDS)}, got {value!r}")
+                if key == "t0":
+                    try:
+                        ok = math.isfinite(float(value))
+                    except ValueError:
+                        ok = False
+                    if not ok:
+                        raise DataError(f"{p}:{k}: t0: expected seconds since the UNIX epoch, got {value!r}")
+                out[key] = value
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(f"{p}: cannot read: {exc}") from None
+    return out
+
+
+def thruster_kind(path: str | os.PathLike | None = None) -> str:
+    """What a log's thruster columns hold: ``commands`` or ``speeds`` (the default, without a preamble)."""
+    return read_metadata(path).get("thrusters", "speeds")
+
+
+def time_origin(path: str | os.PathLike | None = None) -> float:
+    """The recording's clock at the log's t = 0 [s since the epoch]; 0.0 when the log does not say."""
+    return float(read_metadata(path).get("t0", 0.0))
 
 
 def load_dagon(path: str | os.PathLike | None = None, n_thrusters: int | None = None) -> Dataset:

@@ -21,6 +21,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would hide results from the group; follow the umask
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -29,6 +30,13 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _umask() -> int:
+    """The process's umask (read by setting it and putting it back: POSIX has no plain getter)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -97,9 +105,13 @@ def atomic_write_csv(
     columns: Mapping[str, Sequence | np.ndarray] | None = None,
     rows: Sequence[Sequence] | None = None,
     header: Sequence[str] | None = None,
+    metadata: Mapping[str, object] | None = None,
 ) -> None:
-    """Write either named equal-length columns or a header plus rows."""
+    """Write either named equal-length columns or a header plus rows; ``metadata`` goes first as
+    ``# key: value`` lines (the log's preamble, :func:`dynamics.data.read_metadata`)."""
     buf = io.StringIO()
+    for key, value in (metadata or {}).items():
+        buf.write(f"# {key}: {value}\n")
     w = csv.writer(buf, lineterminator="\n")
     if columns is not None:
         names = list(columns)
