@@ -25,6 +25,7 @@ class Record:
     z: np.ndarray
     dropout: np.ndarray  # [T] bool: inside a DVL dropout window
     dt: float
+    windows: tuple[tuple[float, float], ...] = ()  # the DVL dropout windows (start, length) in s
 
 
 def run_filters(

@@ -35,10 +35,29 @@ from .config import ConfigError, Seed, check_fields, ge, gt, opt, within
 
 # of a seed's summary.json; a summary of another schema is not reused (3: the learner's and filters' tables; 4: the
 # vehicle in the run's config; 5: the residual's shrink and the dropout coverage target; 6: the [evidence] table and
-# --model auto's prior weights)
-SCHEMA = 6
+# --model auto's prior weights; 7: the DVL dropout windows used, dvl_dropouts)
+SCHEMA = 7
 SOURCES = ("sim", "log", "dagon")  # dagon: the former name of log (the real Dagon log is the default --data)
 MODES = ("online", "pretrained", "physics", "auto")
+# --model's name of each of auv track's --prior values (none: learned from random weights; dagon: --prior log)
+MODE_OF_PRIOR = {"none": "online", "dagon": "pretrained", "log": "pretrained", "physics": "physics", "auto": "auto"}
+
+
+def _track_prior() -> str:
+    """auv track's default --prior (TrackConfig's declaration), which is --model's default here too."""
+    from dataclasses import fields
+
+    from .closed_loop import TrackConfig
+
+    return next(f.default for f in fields(TrackConfig) if f.name == "prior")  # type: ignore[return-value]
+
+
+DEFAULT_MODEL = MODE_OF_PRIOR[_track_prior()]
+
+# the default DVL dropouts (default_dropouts): their length in seconds (a DVL's outage, as long on any
+# vehicle: not a count of control periods) and where in the run they start
+DROPOUT_LENGTH = 20.0
+DROPOUT_AT = (0.3, 0.55, 0.8)
 
 
 def parse_dropouts(text: str | None) -> tuple[tuple[float, float], ...] | None:
@@ -76,17 +95,19 @@ class EstimateConfig:
         choices=ESTIMATORS.names,
     )
     model: str = opt(
-        "online",
-        "online: learned along the record from random weights; physics: the calibrated plant plus a residual "
-        "learned along the record; auto: that model with its thruster map weighed between the vehicle file's and "
-        "one fitted on the buffer, by how well each predicted the points no fit had seen (docs/evidence.md); "
-        "pretrained: on the real log's first "
-        "60% (dagon: tested on the rest)",
+        DEFAULT_MODEL,
+        "the model (by default auv track's default --prior): online: learned along the record from random "
+        "weights; physics: the calibrated plant plus a residual learned along the record; auto: that model with "
+        "its thruster map weighed between the vehicle file's and one fitted on the buffer, by how well each "
+        "predicted the points no fit had seen (docs/evidence.md); pretrained: on the real log's first 60% (dagon: "
+        "tested on the rest)",
         choices=MODES,
     )
     dvl_dropout: str | None = opt(
         None,
-        "START:LENGTH[,...] in s (default: the scenario's, else 20 s at 30%, 55%, 80% of the run; 'none')",
+        "START:LENGTH[,...] in s (default: the scenario's, else three at "
+        f"{', '.join(f'{100 * f:g}%' for f in DROPOUT_AT)} of the run, {DROPOUT_LENGTH:g} s each, or a tenth of the "
+        f"run if that is shorter (under {10 * DROPOUT_LENGTH:g} s, so that they stay apart: said when so); 'none')",
         metavar="WINDOWS",
     )
     duration: float | None = opt(None, "seconds (default: sim 600, dagon the whole log)", check=gt(0))
@@ -240,10 +261,23 @@ class RunConfig:
 
 
 def default_dropouts(duration: float) -> tuple[tuple[float, float], ...]:
-    """Three 20 s DVL dropouts at 30%, 55% and 80% of the run (shorter in a run under 200 s, so
-    that they stay apart)."""
-    length = min(20.0, round(duration / 10, 1))
-    return tuple((round(f * duration, 1), length) for f in (0.3, 0.55, 0.8))
+    """Three DVL dropouts of DROPOUT_LENGTH (20 s) at DROPOUT_AT (30%, 55% and 80%) of the run, each a
+    tenth of the run instead in a run under 10 DROPOUT_LENGTH (200 s), so that they stay apart."""
+    length = min(DROPOUT_LENGTH, round(duration / 10, 1))
+    return tuple((round(f * duration, 1), length) for f in DROPOUT_AT)
+
+
+def shortened_dropouts_note(windows) -> str | None:
+    """The line ``auv estimate`` prints when the default dropouts are shorter than DROPOUT_LENGTH (a
+    run under 10 DROPOUT_LENGTH); None when they are not."""
+    if not windows or min(b for _, b in windows) >= DROPOUT_LENGTH:
+        return None
+    length = min(b for _, b in windows)
+    at = ", ".join(f"{a:g}" for a, _ in windows)
+    return (
+        f"DVL dropouts: {length:g} s at {at} s (a tenth of the run: the default's {DROPOUT_LENGTH:g} s only in a run "
+        f"of {10 * DROPOUT_LENGTH:g} s or more; --dvl-dropout sets them)"
+    )
 
 
 def calibration_dropouts(duration: float) -> tuple[tuple[float, float], ...]:
@@ -287,7 +321,7 @@ def make_record(cfg: RunConfig, plant: Plant, seed: int, duration: float | None 
     T = len(truth)
     t = dt * np.arange(T)
     dropout = np.array([spec.in_dropout(x) for x in t])
-    return Record(t, truth, n, z, dropout, dt)
+    return Record(t, truth, n, z, dropout, dt, tuple(spec.dvl_dropouts))
 
 
 def make_stream(cfg: RunConfig, seed: int, plant: Plant | None = None) -> MeasuredLearning:
@@ -367,6 +401,7 @@ def run_estimate(cfg: RunConfig, progress: Callable[[int, int], None] | None = N
         "config": cfg.to_dict(),
         "tuned_g": {k: v.tolist() for k, v in g.items()},
         "grid": list(G_GRID),
+        "dvl_dropouts": [list(w) for w in rec.windows],
     }
     keep = rec.t >= cfg.warmup
     for n, r in res.items():

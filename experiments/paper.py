@@ -45,6 +45,17 @@ _TABLE = {
     },
 }
 OFFLINE_TEST_MSE = 0.000237
+# the paper's log: the real Dagon log (dagon_dataset.csv), by its SHA-256; its figures are shown beside a
+# replay's only on this log and on the Dagon vehicle (another log or vehicle is another experiment)
+PAPER_LOG_SHA256 = "e613d84e8e5db3c0213faeb1ee7cda6a944dcdbbe63e554560acbffd840e43b3"
+
+
+def is_paper_case(data_sha256: str, vehicle: str | None) -> bool:
+    """Whether a replay is the paper's case: the Dagon log (by its contents: a copy anywhere counts) and
+    the Dagon vehicle (``dagon``, or a vehicle file of the shipped Dagon file's values, comments aside)."""
+    from dynamics.plant.params import load_vehicle
+
+    return data_sha256 == PAPER_LOG_SHA256 and load_vehicle(vehicle).to_toml() == load_vehicle("dagon").to_toml()
 
 
 def paper_value(uq: str, strategy: str, metric: str) -> float | None:

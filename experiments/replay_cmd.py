@@ -19,7 +19,7 @@ from dynamics.plant.params import check_vehicle, load_vehicle
 from . import tables
 from .cli import CLIError, check_engine, check_out_dir, command_settings
 from .config import ConfigError, Seed, add_options, check_fields, each, ge, gt, opt, to_toml, within
-from .paper import PAPER_STRATEGIES, STRATEGY_ORDER
+from .paper import PAPER_STRATEGIES, STRATEGY_ORDER, is_paper_case
 from .plots import replay_figures
 from .replay import OfflineConfig, RunSpec, file_sha256, run_dir, run_sweep
 
@@ -256,12 +256,19 @@ def run(args) -> int:
     )
     if result.skipped:
         print(f"resumed: {len(result.skipped)} finished run(s) reused from {out}", file=sys.stderr)
-    write_report(out, specs, list(cfg.uq), result.summaries)
+    paper = is_paper_case(specs[0].data_sha256, cfg.vehicle)
+    write_report(out, specs, list(cfg.uq), result.summaries, paper=paper)
     return 1 if result.failed else 0
 
 
-def write_report(out: Path, specs: list[RunSpec], uqs: list[str], summaries: dict) -> None:
-    """table.md / table.csv (paper layout), results.csv (numbers), figures, and the terminal table."""
+def _without_paper(table: dict) -> dict:
+    return {s: {m: replace(c, paper=None) for m, c in row.items()} for s, row in table.items()}
+
+
+def write_report(out: Path, specs: list[RunSpec], uqs: list[str], summaries: dict, paper: bool = True) -> None:
+    """table.md / table.csv (paper layout), results.csv (numbers), figures, and the terminal table. The
+    paper's figures stand beside ours (in parentheses, and results.csv's paper column) only with ``paper``:
+    the paper's log on the Dagon vehicle (:func:`experiments.paper.is_paper_case`)."""
     wanted = {s.key for s in specs}
     mine = {k: v for k, v in summaries.items() if k in wanted}
     seeds = len({s.seed for s in specs})
@@ -272,9 +279,18 @@ def write_report(out: Path, specs: list[RunSpec], uqs: list[str], summaries: dic
         if not table:
             continue
         title = f"{uq} (buffer {specs[0].buffer}, {seeds} seed{'s' if seeds > 1 else ''})"
-        md_parts.append(tables.markdown(table, title=title, seeds=seeds))
+        if paper:
+            md_parts.append(tables.markdown(table, title=title, seeds=seeds))
+        else:
+            table = _without_paper(table)
+            note = "cells: mean ± std (sample std) over seeds" if seeds > 1 else "cells: one seed"
+            body = tables.render_table(*tables.rows(table), markdown=True)
+            md_parts.append(
+                f"### {title}\n\n{body}\n\n{note}; not the paper's log and vehicle (Dagon's), so not its figures.\n"
+            )
         csv_rows += [[uq, *r] for r in tables.rows(table, columns=columns)[1]]
-        print(tables.terminal(table, title=f"\n{title}; the paper's figure in parentheses"))
+        where = "the paper's figure in parentheses" if paper else "not the paper's log and vehicle: no paper figures"
+        print(tables.terminal(table, title=f"\n{title}; {where}"))
         runs: dict[str, list[Path]] = {}
         for s in specs:
             if s.uq == uq and s.key in mine:
@@ -284,5 +300,7 @@ def write_report(out: Path, specs: list[RunSpec], uqs: list[str], summaries: dic
         atomic_write_text(out / "table.md", "\n".join(md_parts))
         atomic_write_csv(out / "table.csv", header=["uq", "metric", *columns], rows=csv_rows)
         h, rows = tables.tidy_rows(mine, uqs)
+        if not paper:
+            rows = [[*r[:-1], None] for r in rows]
         atomic_write_csv(out / "results.csv", header=h, rows=rows)
         print(f"\nwrote {out / 'table.md'}, {out / 'table.csv'}, {out / 'results.csv'} and figures under {out}/<uq>/")

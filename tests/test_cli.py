@@ -336,3 +336,53 @@ def test_dask_scheduler_runs_the_same_sweep(capsys, dagon_csv, tmp_path):
         a = json.loads((tmp_path / f"dask/ensemble/{s}/seed0/summary.json").read_text())
         b = json.loads((tmp_path / f"local/ensemble/{s}/seed0/summary.json").read_text())
         assert _numbers(a) == _numbers(b)
+
+
+def _replay_table(capsys, out, data, *extra):
+    code, stdout, _ = run_main(
+        capsys, "replay", "--data", str(data), "--strategy", "fifo", "--limit", "20", "--workers", "0",
+        "--out", str(out), "--no-progress", *FAST, *extra,
+    )  # fmt: skip
+    assert code == 0
+    return stdout, (out / "table.md").read_text(), (out / "results.csv").read_text().splitlines()
+
+
+def test_replay_shows_the_papers_figures_only_on_its_log_and_vehicle(capsys, dagon_csv, tmp_path):
+    """The paper's Dagon figures stand beside a replay's own only on the Dagon log (by its contents)
+    with the Dagon vehicle (by its values: a commented copy of its file counts, a changed one does not)."""
+    fifo_paper = "(45.87)"  # the paper's cumulative MSE of FIFO with the ensemble
+    copy = tmp_path / "dagon-copy.toml"
+    from dynamics.plant.params import DAGON_PARAMS
+
+    copy.write_text("# a copy of the shipped file\n" + DAGON_PARAMS.read_text())
+    stdout, md, res = _replay_table(capsys, tmp_path / "a", dagon_csv, "--vehicle", str(copy))
+    assert fifo_paper in stdout and fifo_paper in md and "paper's figure in parentheses" in stdout
+    assert res[0].endswith(",paper") and any(r.endswith(",45.87") for r in res)
+    # another log: the Dagon log less its last row
+    lines = Path(dagon_csv).read_text().splitlines(keepends=True)
+    other = tmp_path / "other.csv"
+    other.write_text("".join(lines[:-1]))
+    stdout, md, res = _replay_table(capsys, tmp_path / "b", other)
+    assert fifo_paper not in stdout and fifo_paper not in md and "(" not in md.split("\n\n")[1]
+    assert "no paper figures" in stdout and "not the paper's log and vehicle" in md
+    assert all(r.endswith(",") for r in res[1:])  # results.csv's paper column empty
+    # the Dagon log on another vehicle (Dagon's file with other damping)
+    changed = tmp_path / "changed.toml"
+    changed.write_text(DAGON_PARAMS.read_text().replace("d_lin = [13.96", "d_lin = [19.96"))
+    stdout, md, _ = _replay_table(capsys, tmp_path / "c", dagon_csv, "--vehicle", str(changed))
+    assert fifo_paper not in stdout and fifo_paper not in md
+
+
+@pytest.mark.parametrize(
+    "use", [["--reference", "log"], ["--prior", "log"], ["--reference", "dagon", "--prior", "log"]]
+)
+def test_track_refuses_a_log_of_another_thruster_count(capsys, dagon_csv, tmp_path, use):
+    """--reference log and --prior log check the log's thruster columns against the vehicle's: one line
+    naming --data, the file and both counts, exit 2, nothing written."""
+    out = tmp_path / "o"
+    argv = ["track", "--vehicle", "bluerov2-heavy", *use, "--data", str(dagon_csv), "--out", str(out)]
+    code, stdout, err = run_main(capsys, *argv, "--no-progress")
+    assert code == 2 and "Traceback" not in err and err.count("\n") == 1, err
+    assert f"--data: {dagon_csv}: the log has 3 thruster columns, the vehicle 4" in err
+    assert ("--prior log" if "--prior" in use else "--reference log") in err
+    assert not out.exists() and not stdout

@@ -366,3 +366,48 @@ def test_the_dropout_scale_meets_the_calibration_coverage_target(model):
     for j in range(2):
         e = np.abs(r["x"][inside, j] - truth[inside, j])
         assert np.mean(e <= 2 * np.sqrt(r["P"][inside, j, j])) >= 0.99 or hi[j] == 64.0
+
+
+def test_estimate_default_model_is_auv_tracks_default_prior():
+    """One default for both commands: auv estimate's --model is auv track's --prior default (auto)."""
+    from experiments.closed_loop import TrackConfig
+    from experiments.estimate import MODE_OF_PRIOR, EstimateConfig
+
+    assert EstimateConfig().model == MODE_OF_PRIOR[TrackConfig().prior] == "auto"
+    assert EstimateConfig().run_config(0).model == "auto"
+
+
+def test_default_dropouts_are_20_s_or_a_tenth_of_a_short_run_and_say_so():
+    from experiments.estimate import default_dropouts, shortened_dropouts_note
+
+    assert default_dropouts(600.0) == ((180.0, 20.0), (330.0, 20.0), (480.0, 20.0))
+    assert default_dropouts(200.0) == ((60.0, 20.0), (110.0, 20.0), (160.0, 20.0))
+    assert shortened_dropouts_note(default_dropouts(600.0)) is None
+    assert default_dropouts(150.0) == ((45.0, 15.0), (82.5, 15.0), (120.0, 15.0))
+    note = shortened_dropouts_note(default_dropouts(150.0))
+    assert note is not None and note.startswith("DVL dropouts: 15 s at 45, 82.5, 120 s (a tenth of the run")
+
+
+def test_estimate_says_when_the_default_dropouts_are_shortened(tmp_path, capsys):
+    """--duration 150: the default dropouts are 15 s (a tenth of the run), one line says so and the
+    summary records them; 250 s keeps 20 s and says nothing, nor do windows given with --dvl-dropout."""
+    argv = ["estimate", "--source", "sim", "--calibration", "30", "--estimator", "random-walk", "--no-progress"]
+    assert main([*argv, "--duration", "150", "--out", str(tmp_path / "a")]) == 0
+    out = capsys.readouterr().out
+    lines = [ln for ln in out.splitlines() if ln.startswith("DVL dropouts")]
+    assert lines == [
+        "DVL dropouts: 15 s at 45, 82.5, 120 s (a tenth of the run: the default's 20 s only in a run of 200 s or "
+        "more; --dvl-dropout sets them)"
+    ]
+    s = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert s["dvl_dropouts"] == [[45.0, 15.0], [82.5, 15.0], [120.0, 15.0]]
+    assert s["random-walk"]["in_dropout"]["steps"] > 0
+    assert main([*argv, "--duration", "250", "--out", str(tmp_path / "b")]) == 0
+    assert "DVL dropouts" not in capsys.readouterr().out
+    assert json.loads((tmp_path / "b" / "summary.json").read_text())["dvl_dropouts"] == [
+        [75.0, 20.0],
+        [137.5, 20.0],
+        [200.0, 20.0],
+    ]
+    assert main([*argv, "--duration", "150", "--dvl-dropout", "50:10", "--out", str(tmp_path / "c")]) == 0
+    assert "DVL dropouts" not in capsys.readouterr().out
