@@ -143,9 +143,11 @@ def _cell(v):
 
 def read_csv_columns(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """The columns of a file :func:`atomic_write_csv` wrote: numbers as float arrays (an empty cell: NaN),
-    a column with text in it (a status) as an array of strings."""
+    a column with text in it (a status) as an array of strings; a ``# key: value`` preamble is skipped."""
     with open(path, newline="", encoding="utf-8") as f:
         rows = list(csv.reader(f))
+    while rows and rows[0] and rows[0][0].startswith("#"):
+        rows = rows[1:]
     names = rows[0] if rows else []
     out = {}
     for j, name in enumerate(names):

@@ -6,8 +6,10 @@ version 8: read by ROS 2 Humble and later) written through ``rosbags``, without 
 in a temporary folder beside its place and renamed into it, so a reader never sees half a bag.
 
 A topic carries a group of columns of the command's time series (:class:`Topic`); each row gives one
-message, stamped (header and bag time) with the row's simulated time ``t`` (seconds from 0, so a bag
-starts at the epoch). A row whose values in the group are all NaN gives no message (a DVL dropout is a
+message, stamped (header and bag time) with ``t0 + t``: the row's time ``t`` (seconds from the run's start)
+after the clock ``t0`` at t = 0 (seconds since the UNIX epoch: the recording's time base for a run on a
+log, :func:`dynamics.data.time_origin`; 0 for a simulation without one, so its bag starts at the epoch).
+A row whose values in the group are all NaN gives no message (a DVL dropout is a
 gap in ``/dvl/twist``, as a recorder would see it); a NaN among finite values stays NaN. Frames: every
 velocity is in the body frame ``base_link`` in ROS's convention (REP 103: x forward, y left, z up), so
 linear.y = -v and angular.z = -r of this project's frame (Fossen's: y starboard, z down). The topics of
@@ -195,13 +197,17 @@ def estimate_topics(cols: Mapping[str, Any]) -> list[Topic]:
     return out
 
 
-def simulate_topics(cols: Mapping[str, Any]) -> list[Topic]:
+def simulate_topics(cols: Mapping[str, Any], thrusters: str = "speeds") -> list[Topic]:
     """``auv simulate``'s log (t, u, v, r, th1..thN, ...): what a vehicle records, the DVL's velocities,
-    the IMU's yaw rate and the thrusters' speeds (the log's truth and accelerations stay in the CSV)."""
+    the IMU's yaw rate and the thrusters' speeds (``thrusters="speeds"``: /thrusters/speed) or the commands
+    they were given (``"commands"``: /thrusters/command), as the log's th columns hold them (the log's
+    truth and accelerations stay in the CSV)."""
+    if thrusters not in ("speeds", "commands"):
+        raise BagError(f"thrusters: expected speeds or commands, got {thrusters!r}")
     return [
         Topic("/dvl/twist", "dvl", ("u", "v")),
         Topic("/imu/data", "imu", ("r",)),
-        Topic("/thrusters/speed", "array", numbered(cols, "th")),
+        Topic("/thrusters/speed" if thrusters == "speeds" else "/thrusters/command", "array", numbered(cols, "th")),
     ]
 
 
@@ -225,10 +231,37 @@ def check_bag_path(path: str | os.PathLike) -> Path:
     return p
 
 
-def write_bag(path: str | os.PathLike, cols: Mapping[str, Sequence | np.ndarray], topics: Sequence[Topic]) -> Path:
+def stamp_origin(t0: float) -> int:
+    """The clock ``t0`` [s since the epoch] in integer nanoseconds, its whole seconds and its fraction apart
+    (``t0 * 1e9`` as one float would round a 2025 stamp to 256 ns)."""
+    t0 = float(t0)
+    if not (np.isfinite(t0) and t0 >= 0):
+        raise BagError(f"t0 must be finite and non-negative (seconds since the epoch), got {t0!r}")
+    sec = int(np.floor(t0))
+    return sec * 10**9 + int(round((t0 - sec) * 1e9))
+
+
+def log_time_base(log: str | os.PathLike, row: int = 0) -> float:
+    """The recording's clock [s since the epoch] at row ``row`` of a log: its preamble's ``t0``
+    (:func:`dynamics.data.time_origin`; 0 without one) plus its own ``t`` there (a log without a t column:
+    ``t0``). What a run on the log stamps its bag from, so the bag keeps the recording's time base."""
+    from dynamics.data import DataError, load_csv, time_origin
+
+    origin = time_origin(log)
+    try:
+        t = load_csv(log, ("t",))["t"]
+    except DataError:
+        return origin
+    return origin + float(t[min(max(row, 0), len(t) - 1)])
+
+
+def write_bag(
+    path: str | os.PathLike, cols: Mapping[str, Sequence | np.ndarray], topics: Sequence[Topic], t0: float = 0.0
+) -> Path:
     """Write ``cols`` (equal-length columns with a time column ``t`` in seconds) as the ROS 2 bag folder
-    ``path`` (MCAP storage): one topic per :class:`Topic`. A bag already at ``path`` is replaced; any
-    other folder or a file there is refused (:class:`BagError`)."""
+    ``path`` (MCAP storage): one topic per :class:`Topic`, each row stamped at ``t0 + t`` (``t0``: the
+    clock at t = 0, seconds since the epoch). A bag already at ``path`` is replaced; any other folder or a
+    file there is refused (:class:`BagError`)."""
     from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -245,7 +278,7 @@ def write_bag(path: str | os.PathLike, cols: Mapping[str, Sequence | np.ndarray]
         raise BagError(f"column {ragged[0]!r}: {len(cols[ragged[0]])} rows, 't' has {len(t)}")
     if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0) and (len(t) == 0 or t[0] >= 0)):
         raise BagError("column 't' must be finite, non-negative and increasing")
-    ns = np.round(t * 1e9).astype(np.int64)
+    ns = stamp_origin(t0) + np.round(t * 1e9).astype(np.int64)
     store = get_typestore(Stores.ROS2_HUMBLE)
     T = store.types
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from dynamics.io import as_json, atomic_write_csv, atomic_write_json, atomic_write_text, read_csv_columns, read_json
-from dynamics.rosio import bag_path, check_bag_path, estimate_topics, write_bag
+from dynamics.rosio import bag_path, check_bag_path, estimate_topics, log_time_base, write_bag
 
 from .cli import check_engine, check_out_dir, command_settings, warn_weak_axes
 from .config import add_options, to_toml
-from .estimate import SCHEMA, EstimateConfig, run_estimate
+from .estimate import SCHEMA, EstimateConfig, run_estimate, shortened_dropouts_note
 from .tables import mean_std, render_table
 
 
@@ -52,7 +52,7 @@ def run(args) -> int:
                 print(f"seed {rc.seed}: finished earlier, kept ({d}/summary.json; --force to redo)", file=sys.stderr)
                 if cfg.format == "mcap" and not (bag / "metadata.yaml").is_file():
                     kept = read_csv_columns(d / "timeseries.csv")
-                    write_bag(bag, kept, estimate_topics(kept))
+                    write_bag(bag, kept, estimate_topics(kept), t0=kept_origin(kept))
                 summaries.append(s)
                 continue
         bar = None
@@ -72,9 +72,12 @@ def run(args) -> int:
         cols, summary = run_estimate(rc, progress)
         if bar is not None:
             bar.close()
+        t0 = record_origin(rc)
+        if rc.source == "log":  # the recording's clock at each row, beside the run's own t
+            cols = {"t": cols["t"], "stamp": t0 + np.asarray(cols["t"], dtype=float), **cols}
         atomic_write_csv(d / "timeseries.csv", cols)
         if cfg.format == "mcap":
-            write_bag(bag, cols, estimate_topics(cols))
+            write_bag(bag, cols, estimate_topics(cols), t0=t0)
         from .estimate_plots import estimate_figure
 
         estimate_figure(cols, d / "estimate.png", summary)
@@ -82,12 +85,37 @@ def run(args) -> int:
         summaries.append(summary)
     rows = table_rows(summaries, list(cfg.estimator))
     text = format_table(rows, len(summaries))
+    if cfg.dvl_dropouts is None:  # the default windows: say so where they are shorter than the help's
+        note = shortened_dropouts_note(summaries[0].get("dvl_dropouts"))
+        if note:
+            print(note)
     print(text)
     if len(runs) > 1:
         atomic_write_text(out / "table.md", text + "\n")
         atomic_write_csv(out / "table.csv", header=list(rows[0]), rows=[list(r.values()) for r in rows])
     print(f"wrote {out}")
     return 0
+
+
+def record_origin(rc) -> float:
+    """The clock [s since the epoch] at a run's t = 0: on a log (--source log), the log's at the record's
+    first row (its first, or with --model pretrained its test part's, as experiments.estimate.make_record
+    takes them); 0 on a simulation."""
+    if rc.source != "log":
+        return 0.0
+    first = 0
+    if rc.model == "pretrained":
+        from dynamics.data import load_dagon, sequential
+
+        first = int(sequential(len(load_dagon(rc.data)), (0.6, 0.0)).test[0])
+    return log_time_base(rc.data, first)
+
+
+def kept_origin(cols: dict) -> float:
+    """The clock at t = 0 of a finished run's time series: from its stamp column (a run on a log), else 0."""
+    if "stamp" not in cols or not len(cols["stamp"]):
+        return 0.0
+    return float(cols["stamp"][0] - cols["t"][0])
 
 
 METRICS = (

@@ -1,24 +1,28 @@
 """``auv simulate``: drive the plant open loop and write a log in this project's CSV layout (the Dagon
-log's, with th1..thN for the vehicle's N thrusters); with --format mcap also a ROS 2 bag of what the
-vehicle records, beside it (log.csv -> log/)."""
+log's, with th1..thN for the vehicle's N thrusters: their speeds, or with --record commands the commands
+they were given; the preamble says which); with --format mcap also a ROS 2 bag of what the vehicle
+records, beside it (log.csv -> log/), stamped from --start-time."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 
-from dynamics.io import read_csv_columns
 from dynamics.plant import scenarios
 from dynamics.plant.equations import Plant
 from dynamics.plant.params import PlantParams, check_vehicle, vehicle_names
-from dynamics.plant.simulate import INPUTS, make_inputs, simulate
+from dynamics.plant.simulate import INPUTS, RECORDS, make_inputs, simulate
 from dynamics.rosio import FORMATS, bag_path, check_bag_path, simulate_topics, write_bag
 
 from .cli import CLIError, check_out_file, command_settings, warn_weak_axes
 from .closed_loop import Duration
-from .config import Seed, add_options, check_fields, opt
+from .config import Seed, add_options, check_fields, opt, within
+
+# a log's clock at t = 0: seconds since the UNIX epoch, up to 2100
+StartTime = Annotated[float, within(0, 4_102_444_800.0, why="seconds since the UNIX epoch")]
 
 
 @dataclass(frozen=True)
@@ -34,9 +38,22 @@ class SimulateConfig:
     params: str | None = opt(
         None, "the simulated vehicle: a variant of --vehicle or a parameter file (default: --vehicle)", metavar="FILE"
     )
-    inputs: str = opt("sinusoid", f"{'|'.join(INPUTS.names())} or a CSV with th1..thN (one per thruster)")
+    inputs: str = opt(
+        "sinusoid",
+        f"{'|'.join(INPUTS.names())} or a CSV with th1..thN (one per thruster); made for --vehicle (its B and "
+        "limits: what a pilot knows), not for --params",
+    )
     duration: Duration = opt(600.0, "seconds")
     seed: Seed = opt(0, "seed of the inputs, the sensors and the process noise")
+    record: str = opt(
+        "speeds",
+        "what the th columns hold: the thrusters' speeds (after their lag and rate limit) or the commands they "
+        "were given; the log's preamble says which (thrusters: speeds|commands), the bag's topic follows",
+        choices=RECORDS,
+    )
+    start_time: StartTime = opt(
+        0.0, "the clock at t = 0, in seconds since the epoch: the log's preamble t0 and the bag's first stamp"
+    )
     out: str = opt("log.csv", "the log file to write", run=False)
     format: str = opt(
         "csv",
@@ -70,13 +87,16 @@ def run(args) -> int:
     t = plant.dt * np.arange(T)
     if cfg.inputs.lower() not in INPUTS.names() and not Path(cfg.inputs).is_file():
         raise CLIError(f"--inputs: {cfg.inputs!r} is neither {', '.join(INPUTS.names())} nor a file")
-    signal = make_inputs(cfg.inputs, t, plant, cfg.seed)
+    # the inputs are made for the vehicle file (--vehicle: the allocation and limits a pilot knows), the plant
+    # they drive is the simulated one (--params, when given)
+    known = plant if cfg.params is None else Plant(PlantParams.load(None, vehicle=cfg.vehicle))
+    signal = make_inputs(cfg.inputs, t, known, cfg.seed)
     log = simulate(plant, scen, signal.cmd, cfg.duration, seed=cfg.seed)
-    log.write_csv(out, scen.sensors, cfg.seed)
+    cols = log.write_csv(out, scen.sensors, cfg.seed, record=cfg.record, t0=cfg.start_time)
     bag = ""
-    if cfg.format == "mcap":
-        cols = read_csv_columns(out)  # the bag carries the log's own numbers
-        bag = f" and {write_bag(bag_path(out), cols, simulate_topics(cols))}/ (MCAP)"
+    if cfg.format == "mcap":  # the bag carries the log's own numbers
+        topics = simulate_topics(cols, cfg.record)
+        bag = f" and {write_bag(bag_path(out), cols, topics, t0=cfg.start_time)}/ (MCAP)"
     span = np.abs(log.nu).max(0)
     print(
         f"wrote {out}{bag}: {T} rows, dt = {plant.dt:.3f} s, scenario {scen.name}, inputs {signal.name}; "

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from dynamics.io import atomic_write_csv, atomic_write_json, atomic_write_text
-from dynamics.rosio import bag_path, check_bag_path, track_topics, write_bag
+from dynamics.rosio import bag_path, check_bag_path, log_time_base, track_topics, write_bag
 
 from .cli import check_engine, check_out_dir, command_settings, warn_weak_axes
 from .closed_loop import TrackConfig, run_track, unreachable_share
@@ -74,7 +74,9 @@ def run(args) -> int:
 def write_outputs(out: Path, cols: dict, summary: dict, cfg: TrackConfig | None = None) -> None:
     atomic_write_csv(out / "timeseries.csv", cols)
     if cfg is not None and cfg.format == "mcap":
-        write_bag(bag_path(out / "timeseries.csv"), cols, track_topics(cols))
+        # on a log's reference the bag keeps the recording's time base (its clock at the log's first row)
+        t0 = log_time_base(cfg.data) if cfg.reference.lower() in ("dagon", "log") and cfg.data else 0.0
+        write_bag(bag_path(out / "timeseries.csv"), cols, track_topics(cols), t0=t0)
     if cfg is not None:
         atomic_write_text(out / "config.toml", to_toml(cfg, "auv track settings (auv track --config config.toml)"))
     from .track_plots import track_figure

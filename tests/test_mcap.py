@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 
-from dynamics.io import read_csv_columns
-from dynamics.rosio import BagError, simulate_topics, write_bag
+from dynamics.data import load_csv, read_metadata
+from dynamics.io import atomic_write_csv, read_csv_columns
+from dynamics.rosio import BagError, simulate_topics, stamp_origin, write_bag
 from experiments.cli import main
 
 DT = 0.2524  # the Dagon's period, s (dynamics/plant/dagon_params.toml)
@@ -189,6 +190,8 @@ def test_estimate_writes_a_bag_per_seed_and_for_a_kept_seed(tmp_path, capsys):
         expected = {"/truth/twist", "/dvl/twist", "/imu/data", "/measurement/dvl_dropout", "/thrusters/input"}
         for topic in names.values():
             expected |= {f"/estimate/{topic}/twist", f"/estimate/{topic}/nees", f"/estimate/{topic}/nis"}
+        if "prior_weight_u" in c:  # a model that weighs its prior (--model auto) publishes its weights
+            expected.add("/learner/prior_weight")
         assert set(bag) == expected
         check_twist(bag, "/truth/twist", t, c["true_u"], c["true_v"], c["true_r"])
         # the DVL's u, v and the gyro's r apart, as a vehicle records them: the DVL's dropout (20-25 s) is a gap
@@ -223,11 +226,15 @@ def test_estimate_writes_a_bag_per_seed_and_for_a_kept_seed(tmp_path, capsys):
     check(out / "seed1")
 
 
+LOG_COLUMNS = ("t", "u", "v", "r", "th1", "th2", "th3", "udot", "vdot", "rdot", "u_true", "v_true", "r_true")
+
+
 def test_simulate_writes_what_the_vehicle_records(tmp_path, capsys):
     log = tmp_path / "run" / "log.csv"
     assert main(["simulate", "--duration", "30", "--seed", "3", "--format", "mcap", "--out", str(log)]) == 0
     assert f"{tmp_path / 'run' / 'log'}/ (MCAP)" in capsys.readouterr().out
-    c = read_csv_columns(log)
+    assert read_metadata(log) == {"thrusters": "speeds", "t0": "0.0"}  # the preamble: speeds, from the epoch
+    c = load_csv(log, LOG_COLUMNS)
     t = c["t"]
     bag = read_bag(tmp_path / "run" / "log")
     assert set(bag) == {"/dvl/twist", "/imu/data", "/thrusters/speed"}
@@ -280,3 +287,65 @@ def test_a_folder_in_the_bags_place_is_refused_before_the_run(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "exists and is not a ROS 2 bag; not overwriting it" in err
     assert not (tmp_path / "log.csv").exists() and (tmp_path / "log" / "notes.txt").is_file()
+
+
+T0 = 1_750_000_123.25  # an ingested log's clock at its t = 0 (seconds since the epoch)
+
+
+def test_runs_on_a_log_keep_its_time_base(tmp_path, capsys):
+    """A log with a ``t0`` preamble whose rows start 2.5 s after it (as an ingested one may): the bags of
+    ``auv estimate --source log`` and ``auv track --reference log`` are stamped from the recording's clock
+    at the log's first row, t0 + 2.5 s, not from the epoch; the estimate's CSV keeps t from 0 and gives the
+    recording's clock in its stamp column. ``auv simulate --start-time`` writes such a log."""
+    sim = tmp_path / "sim.csv"
+    assert main(["simulate", "--duration", "60", "--seed", "2", "--start-time", str(T0), "--out", str(sim)]) == 0
+    assert float(read_metadata(sim)["t0"]) == T0
+    cols = load_csv(sim, LOG_COLUMNS)
+    log = tmp_path / "ingested.csv"
+    atomic_write_csv(log, {**cols, "t": cols["t"] + 2.5}, metadata={"thrusters": "speeds", "t0": repr(T0)})
+    first = stamp_origin(T0 + 2.5)
+    assert first == 1_750_000_125_750_000_000
+
+    est = tmp_path / "est"
+    argv = ["estimate", "--source", "log", "--data", str(log), "--duration", "40", "--calibration", "40"]
+    argv += ["--estimator", "random-walk", "--no-progress", "--format", "mcap", "--out", str(est)]
+    assert main(argv) == 0
+    c = read_csv_columns(est / "timeseries.csv")
+    assert c["t"][0] == 0.0
+    np.testing.assert_allclose(c["stamp"], T0 + 2.5 + c["t"], rtol=0, atol=1e-6)
+    bag = read_bag(est / "timeseries")
+    for topic in ("/truth/twist", "/imu/data", "/estimate/random_walk/twist"):
+        _, stamps, msgs = bag[topic]
+        assert stamps[0] == first and header_ns(msgs[0]) == first, topic
+        assert np.all(np.abs(np.diff(stamps) - DT * 1e9) <= 1), topic
+    # a kept run's bag, rebuilt from its timeseries.csv, keeps the time base (to the CSV's microseconds)
+    shutil.rmtree(est / "timeseries")
+    assert main(argv) == 0
+    assert abs(read_bag(est / "timeseries")["/truth/twist"][1][0] - first) < 1000
+
+    trk = tmp_path / "trk"
+    argv = ["track", "--reference", "log", "--data", str(log), "--duration", "10", "--warmup", "5"]
+    assert main([*argv, "--buffer", "20", "--no-progress", "--format", "mcap", "--out", str(trk)]) == 0
+    bag = read_bag(trk / "timeseries")
+    for topic in ("/truth/twist", "/reference/twist", "/thrusters/command"):
+        _, stamps, msgs = bag[topic]
+        assert stamps[0] == first, topic
+    assert header_ns(bag["/truth/twist"][2][0]) == first
+    capsys.readouterr()
+
+
+def test_a_bag_is_stamped_from_its_clock(tmp_path):
+    """``write_bag``'s ``t0``: the stamps are t0 + t to the nanosecond (its whole seconds and its fraction
+    apart, not one float); a clock before the epoch or not finite is refused."""
+    t = 0.25 * np.arange(4)
+    cols = {"t": t, "u": t, "v": t, "r": t, "th1": t}
+    bag = read_bag(write_bag(tmp_path / "b", cols, simulate_topics(cols, "commands"), t0=1_750_000_000.123456789))
+    assert set(bag) == {"/dvl/twist", "/imu/data", "/thrusters/command"}
+    _, stamps, msgs = bag["/imu/data"]
+    assert stamps == [1_750_000_000_123_456_717 + 250_000_000 * k for k in range(4)]  # the float's own digits
+    assert [header_ns(m) for m in msgs] == stamps
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(BagError, match="t0 must be finite and non-negative"):
+            write_bag(tmp_path / "c", cols, simulate_topics(cols), t0=bad)
+    with pytest.raises(BagError, match="expected speeds or commands"):
+        simulate_topics(cols, "pwm")

@@ -278,7 +278,7 @@ def test_a_vehicle_with_a_weak_axis_is_warned_about(tmp_path, capsys):
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning")]
     assert len(err) == 1 and "cannot act on surge, sway, yaw alone" in err[0]
     with open(tmp_path / "log.csv", newline="") as f:
-        header = next(csv.reader(f))
+        header = next(row for row in csv.reader(f) if not row[0].startswith("#"))  # past the log's preamble
     assert "th2" in header and "th3" not in header
 
 

@@ -4,7 +4,12 @@ The log has the Dagon CSV's columns (so ``auv replay --data log.csv`` learns fro
 column and the truth: ``t, u, v, r, th1, ..., thN, udot, vdot, rdot, u_true, v_true, r_true,
 udot_true, vdot_true, rdot_true``, one th column per thruster of the vehicle. As in the real log,
 (u, v, r) are the measured velocities (sensor noise and outliers; no gaps, a log row always has a
-value) and the accelerations are their central differences; th1..thN are the actual thruster speeds.
+value) and the accelerations are their central differences; th1..thN are the actual thruster speeds
+(``record="speeds"``, the default, as the Dagon log records them) or the commands the thrusters were
+given, before their lag and rate limit (``record="commands"``, what a vehicle's own log of its commands
+holds). The log opens with its preamble (``dynamics.data.read_metadata``): ``thrusters: speeds`` or
+``thrusters: commands``, and ``t0``, the clock at the log's t = 0 (seconds since the epoch; 0 unless
+a start time is given).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from .scenarios import Scenario
 from .sensors import Sensors, SensorSpec
 
 INPUTS: Registry = Registry("input signal")
+RECORDS = ("speeds", "commands")  # what a simulated log's th columns hold (dynamics.data.THRUSTER_KINDS)
 
 
 @dataclass(frozen=True)
@@ -148,8 +154,14 @@ class SimLog:
     accel: np.ndarray
     pose: np.ndarray
 
-    def write_csv(self, path: str | Path, sensors: SensorSpec, seed: int) -> None:
-        """The Dagon-format log: measured velocities at every row (noise, no gaps), central differences."""
+    def write_csv(
+        self, path: str | Path, sensors: SensorSpec, seed: int, record: str = "speeds", t0: float = 0.0
+    ) -> dict[str, np.ndarray]:
+        """The Dagon-format log: measured velocities at every row (noise, no gaps), central differences;
+        the th columns the thrusters' speeds or their commands (``record``: one of RECORDS), the preamble
+        saying which and the clock ``t0`` at t = 0. Returns the columns written."""
+        if record not in RECORDS:
+            raise ValueError(f"record must be one of {', '.join(RECORDS)}, got {record!r}")
         from dynamics.io import atomic_write_csv
 
         # the same sensor model as the loop's, at every row: a log row always has a value
@@ -163,15 +175,17 @@ class SimLog:
         cols = {"t": self.t}
         for j, c in enumerate("uvr"):
             cols[c] = z[:, j]
+        th = self.n if record == "speeds" else self.cmd
         for j, name in enumerate(thruster_columns(self.n.shape[1])):
-            cols[name] = self.n[:, j]
+            cols[name] = th[:, j]
         for j, c in enumerate("uvr"):
             cols[f"{c}dot"] = acc[:, j]
         for j, c in enumerate("uvr"):
             cols[f"{c}_true"] = self.nu[:, j]
         for j, c in enumerate("uvr"):
             cols[f"{c}dot_true"] = self.accel[:, j]
-        atomic_write_csv(path, cols)
+        atomic_write_csv(path, cols, metadata={"thrusters": record, "t0": repr(float(t0))})
+        return cols
 
 
 def simulate(
