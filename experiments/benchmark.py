@@ -9,15 +9,21 @@ reported on ``test``.
 
 Statistics per row (controller x strategy x settings), over the cases:
 - ``ratio``: its RMSE over the case's oracle of the same planner (``ratio_best``: over the case's
-  best oracle), mean with a 95% cluster bootstrap confidence interval: the (reference, scenario)
-  groups are resampled, each with all its seeds, since a group's seeds share its reference and
-  conditions and are not independent cases;
+  best oracle), mean with a 95% confidence interval at the level of the (reference, scenario)
+  groups, since a group's seeds share its reference and conditions and are not independent cases:
+  Student's t with G - 1 degrees of freedom over the G groups' means (``group_ci``; the number of
+  groups is stored beside it, ``ratio_ci_groups``);
 - ``beats_pid`` / ``beats_nominal``: the share of cases where its RMSE is below the PID row's / the
   nominal-model row of its planner;
 - paired differences between rows of one planner (strategies, settings): the mean of the per-case
-  difference of log RMSE (a ratio), with its cluster bootstrap interval and a two-sided bootstrap
-  p-value; the p-values of a summary's pairs are Holm-adjusted together, and a pair differs
-  significantly when its adjusted p is below 0.05.
+  difference of log RMSE (a ratio), with its t interval over the groups' means and the two-sided
+  p-value of an exact sign-flip permutation test over the groups (``sign_flip_p``: never below
+  1 / 2^(G - 1), so 4 groups of one sign give 0.125); the p-values of a summary's pairs are
+  Holm-adjusted together, and a pair differs significantly when its adjusted p is below 0.05.
+
+The cluster bootstrap used before (``bootstrap_ci``, ``bootstrap_p``, kept for comparison) is far too
+confident with few groups: at G = 4 its 95% interval covers the mean about 80% of the time and 4
+groups of one sign give p = 0.00025 (``tests/test_stats.py`` measures both).
 """
 
 from __future__ import annotations
@@ -26,8 +32,10 @@ import math
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
+from scipy import stats
 
 from dynamics.plant.family import members as family_members
 from mpc.base import CONTROLLERS
@@ -259,6 +267,71 @@ def bootstrap_p(values, groups=None, seed: int = 0, n: int = 4000) -> float:
     return float(min(1.0, max(2 * side, 1.0 / n)))
 
 
+def group_means(values, groups=None) -> tuple[np.ndarray, np.ndarray]:
+    """The finite ``values`` -> (each group's mean, each group's count), the groups in order of first
+    appearance; without ``groups`` each value is a group of its own."""
+    v = np.asarray(values, dtype=float)
+    ok = np.isfinite(v)
+    g = np.arange(len(v)) if groups is None else np.asarray(groups, dtype=object)
+    v, g = v[ok], g[ok]
+    labels = list(dict.fromkeys(g.tolist()))
+    index = {lab: i for i, lab in enumerate(labels)}
+    gi = np.array([index[x] for x in g.tolist()], dtype=int)
+    sums = np.bincount(gi, weights=v, minlength=len(labels))
+    counts = np.bincount(gi, minlength=len(labels)).astype(float)
+    return sums / np.maximum(counts, 1.0), counts
+
+
+def group_ci(values, groups=None, level: float = 0.95) -> tuple[float, float]:
+    """A ``level`` interval of the mean of the finite ``values`` at the level of their ``groups``: the
+    pooled mean +- Student's t quantile with G - 1 degrees of freedom times its cluster-robust standard
+    error, sqrt(G / (G - 1) * sum_g (n_g / N)^2 (mean_g - mean)^2). With groups of equal size it is the
+    t interval over the G groups' means. NaN with fewer than two groups (no spread to measure)."""
+    m, n = group_means(values, groups)
+    if len(m) < 2:
+        return (math.nan, math.nan)
+    G, N = len(m), n.sum()
+    mean = float((n * m).sum() / N)
+    se = math.sqrt(G / (G - 1) * float((((n / N) * (m - mean)) ** 2).sum()))
+    half = float(stats.t.ppf(0.5 + level / 2, G - 1)) * se
+    return (mean - half, mean + half)
+
+
+def n_groups(values, groups=None) -> int:
+    """The number of groups with a finite value (what :func:`group_ci` and :func:`sign_flip_p` are over)."""
+    return len(group_means(values, groups)[0])
+
+
+@lru_cache(maxsize=32)
+def _all_signs(g: int) -> np.ndarray:
+    """The 2^g sign patterns of g groups, one per row."""
+    return np.where((np.arange(2**g)[:, None] >> np.arange(g)) & 1, -1.0, 1.0)
+
+
+EXACT_GROUPS = 16  # up to this many groups the sign-flip test enumerates all 2^G patterns
+
+
+def sign_flip_p(values, groups=None, seed: int = 0, n: int = 20000, exact_max: int = EXACT_GROUPS) -> float:
+    """Two-sided p-value of mean(values) == 0 by a sign-flip permutation test over the groups: under
+    the null a group's mean is as likely negative as positive, so the statistic |sum of the values|
+    is compared with the same sum with each whole group's sign flipped. Exact (all 2^G patterns) up to
+    ``exact_max`` groups, so never below 1 / 2^(G - 1) (4 groups of one sign: 0.125); beyond, ``n``
+    patterns drawn with ``seed`` and p = (1 + as extreme) / (1 + n). NaN without a finite value."""
+    m, c = group_means(values, groups)
+    if not len(m):
+        return math.nan
+    w = m * c  # each group's sum: the statistic is the pooled sum, its sign flipped per group
+    obs = abs(float(w.sum()))
+    tol = 1e-9 * float(np.abs(w).sum())  # ties (the identity's own mirror image) count as extreme
+    if len(w) <= exact_max:
+        return float(np.mean(np.abs(_all_signs(len(w)) @ w) >= obs - tol))
+    rng, hits = np.random.default_rng(seed), 0
+    for start in range(0, n, 4096):
+        signs = rng.choice((-1.0, 1.0), size=(min(4096, n - start), len(w)))
+        hits += int(np.sum(np.abs(signs @ w) >= obs - tol))
+    return (1 + hits) / (1 + n)
+
+
 def holm(p: Sequence[float]) -> list[float]:
     """Holm's step-down adjustment of the p-values ``p`` (family-wise error rate)."""
     order = np.argsort(p)
@@ -281,7 +354,7 @@ def summarise(results: dict[tuple[str, str], dict], rows: Sequence[Row], case_li
     labels = [r.label for r in rows]
     by_row = {r.label: r for r in rows}
     keys = [c.key for c in case_list]
-    groups = [f"{c.reference}/{c.scenario.name}" for c in case_list]  # a group's seeds resampled together
+    groups = [f"{c.reference}/{c.scenario.name}" for c in case_list]  # a group's seeds are not independent
 
     def rmse(case: str, label: str) -> float:
         s = results.get((case, label))
@@ -326,9 +399,11 @@ def summarise(results: dict[tuple[str, str], dict], rows: Sequence[Row], case_li
             "cases": int(np.isfinite(own).sum()),
             "rmse_mean": _mean(own),
             "ratio_mean": _mean(ratio),
-            "ratio_ci": bootstrap_ci(ratio, groups=groups),
+            "ratio_ci": group_ci(ratio, groups),
+            "ratio_ci_groups": n_groups(ratio, groups),
             "ratio_best_mean": _mean(ratio_best),
-            "ratio_best_ci": bootstrap_ci(ratio_best, groups=groups),
+            "ratio_best_ci": group_ci(ratio_best, groups),
+            "ratio_best_ci_groups": n_groups(ratio_best, groups),
         }
         if pid is not None and label != pid:
             pv = np.array([rmse(k, pid) for k in keys])
@@ -381,7 +456,7 @@ def summarise(results: dict[tuple[str, str], dict], rows: Sequence[Row], case_li
             d, g = d[ok], [x for x, o in zip(groups, ok) if o]
             if not len(d):
                 continue
-            lo, hi = bootstrap_ci(d, groups=g)
+            lo, hi = group_ci(d, g)
             pairs.append(
                 {
                     "a": a,
@@ -389,9 +464,10 @@ def summarise(results: dict[tuple[str, str], dict], rows: Sequence[Row], case_li
                     "cases": len(d),
                     "log_ratio_mean": float(d.mean()),
                     "ci": (lo, hi),
+                    "groups": n_groups(d, g),
                     "ratio": float(np.exp(d.mean())),
                     "a_better_share": float(np.mean(d < 0)),
-                    "p": bootstrap_p(d, groups=g),
+                    "p": sign_flip_p(d, g),
                 }
             )
     for pair, p_adj in zip(pairs, holm([q["p"] for q in pairs])):

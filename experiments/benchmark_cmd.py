@@ -4,7 +4,8 @@ Every run is one ``auv track`` closed loop (a row on a case); runs go through th
 ``auv compare`` and ``auv replay`` (a process pool, inline with ``--workers 0``, or Dask with
 ``--scheduler``), each finished run is written atomically to DIR/<split>/<case>/<row>/summary.json and
 reused on the next call. Writes DIR/cases.csv (one line per run), DIR/summary.csv, DIR/summary.md and
-DIR/summary.json (per row: the mean ratio to the case's oracle with its 95% bootstrap interval, the
+DIR/summary.json (per row: the mean ratio to the case's oracle with its 95% interval over the
+(reference, scenario) groups and their number, the
 share of cases beating PID and beating the nominal-model row, the median solve time; the paired
 differences between rows of one planner; the sanity checks), DIR/ratio.png and DIR/config.toml.
 """
@@ -394,8 +395,10 @@ SUMMARY_KEYS = (
     "rmse_mean",
     "ratio_mean",
     "ratio_ci",
+    "ratio_ci_groups",
     "ratio_best_mean",
     "ratio_best_ci",
+    "ratio_best_ci_groups",
     "beats_pid",
     "below_pid_mean",
     "pid_ratio_mean",
@@ -414,9 +417,17 @@ def _f(v, digits: int = 3) -> str:
     return f"{v:.{digits}f}"
 
 
+def _interval(lo, hi, groups, fmt=lambda x: f"{x:.2f}") -> str:
+    """``[lo, hi] G=groups``: an interval with the number of groups it is over (``[—]`` with fewer than two)."""
+    inside = f"{fmt(lo)}, {fmt(hi)}" if math.isfinite(lo) and math.isfinite(hi) else "—"
+    return f"[{inside}]" + ("" if groups is None else f" G={groups}")
+
+
 def _ci(r: dict, key: str) -> str:
     m, (lo, hi) = r.get(f"{key}_mean"), r.get(f"{key}_ci", (math.nan, math.nan))
-    return "—" if m is None or not math.isfinite(m) else f"{m:.2f} [{lo:.2f}, {hi:.2f}]"
+    if m is None or not math.isfinite(m):
+        return "—"
+    return f"{m:.2f} " + _interval(lo, hi, r.get(f"{key}_ci_groups"))
 
 
 def _pct(v) -> str:
@@ -427,8 +438,8 @@ def summary_table(summary: dict) -> tuple[list[str], list[list[str]]]:
     head = [
         "row",
         "RMSE (mean)",
-        "÷ own oracle [95% CI]",
-        "÷ best oracle [95% CI]",
+        "÷ own oracle [95% CI] G",
+        "÷ best oracle [95% CI] G",
         "beats PID",
         "÷ PID (per case)",
         "beats best practitioner",
@@ -465,7 +476,8 @@ def render_md(summary: dict, head, body, cfg, n_cases: int) -> str:
         "",
         f"RMSE total after the first {cfg.warmup:g} s of {cfg.duration:g} s runs (u, v, r pooled). Ratios: mean over "
         "cases of the row's RMSE over the case's oracle of the same planner (own) or the best oracle row of the "
-        "case; 95% cluster bootstrap intervals, the (reference, scenario) groups resampled with their seeds. "
+        "case; 95% intervals over the G (reference, scenario) groups (Student's t with G - 1 degrees of freedom "
+        "over the groups' means: a group's seeds are not independent cases). "
         "'beats': share of cases with a lower RMSE; '÷ PID': the mean over cases of the row's RMSE over PID's; "
         "'best practitioner': per case the best of the rows with no learned controller (nominal models and PID, "
         "on either estimator).",
@@ -513,7 +525,8 @@ def render_md(summary: dict, head, body, cfg, n_cases: int) -> str:
         out += [
             "",
             "Paired differences between rows of one planner (per case, log RMSE of the first minus the second; "
-            "cluster bootstrap over the groups; p Holm-adjusted over the table's pairs, significant below 0.05):",
+            "t interval over the G groups' means; p of an exact sign-flip test over the groups, at least "
+            "1 / 2^(G - 1), Holm-adjusted over the table's pairs, significant below 0.05):",
             "",
         ]
         body2 = [
@@ -521,7 +534,7 @@ def render_md(summary: dict, head, body, cfg, n_cases: int) -> str:
                 p["a"],
                 p["b"],
                 f"{p['ratio']:.3f}",
-                f"[{math.exp(p['ci'][0]):.3f}, {math.exp(p['ci'][1]):.3f}]",
+                _interval(math.exp(p["ci"][0]), math.exp(p["ci"][1]), p.get("groups"), lambda x: f"{x:.3f}"),
                 _pct(p["a_better_share"]),
                 f"{p['p_holm']:.3g}",
                 "yes" if p["significant"] else "no",
@@ -530,7 +543,7 @@ def render_md(summary: dict, head, body, cfg, n_cases: int) -> str:
         ]
         out.append(
             render_table(
-                ["row a", "row b", "RMSE a / b (geometric mean)", "95% CI", "a better on", "p (Holm)", "significant"],
+                ["row a", "row b", "RMSE a / b (geometric mean)", "95% CI G", "a better on", "p (Holm)", "significant"],
                 body2,
                 markdown=True,
             )

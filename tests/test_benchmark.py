@@ -174,6 +174,8 @@ def test_benchmark_quick_writes_its_files_and_resumes(tmp_path, capsys, dagon_cs
     assert by["oracle-linear"]["ratio_mean"] == pytest.approx(1.0)
     lo, hi = by["linear / fifo"]["ratio_ci"]
     assert lo <= by["linear / fifo"]["ratio_mean"] <= hi
+    assert by["linear / fifo"]["ratio_ci_groups"] == 4  # two references x two scenarios, one seed each
+    assert "] G=4 |" in (out / "summary.md").read_text()
     assert 0 <= by["linear / fifo"]["beats_pid"] <= 1
     assert by["linear / fifo"]["ratio_mean"] < 1.6  # the physics-informed default near its oracle (1.18 here)
     assert not s["sanity"]["oracle_beaten"]  # the oracle is at least as good as its nominal and learned rows
@@ -226,6 +228,50 @@ def test_cluster_bootstrap_resamples_groups_and_holm_adjusts():
     adj = bm.holm(p)
     assert adj == pytest.approx([0.04, 0.09, 0.09, 0.5])  # 4 x 0.01, 3 x 0.03, max(2 x 0.04, 0.09), 0.5
     assert all(a >= q for a, q in zip(adj, p))
+
+
+def test_the_summary_tests_over_groups_and_prints_their_number():
+    """Four (reference, scenario) groups of three seeds, one strategy better on every case: the pair's p is
+    the sign-flip test's exact 2 / 2^4 (not significant, whatever the seeds say), the intervals are the t
+    intervals over the four groups' means, and the tables print G=4 beside each interval."""
+    from types import SimpleNamespace
+
+    from experiments.benchmark_cmd import _ci, render_md, summary_table
+
+    cases = [bm.Case("test", f"ref{i}", bm.Scenario("nominal"), s) for i in range(4) for s in (10, 11, 12)]
+    rows = [
+        bm.Row("oracle-linear", "oracle-linear"),
+        bm.Row("linear / fifo", "linear"),
+        bm.Row("linear / riro", "linear"),
+    ]
+    rng = np.random.default_rng(5)
+    results = {}
+    for c in cases:
+        level = 1.1 + 0.1 * int(c.reference[-1])  # a group's level, shared by its seeds
+        a = level + rng.normal(0.0, 0.01)
+        for label, v in (("oracle-linear", 1.0), ("linear / fifo", a), ("linear / riro", 1.05 * a)):
+            results[(c.key, label)] = {"rmse_total": 0.01 * v}
+    s = bm.summarise(results, rows, cases)
+    (pair,) = s["pairs"]
+    assert pair["a_better_share"] == 1.0 and pair["groups"] == 4
+    assert pair["p"] == pytest.approx(0.125) and not pair["significant"]  # the old bootstrap said 0.00025
+    fifo = next(r for r in s["rows"] if r["row"] == "linear / fifo")
+    assert fifo["ratio_ci_groups"] == fifo["ratio_best_ci_groups"] == 4
+    gm = np.array(
+        [
+            np.mean([results[(c.key, "linear / fifo")]["rmse_total"] / 0.01 for c in cases[3 * i : 3 * i + 3]])
+            for i in range(4)
+        ]
+    )
+    half = 3.182446 * gm.std(ddof=1) / 2  # t(0.975, 3) * sd / sqrt(4)
+    assert fifo["ratio_ci"] == pytest.approx((gm.mean() - half, gm.mean() + half), rel=1e-5)
+    head, body = summary_table(s)
+    md = render_md({**s, "split": "test"}, head, body, SimpleNamespace(warmup=20.0, duration=100.0), len(cases))
+    line = next(x for x in md.splitlines() if x.startswith("| linear / fifo |"))
+    assert line.count(" G=4") == 2  # both ratio intervals
+    assert "[0.952, 0.952] G=4" in md  # the pair's interval: riro is 5% above fifo on every case
+    one = {"ratio_mean": 1.2, "ratio_ci": bm.group_ci([1.1, 1.3], ["a", "a"]), "ratio_ci_groups": 1}
+    assert _ci(one, "ratio") == "1.20 [—] G=1"  # one group: no interval
 
 
 def test_practitioner_rows_and_repeats_in_the_summary():
