@@ -195,7 +195,8 @@ def load_dagon(path: str | os.PathLike | None = None, n_thrusters: int | None = 
     n = header_thrusters(path)
     if n_thrusters is not None and n != n_thrusters:
         p = resolve_path(path)
-        raise DataError(f"{p}: the header has {n} thruster columns (th1..th{n}), the vehicle {n_thrusters}")
+        which = " (the default vehicle, Dagon, unless --vehicle named another)" if n_thrusters == 3 else ""
+        raise DataError(f"{p}: the header has {n} thruster columns (th1..th{n}), the vehicle {n_thrusters}{which}")
     cols = load_csv(path, columns(max(n, 1)))
     X = np.stack([cols[c] for c in STATES + thruster_columns(max(n, 1))], axis=1)
     Y = np.stack([cols[c] for c in TARGETS], axis=1)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from dynamics import ingest
-from dynamics.data import load_csv, load_dagon
+from dynamics.data import load_csv, load_dagon, read_metadata, thruster_kind, time_origin
 from dynamics.metrics import r2_per_output
 from dynamics.plant import calibration as cal
 from dynamics.plant import scenarios
@@ -110,15 +110,20 @@ def records(truth: Truth, seed: int = 0, pwm: bool = False, dropout: tuple[float
 
 
 DVL_TYPES = {"dvl": "geometry_msgs/msg/TwistStamped", "dvl_cov": "geometry_msgs/msg/TwistWithCovarianceStamped"}
-TYPES = {"imu": "sensor_msgs/msg/Imu", "thr": "std_msgs/msg/Float64MultiArray", "odom": "nav_msgs/msg/Odometry"}
+TYPES = {
+    "imu": "sensor_msgs/msg/Imu",
+    "thr": "std_msgs/msg/Float64MultiArray",
+    "odom": "nav_msgs/msg/Odometry",
+    "tf": "tf2_msgs/msg/TFMessage",
+}
 
 
 def build(ts, kind: str, stamp: float | None, values, seq: int):
     T = ts.types
 
-    def header():
+    def header(frame="dvl_link"):
         ns = int(round(stamp * 1e9))
-        kw = {"stamp": T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9), "frame_id": "dvl"}
+        kw = {"stamp": T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9), "frame_id": frame}
         if "seq" in T["std_msgs/msg/Header"].__dataclass_fields__:  # ROS 1
             kw["seq"] = seq
         return T["std_msgs/msg/Header"](**kw)
@@ -148,7 +153,7 @@ def build(ts, kind: str, stamp: float | None, values, seq: int):
     if kind == "imu":
         z = np.zeros(9)
         return T[TYPES["imu"]](
-            header=header(),
+            header=header("base_link"),
             orientation=quat,
             orientation_covariance=z,
             angular_velocity=vec(0.0, 0.0, values[0]),
@@ -158,6 +163,20 @@ def build(ts, kind: str, stamp: float | None, values, seq: int):
         )
     if kind == "f64":
         return T["std_msgs/msg/Float64"](data=float(values[0]))
+    if kind == "tf":  # values: (parent, child, translation, quaternion x y z w) of each static transform
+        return T[TYPES["tf"]](
+            transforms=[
+                T["geometry_msgs/msg/TransformStamped"](
+                    header=header(parent),
+                    child_frame_id=child,
+                    transform=T["geometry_msgs/msg/Transform"](
+                        translation=vec(*xyz),
+                        rotation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
+                    ),
+                )
+                for parent, child, xyz, q in values
+            ]
+        )
     layout = T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
     return T[TYPES["thr"]](layout=layout, data=np.asarray(values, dtype=np.float64))
 
@@ -196,7 +215,7 @@ def bag_map(tmp: Path, dvl_field: str = "twist.linear", n: int = 3, pwm: bool = 
         "u": f'topic = "/dvl/twist"\nfield = "{dvl_field}.x"',
         "v": f'topic = "/dvl/twist"\nfield = "{dvl_field}.y"\nscale = -1.0',
         "r": 'topic = "/imu/data"\nfield = "angular_velocity.z"\ntype = "sensor_msgs/Imu"\nscale = -1.0',
-        "mount": f"yaw_deg = 45.0\nlever = [{LEVER[0]}, {LEVER[1]}]",
+        "mount": f'convention = "body"\nyaw_deg = 45.0\nlever = [{LEVER[0]}, {LEVER[1]}]',
     }
     for j in range(n):
         conv = "pwm = { neutral = 1500, range = 400 }" if pwm else "scale = 1.0"
@@ -236,7 +255,9 @@ def test_each_bag_format_ingests_to_the_simulated_truth(fmt, dvl_kind, field, da
     assert "time: header" in printed and "time: receive" in printed  # DVL and IMU stamped, thrusters not
     data = load_dagon(out, n_thrusters=3)  # the project's loader reads the ingested log
     cols = load_csv(out, ("t", "segment"))
-    t = cols["t"]
+    t = cols["t"] + time_origin(out)  # the recording's clock
+    assert cols["t"][0] == 0.0 and abs(time_origin(out) - (T0 + 0.52)) < 0.03  # the first row: the DVL's
+    assert thruster_kind(out) == "commands"  # a bag's default
     assert np.all(cols["segment"] == 0)
     np.testing.assert_allclose(np.diff(t), dagon().dt, rtol=1e-6)  # the vehicle's period
     err = data.X[:, :3] - truth.at(t, "nu")
@@ -286,7 +307,7 @@ def test_odometry_and_float64_topics_ingest(tmp_path, dagon_run):
     out = tmp_path / "log.csv"
     assert main(["ingest", str(bag), "--map", str(m), "--out", str(out)]) == 0
     data = load_dagon(out)
-    t = load_csv(out, ("t",))["t"]
+    t = load_csv(out, ("t",))["t"] + time_origin(out)
     assert np.sqrt(np.mean((data.X[:, 0] - truth.at(t, "nu")[:, 0]) ** 2)) < DVL_STD
     np.testing.assert_array_equal(data.X[:, 3:], zoh(short, "/thrusters/pwm", t))
 
@@ -299,7 +320,7 @@ def test_receive_time_option_uses_the_bags_times(tmp_path, dagon_run):
     log = ingest.ingest(bag, bag_map(tmp_path), dagon(), time="receive")
     assert {s.time_source for s in log.streams.values()} == {"receive"}
     # the DVL's messages arrive 5-15 ms after their stamps: the rows see them that much later
-    t = log.columns["t"]
+    t = log.columns["t"] + log.t0
     late = log.columns["u"] - truth.at(t - 0.01, "nu")[:, 0]
     assert np.sqrt(np.mean(late**2)) < DVL_STD
 
@@ -312,6 +333,7 @@ def test_a_dvl_dropout_splits_the_log_into_two_segments(tmp_path, capsys):
     assert main(["ingest", str(bag), "--map", str(bag_map(tmp_path)), "--out", str(out)]) == 0
     assert "gap in u (topic '/dvl/twist'): silent" in capsys.readouterr().out
     cols = load_csv(out, ("t", "segment"))
+    cols["t"] = cols["t"] + time_origin(out)
     t, seg = cols["t"] - T0, cols["segment"]
     assert set(seg) == {0, 1} and np.all(np.diff(seg) >= 0)
     dvl = np.array([m[2] for m in recs if m[0] == "/dvl/twist"]) - T0
@@ -334,6 +356,234 @@ def test_short_segments_are_dropped_and_reported_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("dropped 1 segment shorter than the 11-row window"), err
     assert set(load_csv(out, ("segment",))["segment"]) == {0, 1}
+
+
+# -- the DVL's mount: from /tf_static, its convention, the plausibility checks ---------------------------
+def quat_yaw(deg: float) -> tuple[float, float, float, float]:
+    return (0.0, 0.0, math.sin(math.radians(deg) / 2), math.cos(math.radians(deg) / 2))
+
+
+# REP 103 (y left, yaw counter-clockwise): the simulated mount (45 deg to starboard, 0.05 m to port) through
+# an intermediate frame, as a URDF's static transforms give it
+TF_CHAIN = [
+    ("base_link", "sensor_plate", (0.05, 0.02, -0.10), quat_yaw(0.0)),
+    ("sensor_plate", "dvl_link", (0.10, 0.03, 0.0), quat_yaw(-45.0)),
+]
+
+
+def with_tf(recs, transforms=TF_CHAIN):
+    """The records with one /tf_static message first (latched, as tf2's static broadcaster does)."""
+    first = recs[0][3] - 0.01
+    return [("/tf_static", "tf", first, first, transforms), *recs]
+
+
+def mount_map(tmp: Path, mount: str | None, **edits) -> Path:
+    return bag_map(tmp, "twist.twist.linear", mount=mount, **edits)
+
+
+@pytest.fixture(scope="module")
+def tf_bag(tmp_path_factory, dagon_run):
+    """The Dagon run's bag (MCAP), the DVL as TwistWithCovarianceStamped in dvl_link, with /tf_static."""
+    _, recs = dagon_run
+    return write_bag(tmp_path_factory.mktemp("tf") / "run", "mcap", with_tf(recs), "dvl_cov")
+
+
+def body_rmse(log: ingest.Ingested, truth: Truth) -> np.ndarray:
+    t = log.columns["t"] + log.t0
+    nu = truth.at(t, "nu")
+    return np.sqrt(np.mean((np.stack([log.columns["u"], log.columns["v"]], 1) - nu[:, :2]) ** 2, axis=0))
+
+
+@pytest.mark.parametrize(
+    "mount", ['frame = "dvl_link"', "from_tf = true", 'frame = "dvl_link"\nbase_frame = "base_link"']
+)
+def test_the_mount_is_read_from_tf_static(mount, tf_bag, dagon_run, tmp_path, capsys):
+    truth, _ = dagon_run
+    out = tmp_path / "log.csv"
+    assert main(["ingest", str(tf_bag), "--map", str(mount_map(tmp_path, mount)), "--out", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert cap.err == ""  # no plausibility warning
+    assert (
+        "mount (/tf_static base_link -> sensor_plate -> dvl_link): yaw +45.0 deg body (to starboard) = -45.0 deg "
+        "REP 103 (counter-clockwise); lever body [0.150, -0.050] m = REP 103 [0.150, 0.050] m, roll +0.0 deg, "
+        "pitch +0.0 deg"
+    ) in cap.out
+    log = ingest.ingest(tf_bag, mount_map(tmp_path, mount), dagon())
+    assert np.all(body_rmse(log, truth) < DVL_STD), body_rmse(log, truth)
+
+
+def test_the_rep103_numbers_typed_as_body_are_warned_and_rep103_is_not(tf_bag, dagon_run, tmp_path, capsys):
+    """The transform's numbers (yaw -45, lever y +0.05) typed as the vehicle's axes: 0.3 m/s off, and a
+    warning naming the fix; the same numbers with convention = "rep103": right, and no warning."""
+    truth, _ = dagon_run
+    numbers = "yaw_deg = -45.0\nlever = [0.15, 0.05]"
+    wrong = mount_map(tmp_path, f'convention = "body"\n{numbers}')
+    out = tmp_path / "log.csv"
+    assert main(["ingest", str(tf_bag), "--map", str(wrong), "--out", str(out)]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("warning: the mount's yaw looks mirrored"), err
+    assert 'try convention = "rep103"' in err[0]
+    assert np.all(body_rmse(ingest.ingest(tf_bag, wrong, dagon()), truth) > 0.05)
+    right = mount_map(tmp_path, f'convention = "rep103"\n{numbers}')
+    assert main(["ingest", str(tf_bag), "--map", str(right), "--out", str(out)]) == 0
+    assert capsys.readouterr().err == ""
+    log = ingest.ingest(tf_bag, right, dagon())
+    assert log.warnings == [] and np.all(body_rmse(log, truth) < DVL_STD)
+    # and the body convention's own numbers are the same mount
+    same = ingest.ingest(
+        tf_bag, mount_map(tmp_path, 'convention = "body"\nyaw_deg = 45.0\nlever = [0.15, -0.05]'), dagon()
+    )
+    np.testing.assert_allclose(same.columns["u"], log.columns["u"], atol=1e-12)
+
+
+def test_a_mirrored_yaw_alone_is_warned(tf_bag, tmp_path):
+    log = ingest.ingest(
+        tf_bag, mount_map(tmp_path, 'convention = "body"\nyaw_deg = -45.0\nlever = [0.15, -0.05]'), dagon()
+    )
+    assert len(log.warnings) == 1 and "yaw looks mirrored" in log.warnings[0], log.warnings
+
+
+def test_a_yawed_dvl_with_no_mount_is_warned(tf_bag, tmp_path):
+    log = ingest.ingest(tf_bag, mount_map(tmp_path, None), dagon())
+    assert len(log.warnings) == 1 and "the velocities look rotated: with no [mount]" in log.warnings[0], log.warnings
+
+
+def test_tf_chain_composes_rotated_transforms():
+    a = math.radians(-20.0)
+    Ra = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+    t2 = Ra.T @ np.array([0.05, 0.05, 0.0])  # in the child's axes, so that the DVL sits at (0.15, 0.05)
+    tree = {}
+    for parent, child, xyz, q in [
+        ("base_link", "mast", (0.10, 0.0, 0.0), quat_yaw(-20.0)),
+        ("mast", "dvl_link", tuple(t2), quat_yaw(-25.0)),
+    ]:
+        Q = type("Q", (), dict(zip("xyzw", q)))
+        tree[child] = (parent, ingest._quat_matrix(Q), np.array(xyz))
+    R, p, chain = ingest.tf_chain(tree, "base_link", "dvl_link")
+    m = ingest.mount_from_tf(R, p, chain)
+    assert chain == ["base_link", "mast", "dvl_link"]
+    assert math.degrees(m.yaw) == pytest.approx(45.0) and m.lever == pytest.approx((0.15, -0.05))
+
+
+@pytest.mark.parametrize(
+    "mount, recs_tf, message",
+    [
+        ("yaw_deg = 45.0\nlever = [0.15, -0.05]", None, "[mount].convention: missing: say which axes"),
+        ('convention = "flu"\nyaw_deg = 45.0', None, "[mount].convention: expected one of body, rep103, got 'flu'"),
+        ('frame = "dvl_link"\nyaw_deg = 45.0', None, "[mount]: frame and yaw_deg: choose one"),
+        ('frame = "sonar_link"', None, "/tf_static has no transform from 'base_link' to 'sonar_link' (its frames:"),
+        ('frame = "dvl_link"\nbase_frame = "odom"', None, "/tf_static has no transform from 'odom' to 'dvl_link'"),
+        (
+            'frame = "dvl_link"',
+            [
+                (
+                    "base_link",
+                    "dvl_link",
+                    (0.15, 0.05, 0.0),
+                    (math.sin(math.radians(10)), 0.0, 0.0, math.cos(math.radians(10))),
+                )
+            ],
+            "dvl_link is rolled +20.0 deg and pitched +0.0 deg (20.0 deg off level, over 5)",
+        ),
+        ('frame = "dvl_link"', [], "has no /tf_static (give yaw_deg, lever and convention instead)"),
+    ],
+)
+def test_bad_mounts_are_refused_in_one_line(mount, recs_tf, message, small_bag, tmp_path, capsys):
+    _, recs = small_bag
+    recs = with_tf(recs) if recs_tf is None else (with_tf(recs, recs_tf) if recs_tf else recs)
+    bag = write_bag(tmp_path / "b", "mcap", recs)
+    err = refused(["ingest", str(bag), "--map", str(bag_map(tmp_path, mount=mount))], tmp_path, capsys)
+    assert message in err, err
+
+
+def test_a_mount_with_no_yaw_nor_lateral_lever_needs_no_convention(small_bag, tmp_path):
+    bag, _ = small_bag
+    log = ingest.ingest(bag, bag_map(tmp_path, mount="lever = [0.15, 0.0]"), dagon())
+    assert log.mount is not None and log.mount.lever == (0.15, 0.0)
+
+
+# -- the preamble, --list, the other one-line errors -------------------------------------------------------
+def test_the_log_says_what_its_thrusters_hold_and_its_time_origin(small_bag, tmp_path):
+    bag, recs = small_bag
+    out = tmp_path / "log.csv"
+    assert main(["ingest", str(bag), "--map", str(bag_map(tmp_path, pwm=True)), "--out", str(out)]) == 0
+    meta = read_metadata(out)
+    assert meta["thrusters"] == "commands"  # a PWM map is commands
+    first_dvl = min(m[2] for m in recs if m[0] == "/dvl/twist")
+    assert abs(time_origin(out) - first_dvl) < 0.26 and load_csv(out, ("t",))["t"][0] == 0
+    m = bag_map(tmp_path, thrusters='recorded = "speeds"')
+    assert main(["ingest", str(bag), "--map", str(m), "--out", str(out)]) == 0
+    assert thruster_kind(out) == "speeds"
+    assert ingest.ingest(bag, m, dagon()).metadata == {"thrusters": "speeds", "t0": repr(time_origin(out))}
+
+
+@pytest.mark.parametrize(
+    "edits, message",
+    [
+        ({"thrusters": 'recorded = "rpm"'}, "[thrusters].recorded: expected one of commands, speeds, got 'rpm'"),
+        ({"thrusters": 'kind = "speeds"'}, "[thrusters].kind: unknown key (known: recorded)"),
+        # a topic typo on u alone names the topic, not the mount
+        ({"u": 'topic = "/dvl/twst"\nfield = "twist.linear.x"'}, "[u].topic: '/dvl/twst' is not in"),
+    ],
+)
+def test_more_bad_maps_are_refused_in_one_line(edits, message, small_bag, tmp_path, capsys):
+    bag, _ = small_bag
+    err = refused(["ingest", str(bag), "--map", str(bag_map(tmp_path, **edits))], tmp_path, capsys)
+    assert message in err, err
+
+
+def test_speeds_with_a_pwm_map_is_refused(small_bag, tmp_path, capsys):
+    bag, _ = small_bag
+    m = bag_map(tmp_path, pwm=True, thrusters='recorded = "speeds"')
+    err = refused(["ingest", str(bag), "--map", str(m)], tmp_path, capsys)
+    assert '[thrusters].recorded: "speeds", but [th1] maps a PWM or normalised command' in err
+
+
+def test_list_prints_the_topics_types_counts_and_rates(tf_bag, capsys):
+    assert main(["ingest", "--list", str(tf_bag)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    rows = {ln.split()[0]: ln.split() for ln in lines[1:-1]}
+    assert lines[0].split() == ["topic", "type", "messages", "rate"]
+    assert rows["/dvl/twist"][1] == "geometry_msgs/msg/TwistWithCovarianceStamped"
+    assert rows["/imu/data"][1] == "sensor_msgs/msg/Imu" and rows["/tf_static"][2] == "1"
+    assert float(rows["/dvl/twist"][3]) == pytest.approx(5.0, rel=0.01)
+    assert float(rows["/imu/data"][3]) == pytest.approx(50.0, rel=0.01)
+    assert float(rows["/thrusters/pwm"][3]) == pytest.approx(20.0, rel=0.01)
+    assert lines[-1].startswith(f"{tf_bag}: 4 topics")
+
+
+def test_a_thruster_count_error_names_the_default_vehicle(tmp_path, capsys):
+    log = tmp_path / "rows.csv"
+    from dynamics.io import atomic_write_csv
+
+    atomic_write_csv(
+        log, {c: np.zeros(20) for c in ("t", "u", "v", "r", "th1", "th2", "th3", "th4", "udot", "vdot", "rdot")}
+    )
+    assert main(["calibrate", "--data", str(log), "--out", str(tmp_path / "fit.toml")]) == 2
+    assert "the vehicle 3 (the default vehicle, Dagon, unless --vehicle named another)" in capsys.readouterr().err
+
+
+def test_corrupt_and_truncated_bags_say_so_with_the_repair_tool(small_bag, tmp_path, capsys):
+    bag, recs = small_bag
+    data = next(bag.glob("*.mcap")).read_bytes()
+    corrupt = tmp_path / "corrupt.mcap"
+    corrupt.write_bytes(data[:16] + b"\xff" + data[17:])  # the header record's length: 2^63 and more
+    err = refused(["ingest", str(corrupt), "--map", str(bag_map(tmp_path))], tmp_path, capsys)
+    assert f"{corrupt}: cannot read the bag: it is corrupt" in err and "mcap recover corrupt.mcap" in err, err
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    err = refused(["ingest", str(cut), "--map", str(bag_map(tmp_path))], tmp_path, capsys)
+    assert f"{cut}: cannot read the bag: " in err and "`mcap recover cut.mcap -o recovered.mcap`" in err, err
+    folder = tmp_path / "nometa"
+    folder.mkdir()
+    (folder / "nometa.db3").write_bytes(b"")
+    err = refused(["ingest", str(folder), "--map", str(bag_map(tmp_path))], tmp_path, capsys)
+    assert f"`ros2 bag reindex {folder}`" in err, err
+    ros1 = write_bag(tmp_path / "run.bag", "ros1", recs[:200])
+    short = tmp_path / "short.bag"
+    short.write_bytes(ros1.read_bytes()[: ros1.stat().st_size // 2])
+    err = refused(["ingest", str(short), "--map", str(bag_map(tmp_path))], tmp_path, capsys)
+    assert f"`rosbag reindex {short}`" in err, err
 
 
 # -- the real Dagon log as a CSV: the differentiator against the recorded accelerations -------------------
@@ -391,8 +641,11 @@ def refused(argv, tmp_path, capsys) -> str:
             "data[7]: data of std_msgs/msg/Float64MultiArray has 3 elements",
         ),
         ({"th2": 'topic = "/thrusters/pwm"\nfield = "data"'}, "is an array of 3; name one element (data[0])"),
-        ({"th3": None}, "[th3]: missing (a thruster of the vehicle; the vehicle has 3 thrusters)"),
-        ({"th4": 'topic = "/thrusters/pwm"\nfield = "data[3]"'}, "[th4]: the vehicle has 3 thrusters"),
+        ({"th3": None}, "[th3]: missing (a thruster: the default vehicle, Dagon (--vehicle names another), has 3"),
+        (
+            {"th4": 'topic = "/thrusters/pwm"\nfield = "data[3]"'},
+            "[th4]: the default vehicle, Dagon (--vehicle names another), has 3 thrusters (th1..th3)",
+        ),
         ({"u": 'topic = "/dvl/twist"\nfield = "twist..x"'}, "[u].field: 'twist..x' is not a field path"),
         ({"th1": 'topic = "/thrusters/pwm"\nfield = "data[0]"\npwm = { neutral = 1500 }'}, "[th1].pwm: expected"),
         ({"u": 'topic = "/dvl/twist"\nfield = "twist.linear.x"\nscael = 2.0'}, "[u].scael: unknown key"),
@@ -470,7 +723,8 @@ def test_a_csv_with_other_column_names_and_a_time_column(tmp_path):
         '[th1]\ncolumn = "m1"\n[th2]\ncolumn = "m2"\n[th3]\ncolumn = "m3"\n'
     )
     got = ingest.ingest(log, m, dagon())
-    tt = got.columns["t"] + T0
+    assert got.t0 is not None and got.recorded == "speeds"  # a CSV's default
+    tt = got.columns["t"] + got.t0 + T0
     np.testing.assert_allclose(got.columns["r"], truth.at(tt, "nu")[:, 2], atol=1e-3)
     np.testing.assert_allclose(got.columns["u"], truth.at(tt, "nu")[:, 0], atol=1e-3)
 
@@ -535,7 +789,7 @@ def test_four_thruster_bag_ingests_and_calibrates(tmp_path):
     log = tmp_path / "rov.csv"
     assert main(["ingest", str(bag), "--map", str(BLUEROV_MAP), "--vehicle", str(vfile), "--out", str(log)]) == 0
     data = load_dagon(log, n_thrusters=4)
-    t = load_csv(log, ("t",))["t"]
+    t = load_csv(log, ("t",))["t"] + time_origin(log)
     # the PWM commands come back in the vehicle's units (held, so to within 50 ms of the speed's change)
     assert np.abs(data.X[:, 3:] - truth.at(t, "n")).max() < 0.5
     out = tmp_path / "fit.toml"
@@ -588,4 +842,7 @@ def test_calibrate_starts_from_the_vehicle_file_when_asked(tmp_path, capsys):
         [t.k_rev_lin for t in est.thrusters], [t.k_rev_lin for t in vehicle.thrusters], rtol=1e-5
     )
     assert main(["calibrate", "--data", str(log), "--out", str(out)]) == 2  # Dagon's file: 3 thrusters
-    assert "the header has 4 thruster columns (th1..th4), the vehicle 3" in capsys.readouterr().err
+    assert (
+        "the header has 4 thruster columns (th1..th4), the vehicle 3 (the default vehicle, Dagon"
+        in capsys.readouterr().err
+    )
