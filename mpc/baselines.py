@@ -18,7 +18,11 @@ import numpy as np
 from dynamics.plant.equations import Plant
 from dynamics.settings import check_fields, ge, gt, opt
 
-from .base import CONTROLLERS, ControlInfo, ControllerFacts, Limits, Weights
+from .base import CONTROLLERS, ControlInfo, ControllerFacts, Limits, Weights, speed_envelope
+
+# LQR's operating point by default: surge at this share of the vehicle's steady surge envelope (Dagon:
+# 0.149 m/s of 0.596; it was Dagon's 0.15 m/s for every vehicle: 0.2% on its survey RMSE)
+CRUISE_SHARE = 0.25
 
 
 @dataclass(frozen=True)
@@ -102,17 +106,20 @@ def linearise(plant: Plant, nu: np.ndarray, n: np.ndarray, eps: float = 1e-6) ->
 class LQR(ControllerFacts):
     """python-control ``dlqr`` on the plant linearised at ``operating_point`` (u, v, r) and its steady
     command, discretised (zero-order hold) at the control period; u = n_ss(ref) - K (x - ref) with
-    n_ss the plant's steady command for the set point. Q, R from the MPC weights."""
+    n_ss the plant's steady command for the set point. Q, R from the MPC weights. ``operating_point``
+    (default: surge at ``CRUISE_SHARE`` of the vehicle's steady surge envelope, ``limits.speeds``)."""
 
     planner = "lqr"
 
-    def __init__(
-        self, plant: Plant, limits: Limits, weights: Weights = Weights(), operating_point=(0.15, 0.0, 0.0)
-    ) -> None:
+    def __init__(self, plant: Plant, limits: Limits, weights: Weights = Weights(), operating_point=None) -> None:
         import control
 
         self.plant, self.limits = plant, limits
+        if operating_point is None:
+            speeds = speed_envelope(plant) if limits.speeds is None else limits.speeds
+            operating_point = (CRUISE_SHARE * float(speeds[0]), 0.0, 0.0)
         op = np.asarray(operating_point, dtype=float)
+        self.operating_point = op
         n_op = plant.steady_command(op)
         A, B = linearise(plant, op, n_op)
         sys = control.ss(A, B, np.eye(3), np.zeros((3, B.shape[1])))

@@ -21,13 +21,24 @@ from typing import ClassVar
 import numpy as np
 import torch
 
-from dynamics.settings import check_fields, ge, opt, within
+from dynamics.settings import check_fields, each, ge, opt, within
 
 from .base import CONTROLLERS, ControlInfo, ControllerFacts, Horizon, Limits, ModelKind, Weights, error_scale_opt
 from .disturbance import OffsetFree
 from .predictors import jacobians, rollout  # noqa: F401  (jacobians: the learned linearisation)
 
-STATE_BOUND = np.array([0.6, 0.5, 1.2])  # |u|, |v| [m/s], |r| [rad/s]: softened
+# the soft state bound |u|, |v| [m/s], |r| [rad/s] by default: this margin times the vehicle's steady speed
+# envelope (``Limits.speeds``: Dagon 0.596, 0.235, 1.315, so 0.66, 0.26, 1.45; the bound was Dagon's 0.6,
+# 0.5, 1.2 for every vehicle). Beyond it no command holds the vehicle, and no learned model has seen data.
+ENVELOPE_MARGIN = 1.1
+
+
+def _bound(v) -> str | None:
+    if v is None:
+        return None
+    if len(v) != 3:
+        return f"expected three values (u, v, r), got {len(v)}"
+    return each(within(0, 1e3, lo_open=True, why="m/s, m/s, rad/s"))(v)
 
 
 class SolverFailure(RuntimeError):
@@ -55,13 +66,31 @@ class LinearSettings:
     offset_free: float = opt(
         0.05, "gain of the offset-free disturbance estimate (0: off)", check=within(0, 1), cli=False
     )
+    state_bound: tuple[float, float, float] | None = opt(
+        None,
+        "soft bound on |u|, |v| [m/s], |r| [rad/s] along the plan (default: 1.1 times the vehicle's steady speed "
+        "envelope, docs/tracking.md)",
+        metavar="U,V,R",
+        check=_bound,
+    )
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "error_scale", tuple(float(s) for s in self.error_scale))
+        if self.state_bound is not None:
+            object.__setattr__(self, "state_bound", tuple(float(b) for b in self.state_bound))
         check_fields(self)
 
     def weights(self, beta: float = 1.0) -> Weights:
         return Weights.from_scales(self.error_scale, rd=self.rate_weight, beta=beta)
+
+    def bound(self, limits: Limits) -> np.ndarray:
+        """[3] the soft state bound: ``state_bound`` if set, else ``ENVELOPE_MARGIN`` times the vehicle's
+        steady speed envelope ``limits.speeds``; none (inf) where neither is known."""
+        if self.state_bound is not None:
+            return np.asarray(self.state_bound, dtype=float)
+        if limits.speeds is None:
+            return np.full(3, np.inf)
+        return ENVELOPE_MARGIN * np.asarray(limits.speeds, dtype=float)
 
 
 @CONTROLLERS.register("linear")
@@ -90,8 +119,9 @@ class LinearMPC(ControllerFacts):
         self.predictor, self.limits, self.H = predictor, limits, int(s.horizon)
         self.weights, self.iterations = weights, int(s.relinearise)
         self.dt = float(predictor.dt)
-        self.disturbance = OffsetFree(s.offset_free, self.dt)
+        self.disturbance = OffsetFree(s.offset_free, self.dt, limits.accel)
         self.scale = np.maximum(np.abs(limits.n_min), np.abs(limits.n_max))
+        self.state_bound = bound = s.bound(limits)  # |u|, |v|, |r|, softened by the slack
         H = self.H
         nx = self.nx = int(predictor.nx)  # 3: (u, v, r); a plant model adds the N thruster speeds (their lag)
         nu = self.nu = len(limits.n_min)  # the N thruster commands
@@ -138,8 +168,8 @@ class LinearMPC(ControllerFacts):
         self.ubx = np.concatenate([np.full(nx * H, inf), np.tile(limits.n_max, H), np.full(n, inf)])
         lbg, ubg = [], []
         for _ in range(H):
-            lbg += [np.zeros(nx), -limits.rate, np.full(3, -inf), -STATE_BOUND]
-            ubg += [np.zeros(nx), limits.rate, STATE_BOUND, np.full(3, inf)]
+            lbg += [np.zeros(nx), -limits.rate, np.full(3, -inf), -bound]
+            ubg += [np.zeros(nx), limits.rate, bound, np.full(3, inf)]
         self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
         self.reset()
 

@@ -135,7 +135,7 @@ class SamplingMPC(ControllerFacts):
             f[0] = f[1] if self.H > 1 else 1.0
             amp = f ** (-self.noise_beta / 2)
             self._amp = amp / torch.sqrt((amp**2).sum() * 2 / self.H)
-        self.disturbance = OffsetFree(s.offset_free, predictor.dt, torch_state=True)
+        self.disturbance = OffsetFree(s.offset_free, predictor.dt, limits.accel, torch_state=True)
         self.guide = None
         if s.qp_seed:
             from .linear import LinearMPC, LinearSettings
