@@ -173,11 +173,10 @@ class TrackConfig:
                 n_log = header_thrusters(self.data)
             except DataError as exc:
                 raise ConfigError("data", str(exc)) from None
-            if self.prior == "dagon" and n_log != n_thrusters:
+            if n_log != n_thrusters:  # every command checks a log's thrusters against the vehicle's
+                use = "--prior log pretrains on it" if self.prior == "dagon" else "--reference log follows it"
                 raise ConfigError(
-                    "data",
-                    f"{self.data}: the log has {n_log} thruster columns, the vehicle {n_thrusters} (--prior log "
-                    "pretrains on it)",
+                    "data", f"{self.data}: the log has {n_log} thruster columns, the vehicle {n_thrusters} ({use})"
                 )
 
     @property
