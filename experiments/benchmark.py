@@ -37,6 +37,7 @@ from functools import lru_cache
 import numpy as np
 from scipy import stats
 
+from dynamics.plant.family import gen_members
 from dynamics.plant.family import members as family_members
 from mpc.base import CONTROLLERS
 
@@ -110,6 +111,19 @@ SPLITS["wrong-test"] = Split(
     references=("random-smooth", "zigzag"),
     scenarios=tuple(_s(m.name, "nominal", m.name) for m in family_members("test")),
     seeds=(10, 11),
+)
+# the generalisation family (dynamics/plant/family.py): kinds of error the wrong-prior family has none of, split
+# by kind; each member is shipped for Dagon and for the BlueROV2 Heavy under one name, so --vehicle picks the
+# files. Tune on two of the tune split's references, test on two of the test split's, on seeds of their own
+SPLITS["gen-tune"] = Split(
+    references=("survey", "steps"),
+    scenarios=tuple(_s(m.name, "nominal", m.name) for m in gen_members("tune")),
+    seeds=(20, 21),
+)
+SPLITS["gen-test"] = Split(
+    references=("figure-eight", "sprint"),
+    scenarios=tuple(_s(m.name, "nominal", m.name) for m in gen_members("test")),
+    seeds=(30, 31),
 )
 
 

@@ -74,7 +74,9 @@ def _fields() -> list:
             opt(
                 "tune",
                 "which cases: tune (the default: where settings are chosen) or test (held out: only to report); "
-                "wrong-tune and wrong-test: the wrong-prior family's members (dynamics/plant/family.py)",
+                "wrong-tune and wrong-test: the wrong-prior family's members (dynamics/plant/family.py); "
+                "gen-tune and gen-test: the generalisation family's, on the --vehicle's own files (Dagon, "
+                "bluerov2-heavy)",
                 choices=tuple(bm.SPLITS),
             ),
         ),

@@ -64,7 +64,11 @@ def test_the_bluerov2_file_derives_its_arms_from_positions_and_round_trips(tmp_p
     np.testing.assert_array_equal(q.M, p.M)
     assert set(vehicle_names()) >= {"dagon", BLUEROV}
     assert vehicle_file("dagon") == vehicle_file(None)
-    assert variant_names(BLUEROV) == ("heavy", "slow-lag", "weak-thruster")
+    assert tuple(v for v in variant_names(BLUEROV) if not v.startswith("gen-")) == (
+        "heavy",
+        "slow-lag",
+        "weak-thruster",
+    )
     heavy = PlantParams.load("heavy", vehicle=BLUEROV)
     np.testing.assert_allclose(heavy.M, 1.3 * p.M)
     weak = PlantParams.load("weak-thruster", vehicle=BLUEROV)

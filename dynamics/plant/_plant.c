@@ -14,7 +14,7 @@
 #include <stdint.h>
 #include <string.h>
 
-#define AUV_PLANT_VERSION 1
+#define AUV_PLANT_VERSION 2
 #define MAXN 64 /* thrusters at most */
 
 typedef struct {
@@ -24,6 +24,7 @@ typedef struct {
     const double *MinvT;       /* [H][3][3] */
     const double *BT;          /* [N][3] thruster j's force direction and moment arm */
     const double *k;           /* [N][4] the thrust map: forward linear, quadratic; reverse linear, quadratic */
+    const double *dz;          /* [N] the dead band: no thrust for |n| <= dz, the map at sign(n) (|n| - dz) beyond */
     const double *eff;         /* [H][N] thrust efficiency */
     const uint8_t *stuck;      /* [H][N] speed held at zero */
     const double *extra;       /* [H][3] constant force: the bias and any extra force */
@@ -44,7 +45,8 @@ typedef struct {
 
 int auv_plant_version(void) { return AUV_PLANT_VERSION; }
 
-static inline double thrust(const double *k, double n) {
+static inline double thrust(const double *k, double dz, double n) {
+    if (dz > 0.0) n = n > dz ? n - dz : (n < -dz ? n + dz : 0.0);
     const double a = fabs(n);
     return n >= 0.0 ? k[0] * n + k[1] * n * a : k[2] * n + k[3] * n * a;
 }
@@ -101,7 +103,7 @@ int auv_plant_periods(const auv_periods *a) {
                     double step = a->alpha[i] * (target - n[i]);
                     step = fmin(fmax(step, -a->rate[i]), a->rate[i]);
                     n[i] = stuck[i] ? 0.0 : fmin(fmax(n[i] + step, a->lo[i]), a->hi[i]);
-                    const double g = thrust(a->k + 4 * i, n[i]) * e[i];
+                    const double g = thrust(a->k + 4 * i, a->dz[i], n[i]) * e[i];
                     for (int c = 0; c < 3; c++) tau[c] += g * a->BT[3 * i + c];
                 }
                 double T[3];

@@ -90,8 +90,10 @@ class Plant:
             "lift": params.lift,
             "B": params.B,
             "k": k,
+            "dz": params.thruster_array("dead_zone"),  # [N] the dead bands (0: none)
             "bias": params.tau_bias,
         }
+        self._dead = bool(np.any(self._np["dz"] > 0))
         self._torch: dict = {}
         self._mass_cache: dict = {}
         self._scalar_cache: dict = {}
@@ -114,8 +116,11 @@ class Plant:
     # -- forces -----------------------------------------------------------------------------------
     def gains(self, n):
         """g(n) [..., N]: each thruster's thrust (N) at speeds n [..., N], the asymmetric quadratic of its
-        curve (numpy or torch)."""
-        xp, k = _xp(n), self._c(n)["k"]
+        curve, past its dead band where it has one (taken at sign(n) max(|n| - d, 0); numpy or torch)."""
+        xp, c = _xp(n), self._c(n)
+        k = c["k"]
+        if self._dead:
+            n = xp.sign(n) * xp.clip(xp.abs(n) - c["dz"], 0.0, None)
         na = xp.abs(n)
         return xp.where(n >= 0, k[:, 0] * n + k[:, 1] * n * na, k[:, 2] * n + k[:, 3] * n * na)
 
@@ -207,7 +212,7 @@ class Plant:
             Minv = c["Minv"] if cond is None or not np.any(cond.dM) else np.linalg.inv(M)
             N = c["B"].shape[1]
             eff = np.ones(N) if cond is None else np.broadcast_to(cond.efficiency, (N,))
-            Bk = [(tuple(c["B"][:, j] * eff[j]), tuple(c["k"][j])) for j in range(N)]
+            Bk = [(tuple(c["B"][:, j] * eff[j]), (*c["k"][j].tolist(), float(c["dz"][j]))) for j in range(N)]
             bias = c["bias"] + (0.0 if cond is None else cond.tau_extra)
             cache[key] = (
                 M.tolist(),
@@ -240,8 +245,10 @@ class Plant:
         f0 = s1 * v + s2 * r + a2 * r - (dl[0] + dq[0] * abs(u)) * u + bias[0]
         f1 = -s1 * u + s3 * r - a1 * r - (dl[1] + dq[1] * abs(v)) * v + bias[1]
         f2 = -s2 * u - s3 * v - (a2 * u - a1 * v) - (dl[2] + dq[2] * abs(r)) * r + bias[2]
-        for j, ((b0, b1, b2), (kf1, kf2, kr1, kr2)) in enumerate(Bk):
+        for j, ((b0, b1, b2), (kf1, kf2, kr1, kr2, dz)) in enumerate(Bk):
             x = float(n[j])
+            if dz:  # past the dead band
+                x = x - dz if x > dz else (x + dz if x < -dz else 0.0)
             g = (kf1 * x + kf2 * x * abs(x)) if x >= 0 else (kr1 * x + kr2 * x * abs(x))
             f0 += b0 * g
             f1 += b1 * g
@@ -292,8 +299,9 @@ class Plant:
         return conv(M), conv(Minv)
 
     def thrust_inverse(self, g):
-        """Thruster speeds n [..., N] whose maps give per-thruster thrust g [..., N] (no saturation)."""
-        k = self._np["k"]
+        """Thruster speeds n [..., N] whose maps give per-thruster thrust g [..., N] (no saturation; a
+        thrust other than zero lies past the dead band, zero at zero speed)."""
+        k, dz = self._np["k"], self._np["dz"]
         g = np.asarray(g, dtype=float)
 
         def solve(g, lin, quad):  # quad n^2 + lin n = |g|, n >= 0
@@ -307,7 +315,7 @@ class Plant:
 
         pos = solve(g, k[:, 0], k[:, 1])
         neg = solve(g, k[:, 2], k[:, 3])
-        return np.where(g >= 0, pos, -neg)
+        return np.where(g > 0, pos + dz, np.where(g < 0, -(neg + dz), 0.0))
 
     def steady_command(self, nu):
         """Thruster speeds n [..., N] that hold the velocities nu [..., 3] (nu_dot = 0, nominal): the

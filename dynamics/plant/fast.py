@@ -30,7 +30,7 @@ class PeriodArgs(ctypes.Structure):
         ("N", _i64),
         ("substeps", _i64),
         ("h", _f64),
-        *((name, _p) for name in ("W", "MinvT", "BT", "k", "eff", "stuck", "extra", "current")),
+        *((name, _p) for name in ("W", "MinvT", "BT", "k", "dz", "eff", "stuck", "extra", "current")),
         *((name, _p) for name in ("lo", "hi", "alpha", "rate", "nu0", "n0", "psi0")),
         ("shared_start", _i64),
         *((name, _p) for name in ("U", "drift", "nu_out", "n_out", "psi_out")),
@@ -38,7 +38,7 @@ class PeriodArgs(ctypes.Structure):
 
 
 def library() -> ctypes.CDLL:
-    lib = native.library(_SOURCE, "auv_plant_version", 1, ("-ffp-contract=off",))
+    lib = native.library(_SOURCE, "auv_plant_version", 2, ("-ffp-contract=off",))
     lib.auv_plant_periods.argtypes = [ctypes.POINTER(PeriodArgs)]
     return lib
 
@@ -86,14 +86,17 @@ def periods(
     del stuck
     c = plant._np
     h = plant.dt / plant.substeps
-    consts = [_c(x) for x in (c["B"].T, c["k"], plant.n_min, plant.n_max, plant._lag_alpha(h), plant.rate_limit * h)]
+    consts = [
+        _c(x) for x in (c["B"].T, c["k"], c["dz"], plant.n_min, plant.n_max, plant._lag_alpha(h), plant.rate_limit * h)
+    ]
     drift_a = None if drift is None else _c(np.asarray(drift, dtype=float).reshape(3))
     nu_out, n_out, psi_out = np.empty((K, H + 1, 3)), np.empty((K, N)), np.empty(K)
     keep = [U, nu0, n0, psi0, W, Mi, eff, stuck_b, extra, cur, *consts, drift_a, nu_out, n_out, psi_out]
     ptr = lambda a: None if a is None else a.ctypes.data  # noqa: E731
-    bt, k, lo, hi, alpha, rate = consts
+    bt, k, dz, lo, hi, alpha, rate = consts
     args = PeriodArgs(
-        K, H, N, plant.substeps, h, *(ptr(x) for x in (W, Mi, bt, k, eff, stuck_b, extra, cur, lo, hi, alpha, rate)),
+        K, H, N, plant.substeps, h,
+        *(ptr(x) for x in (W, Mi, bt, k, dz, eff, stuck_b, extra, cur, lo, hi, alpha, rate)),
         *(ptr(x) for x in (nu0, n0, psi0)), int(shared), *(ptr(x) for x in (U, drift_a, nu_out, n_out, psi_out)),
     )  # fmt: skip
     rc = lib.auv_plant_periods(ctypes.byref(args))

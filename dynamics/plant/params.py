@@ -41,11 +41,14 @@ class ThrusterParams:
     """One thruster: force along the unit direction (cos alpha, sin alpha) with moment arm ``arm``.
 
     Thrust g(n) = k_fwd_lin n + k_fwd_quad n|n| for n >= 0, k_rev_lin n + k_rev_quad n|n| for n < 0,
-    every coefficient >= 0 so g is monotone increasing. The speed saturates at [n_min, n_max], follows
-    its command with a first-order lag ``tau`` [s] (0: none), and changes at most ``rate_limit``
-    units per second (None: no limit). ``name`` labels it; ``position`` (x forward, y starboard [m],
-    body frame, horizontal plane) is where it sits, when the file gave it: ``arm`` is then derived
-    from it, arm = x sin(alpha) - y cos(alpha) (the yaw moment of a unit force along its direction).
+    every coefficient >= 0 so g is monotone increasing. ``dead_zone`` d >= 0 (0: none, the default) is
+    a band of speeds that give no thrust: the curve is then taken at sign(n) max(|n| - d, 0), so that
+    |n| <= d gives none and the thrust rises from zero beyond it (an ESC's dead band, in command units).
+    The speed saturates at [n_min, n_max], follows its command with a first-order lag ``tau`` [s]
+    (0: none), and changes at most ``rate_limit`` units per second (None: no limit). ``name`` labels
+    it; ``position`` (x forward, y starboard [m], body frame, horizontal plane) is where it sits, when
+    the file gave it: ``arm`` is then derived from it, arm = x sin(alpha) - y cos(alpha) (the yaw
+    moment of a unit force along its direction).
     """
 
     alpha: float
@@ -58,6 +61,7 @@ class ThrusterParams:
     n_max: float
     tau: float = 0.1
     rate_limit: float | None = None
+    dead_zone: float = 0.0
     name: str = ""
     position: tuple[float, float] | None = None
 
@@ -132,6 +136,10 @@ class PlantParams:
                 raise ParamError(f"thrusters[{i}].n_min/n_max: need n_min < 0 < n_max (got {th.n_min}, {th.n_max})")
             if th.rate_limit is not None and not th.rate_limit > 0:
                 raise ParamError(f"thrusters[{i}].rate_limit: must be > 0 (got {th.rate_limit})")
+            if not (math.isfinite(th.dead_zone) and 0 <= th.dead_zone < min(th.n_max, -th.n_min)):
+                raise ParamError(
+                    f"thrusters[{i}].dead_zone: must be >= 0 and below the limits' magnitudes (got {th.dead_zone})"
+                )
             if th.position is not None and abs(arm_from_position(th.alpha, th.position) - th.arm) > 1e-9:
                 raise ParamError(f"thrusters[{i}].arm: {th.arm} disagrees with its position {tuple(th.position)}")
         if not (self.dt > 0 and math.isfinite(self.dt)):
@@ -209,6 +217,8 @@ class PlantParams:
             for f in fields(th):
                 val = getattr(th, f.name)
                 if val is None or f.name == "name" or (f.name == "arm" and th.position is not None):
+                    continue
+                if f.name == "dead_zone" and val == 0.0:  # none: the default, not written
                     continue
                 if f.name == "position":
                     lines.append(f"position = [{float(val[0])!r}, {float(val[1])!r}]")
@@ -325,6 +335,8 @@ def _thruster(t, where: str) -> ThrusterParams:
     kw: dict = {k: _number(t, k, where) for k in THRUSTER_NUMBERS if k in t}
     if "rate_limit" in t:
         kw["rate_limit"] = _number(t, "rate_limit", where)
+    if "dead_zone" in t:
+        kw["dead_zone"] = _number(t, "dead_zone", where)
     if "name" in t:
         if not isinstance(t["name"], str):
             raise ParamError(f"{where}: name: expected a string, got {t['name']!r}")
