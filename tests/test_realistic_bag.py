@@ -170,3 +170,42 @@ def test_a_bad_duration_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "duration must be at least 60 s" in err
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.slow
+def test_a_real_vehicles_bag_through_the_five_commands(tmp_path):
+    """docs/vehicle.md's walk-through on a shorter recording: the bag as a real vehicle records it (the
+    DVL's mount only in /tf_static, commands that lag), a vehicle file written by hand, then ingest,
+    calibrate, replay, estimate and track, each step checked for what it gives."""
+    import json
+
+    from dynamics.plant.calibration import accel_per_command
+    from dynamics.plant.params import load_vehicle
+
+    truth_file = ROOT / "examples" / "vehicles" / "hexa.toml"
+    rough_file = ROOT / "examples" / "vehicles" / "hexa-rough.toml"
+    bag, log, fit = tmp_path / "hexa-bag", tmp_path / "hexa.csv", tmp_path / "hexa-fit.toml"
+    assert rb.main([str(bag), "--duration", "300", "--seed", "3"]) == 0
+    assert main(["ingest", str(bag), "--map", str(MAP), "--vehicle", str(rough_file), "--out", str(log)]) == 0
+    assert thruster_kind(log) == "commands" and time_origin(log) > 1.7e9
+    argv = ["calibrate", "--vehicle", str(rough_file), "--start", "vehicle", "--data", str(log), "--out", str(fit)]
+    assert main([*argv, "--report", str(tmp_path / "cal")]) == 0
+    true, rough, fitted = (load_vehicle(p) for p in (truth_file, rough_file, fit))
+    a = np.asarray(accel_per_command(true))
+    err = [np.linalg.norm(np.asarray(accel_per_command(p)) - a, axis=0) for p in (rough, fitted)]
+    err = [e / np.linalg.norm(a, axis=0) for e in err]
+    # every thruster's acceleration per command within 10% of the truth (the hand-written file: 47-80% off)
+    assert err[0].min() > 0.3 and err[1].max() < 0.10, err
+    assert 0.1 < fitted.thrusters[0].tau < 0.4  # the lag is fitted (the truth 0.25 s, the rough file 0.1 s)
+    assert [t.name for t in fitted.thrusters] == [t.name for t in true.thrusters]
+    argv = ["replay", "--vehicle", str(fit), "--data", str(log), "--strategy", "reservoir", "--limit", "200"]
+    assert main([*argv, "--workers", "0", "--no-progress", "--out", str(tmp_path / "replay")]) == 0
+    argv = ["estimate", "--vehicle", str(fit), "--source", "log", "--data", str(log), "--duration", "200"]
+    argv += ["--calibration", "100", "--estimator", "ukf-physics,random-walk", "--no-progress"]
+    assert main([*argv, "--out", str(tmp_path / "est")]) == 0
+    est = json.loads((tmp_path / "est" / "summary.json").read_text())
+    assert est["ukf-physics"]["rmse_u"] < 0.3 * est["random-walk"]["rmse_u"]
+    argv = ["track", "--vehicle", str(fit), "--params", str(truth_file), "--reference", "log", "--data", str(log)]
+    assert main([*argv, "--duration", "60", "--warmup", "20", "--no-progress", "--out", str(tmp_path / "track")]) == 0
+    trk = json.loads((tmp_path / "track" / "summary.json").read_text())
+    assert trk["rmse_u"] < 0.05 and trk["rmse_v"] < 0.05 and math.isfinite(trk["rmse_total"])
