@@ -77,7 +77,11 @@ class CalibrateConfig:
         "the rest reported on)",
         check=within(0.05, 0.95),
     )
-    segment: int = opt(2000, "rows per free-run segment", check=ge(10))
+    segment: int | None = opt(
+        None,
+        "rows per free-run segment (default: 2000, or the longest held-out stretch of a shorter log, said in one line)",
+        check=ge(10),
+    )
     surge_mass: float | None = opt(
         None, "m11 [kg], fixes the force scale (default: the vehicle file's M[0][0], Dagon's 82.5)", check=gt(0)
     )
@@ -102,6 +106,19 @@ def add_parser(sub) -> None:
     p = sub.add_parser("calibrate", help="fit the physics plant to a log (constrained least squares)")
     add_options(p, CalibrateConfig)
     p.set_defaults(run=run)
+
+
+DEFAULT_SEGMENT = 2000  # rows per free run unless --segment says (a shorter log: its longest held-out stretch)
+
+
+def longest_stretch(rows: np.ndarray, log_segment: np.ndarray | None = None) -> int:
+    """The length of the longest run of consecutive rows in the sorted ``rows`` inside one log segment."""
+    if not len(rows):
+        return 0
+    breaks = np.diff(rows) != 1
+    if log_segment is not None:
+        breaks |= np.diff(log_segment[rows]) != 0
+    return max(len(r) for r in np.split(rows, np.where(breaks)[0] + 1))
 
 
 def segments(rows: np.ndarray, length: int, log_segment: np.ndarray | None = None) -> list[tuple[int, int]]:
@@ -225,9 +242,15 @@ def run(args) -> int:
 
     # the subsampled split interleaves its held-out rows, so its free runs cover the whole log
     held = np.concatenate([split.val, split.test]) if args.split == "sequential" else np.arange(len(X))
-    segs = segments(np.sort(held), args.segment, log_segment)
+    length = DEFAULT_SEGMENT if args.segment is None else args.segment
+    segs = segments(np.sort(held), length, log_segment)
+    if not segs and args.segment is None:  # a short log: its longest held-out stretch, said
+        length = longest_stretch(np.sort(held), log_segment)
+        segs = segments(np.sort(held), length, log_segment) if length >= 10 else []
+        if segs:
+            print(f"free runs of {length} rows: the log has no held-out stretch of {DEFAULT_SEGMENT} (--segment)")
     if not segs:
-        raise CLIError(f"--segment {args.segment}: no held-out stretch that long")
+        raise CLIError(f"--segment {length}: no held-out stretch that long")
     seg_out = []
     sims = []
     batch = run_free([s for s, _ in segs], [e for _, e in segs])
