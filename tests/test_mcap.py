@@ -349,3 +349,23 @@ def test_a_bag_is_stamped_from_its_clock(tmp_path):
             write_bag(tmp_path / "c", cols, simulate_topics(cols), t0=bad)
     with pytest.raises(BagError, match="expected speeds or commands"):
         simulate_topics(cols, "pwm")
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002])
+def test_result_files_follow_the_umask(tmp_path, umask):
+    """CSV, JSON, TOML and PNG results and the bag are created as the umask says (mkstemp's 0600 had hidden
+    them from the group)."""
+    import os
+
+    old = os.umask(umask)
+    try:
+        out = tmp_path / "t"
+        argv = ["track", "--controller", "pid", "--estimator", "raw", "--duration", "5", "--warmup", "1"]
+        assert main([*argv, "--format", "mcap", "--no-progress", "--out", str(out)]) == 0
+    finally:
+        os.umask(old)
+    files = [p for p in out.rglob("*") if p.is_file()]
+    kinds = {p.suffix for p in files}
+    assert {".csv", ".json", ".toml", ".png", ".mcap"} <= kinds, kinds
+    for p in files:
+        assert p.stat().st_mode & 0o777 == 0o666 & ~umask, (p.name, oct(p.stat().st_mode))
