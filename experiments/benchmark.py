@@ -100,31 +100,22 @@ SPLITS = {
         log_reference="dagon",
     ),
 }
+
+
 # the wrong-prior family (dynamics/plant/family.py): simulated vehicles the Dagon file gets grossly wrong; the
 # tune members on two of the tune split's references and seeds, the test members on two of the test split's
-SPLITS["wrong-tune"] = Split(
-    references=("survey", "steps"),
-    scenarios=tuple(_s(m.name, "nominal", m.name) for m in family_members("tune")),
-    seeds=(0, 1),
-)
-SPLITS["wrong-test"] = Split(
-    references=("random-smooth", "zigzag"),
-    scenarios=tuple(_s(m.name, "nominal", m.name) for m in family_members("test")),
-    seeds=(10, 11),
-)
+def _family_split(members, references: tuple[str, str], seeds: tuple[int, int]) -> Split:
+    """A family's members, each its own scenario of the nominal conditions on its simulated vehicle."""
+    return Split(references=references, scenarios=tuple(_s(m.name, "nominal", m.name) for m in members), seeds=seeds)
+
+
+SPLITS["wrong-tune"] = _family_split(family_members("tune"), ("survey", "steps"), (0, 1))
+SPLITS["wrong-test"] = _family_split(family_members("test"), ("random-smooth", "zigzag"), (10, 11))
 # the generalisation family (dynamics/plant/family.py): kinds of error the wrong-prior family has none of, split
 # by kind; each member is shipped for Dagon and for the BlueROV2 Heavy under one name, so --vehicle picks the
 # files. Tune on two of the tune split's references, test on two of the test split's, on seeds of their own
-SPLITS["gen-tune"] = Split(
-    references=("survey", "steps"),
-    scenarios=tuple(_s(m.name, "nominal", m.name) for m in gen_members("tune")),
-    seeds=(20, 21),
-)
-SPLITS["gen-test"] = Split(
-    references=("figure-eight", "sprint"),
-    scenarios=tuple(_s(m.name, "nominal", m.name) for m in gen_members("test")),
-    seeds=(30, 31),
-)
+SPLITS["gen-tune"] = _family_split(gen_members("tune"), ("survey", "steps"), (20, 21))
+SPLITS["gen-test"] = _family_split(gen_members("test"), ("figure-eight", "sprint"), (30, 31))
 
 
 @dataclass(frozen=True)

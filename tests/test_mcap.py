@@ -9,12 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from rosbags.highlevel import AnyReader
 
 from dynamics.data import load_csv, read_metadata
 from dynamics.io import atomic_write_csv, read_csv_columns
 from dynamics.rosio import BagError, simulate_topics, stamp_origin, write_bag
 from experiments.cli import main
+
+from .bags import read_messages
 
 DT = 0.2524  # the Dagon's period, s (dynamics/plant/dagon_params.toml)
 
@@ -22,14 +23,7 @@ DT = 0.2524  # the Dagon's period, s (dynamics/plant/dagon_params.toml)
 def read_bag(path: Path) -> dict[str, tuple[str, list[int], list]]:
     """topic -> (message type, bag stamps [ns], messages)."""
     assert (path / "metadata.yaml").is_file() and len(list(path.glob("*.mcap"))) == 1
-    out: dict[str, tuple[str, list[int], list]] = {}
-    with AnyReader([path]) as reader:
-        for c in reader.connections:
-            out[c.topic] = (c.msgtype, [], [])
-        for c, stamp, raw in reader.messages():
-            out[c.topic][1].append(stamp)
-            out[c.topic][2].append(reader.deserialize(raw, c.msgtype))
-    return out
+    return read_messages(path)
 
 
 def stamps_of(t: np.ndarray) -> list[int]:

@@ -13,10 +13,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from rosbags.highlevel import AnyReader
 
 from dynamics.data import load_csv, load_dagon, thruster_kind, time_origin
 from experiments.cli import main
+
+from .bags import read_messages
 
 ROOT = Path(__file__).resolve().parents[1]
 MAP = ROOT / "examples" / "maps" / "hexa-realistic.toml"
@@ -44,16 +45,7 @@ def mcap(tmp_path_factory):
     return rb.write_realistic_bag(tmp_path_factory.mktemp("rb") / "hexa", duration=DURATION, seed=SEED)
 
 
-def read(path: Path) -> dict[str, tuple[str, list[int], list]]:
-    """topic -> (message type, receive times [ns], messages)."""
-    out: dict[str, tuple[str, list[int], list]] = {}
-    with AnyReader([path]) as reader:
-        for c in reader.connections:
-            out[c.topic] = (c.msgtype, [], [])
-        for c, stamp, raw in reader.messages():
-            out[c.topic][1].append(stamp)
-            out[c.topic][2].append(reader.deserialize(raw, c.msgtype))
-    return out
+read = read_messages  # topic -> (message type, receive times [ns], messages)
 
 
 def stamp(msg) -> float:
