@@ -24,6 +24,7 @@ from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
+from dynamics.plant.scaling import speed_ratio, vehicle_speeds
 from dynamics.registry import Registry
 from dynamics.settings import check_fields, each, ge, gt, opt, within
 
@@ -34,7 +35,11 @@ from .ukf import UKF
 # picks on the simulated Dagon (README). Fixed Q as an acceleration std per axis [m/s^2, m/s^2,
 # rad/s^2], Q = diag(dt^2 g^2); the learned filter's floor under its own Q (what the ensemble
 # cannot know: sensor-noise-driven fit error, process noise, the thruster lag) and the scale of
-# its variance.
+# its variance. These are Dagon's and stay absolute on every vehicle: scaled by the vehicle's full-thrust
+# acceleration over Dagon's (x53-106 on the BlueROV2 Heavy) the BlueROV2's `auv track` went from RMSE 0.002
+# to 0.26, and even the floor its own calibration picks (about 3x, 2.5x, 13x these) made it 7x worse
+# (docs/plant.md, "Vehicle-scaled constants"). The initial covariances scale with the speed envelope
+# (``EstimatorContext.speed_scale``), the calibration's grid reaches up by the thrust (``tuning.grid_for``).
 DEFAULT_G = np.array([0.02, 0.02, 0.045])
 DEFAULT_FLOOR_G = np.array([0.02, 0.02, 0.04])
 DEFAULT_DROPOUT_INFLATION = np.array([16.0, 16.0, 2.0])
@@ -87,10 +92,13 @@ class UKFSettings:
 
     def context(self, dt: float, R: np.ndarray, model=None, plant=None, **overrides) -> EstimatorContext:
         """An estimator's context: these settings, with ``overrides`` (a calibration's g, floor_g,
-        dropout_inflation) of its own."""
+        dropout_inflation) of its own. With ``plant``, the context's ``speed_scale`` is its speed
+        envelope over Dagon's (exactly 1 on Dagon): the scale of the initial covariances."""
+        speeds = np.ones(3) if plant is None else speed_ratio(vehicle_speeds(plant))
         kw = dict(
             g=np.asarray(self.g),
             floor_g=np.asarray(self.floor_g),
+            speed_scale=speeds,
             dropout_inflation=np.asarray(self.dropout_inflation),
             q_mode=self.q_mode,
             central_mean=not self.ut_mean,
@@ -124,6 +132,13 @@ class EstimatorContext:
     cross_update: bool = False  # False: a partial measurement corrects only its own components
     central_mean: bool = False  # the predicted mean from the central sigma point (estimation.ukf)
     residual_shrink: float = 0.0  # the learned filter's residual weighted by its members' agreement (process.py)
+    # the vehicle's speed envelope over Dagon's [3]: the initial covariances (0.01 and 0.04 (m/s)^2 on Dagon)
+    speed_scale: np.ndarray = field(default_factory=lambda: np.ones(3))
+
+    @property
+    def P0(self) -> np.ndarray:
+        """[3, 3] the UKF's covariance before its first reset: 0.01 (m/s)^2 per axis on Dagon."""
+        return np.diag(0.01 * np.asarray(self.speed_scale, dtype=float) ** 2)
 
     def Q(self, g=None) -> np.ndarray:
         g = self.g if g is None else np.asarray(g, dtype=float)
@@ -171,6 +186,7 @@ class _UKFEstimator(EstimatorFacts):
             ctx.dt,
             ctx.R,
             Q=self.Q_fixed,
+            P0=ctx.P0,
             alpha=ctx.alpha,
             beta=ctx.beta,
             kappa=ctx.kappa,

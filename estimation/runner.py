@@ -46,7 +46,8 @@ def run_filters(
     }
     z0 = np.nan_to_num(rec.z[0])
     for f in filters.values():
-        f.reset(z0, np.diag(np.where(np.isfinite(rec.z[0]), 4 * np.diag(f.ctx.R), 0.04)))
+        unknown = 0.04 * np.asarray(getattr(f.ctx, "speed_scale", np.ones(3)), dtype=float) ** 2  # Dagon's (0.2 m/s)^2
+        f.reset(z0, np.diag(np.where(np.isfinite(rec.z[0]), 4 * np.diag(f.ctx.R), unknown)))
     for k in range(T):
         u = rec.n[k - 1] if k > 0 else np.zeros_like(rec.n[0])
         for name, f in filters.items():

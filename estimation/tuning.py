@@ -26,7 +26,22 @@ import numpy as np
 from .estimators import EstimatorContext, make_estimator
 from .runner import run_filters
 
-G_GRID = tuple(float(x) for x in np.logspace(-3.5, -1, 15))  # m/s^2 (rad/s^2 for r), steps of 1.5x
+# m/s^2 (rad/s^2 for r), steps of 1.5x: Dagon's; grid_for extends it for a vehicle of more thrust
+G_GRID = tuple(float(x) for x in np.logspace(-3.5, -1, 15))
+GRID_STEP = 10 ** (2.5 / 14)  # G_GRID's ratio, about 1.5
+
+
+def grid_for(accel_scale) -> tuple[float, ...]:
+    """G_GRID for a vehicle whose full-thrust acceleration is ``accel_scale`` [3] times Dagon's
+    (``dynamics.plant.scaling.accel_ratio``): Dagon's grid, extended by its steps above its top until it
+    reaches that top times the largest scale (the BlueROV2 Heavy's calibration picks up to 0.5 rad/s^2 on
+    r, five times Dagon's top); the bottom is kept (it picks 0.03-0.06 m/s^2 on u and v). Exactly G_GRID
+    for a scale <= 1 (Dagon)."""
+    top = float(np.max(np.asarray(accel_scale, dtype=float)))
+    extra = int(np.ceil(np.log(top) / np.log(GRID_STEP) - 1e-9)) if top > 1 else 0
+    return G_GRID + tuple(G_GRID[-1] * GRID_STEP ** (k + 1) for k in range(extra))
+
+
 C_GRID = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)  # inflation of the learned variance
 # the calibration's coverage target: 90% missed the 90% bar on the test records of the estimation tune cases (the
 # calibration record's dropouts were easier than a test record's), 99% met it on more of them (docs/estimation.md)

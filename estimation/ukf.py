@@ -73,6 +73,8 @@ class UKF:
     fx(sigmas [S, 3], dt, u=command [3]) -> (next sigmas [S, 3], Q [3, 3] or None): the process
     model returns its own process noise for this step (None: the fixed ``Q``).
     R [3, 3]: the measurement covariance of (u, v, r). alpha, beta, kappa: Merwe's scaled sigma points.
+    P0 [3, 3]: the covariance before the first reset (None: 0.01 I, Dagon's; the estimators pass their
+    vehicle's, ``EstimatorContext.P0``, scaled by its speed envelope).
     """
 
     def __init__(

@@ -43,11 +43,11 @@ from dynamics.learned.targets import MeasuredLearning
 from dynamics.plant import scenarios
 from dynamics.plant.equations import Plant, PlantState
 from dynamics.plant.params import PlantParams, check_vehicle, load_vehicle, vehicle_names
-from dynamics.plant.sensors import Sensors
+from dynamics.plant.sensors import Sensors, for_vehicle
 from dynamics.rosio import FORMATS
 from dynamics.settings import ConfigError, Seed, check_fields, ge, lower, opt, table, within
 from estimation.estimators import ESTIMATORS, UKFSettings, make_estimator
-from mpc.base import CONTROLLERS, ControlInfo, Limits
+from mpc.base import CONTROLLERS, ControlInfo, Limits, speed_envelope
 from mpc.baselines import PIDSettings
 from mpc.build import make_controller
 from mpc.linear import LinearSettings
@@ -93,6 +93,12 @@ class TrackConfig:
         "the set points: a built-in reference (survey, steps, sine, random-smooth, zigzag, figure-eight, sprint), "
         "log (a log's recorded velocities, from --data: the real Dagon log by default, or one written by auv "
         "ingest; dagon is the same) or a CSV with u,v,r",
+    )
+    reference_speeds: str = opt(
+        "as-written",
+        "the built-in references' speeds: as-written (their m/s, sized for Dagon's range) or vehicle (scaled per "
+        "axis by the vehicle's speed range over Dagon's, the same share of any vehicle's range)",
+        choices=("as-written", "vehicle"),
     )
     duration: Duration = opt(300.0, "simulated seconds")
     seed: Seed = opt(0, "seed of every random draw of the run")
@@ -223,7 +229,9 @@ def unreachable_share(cfg: TrackConfig) -> float:
     hold in steady state (``auv track`` warns about it)."""
     plant = Plant(simulated_vehicle(cfg))
     T = int(round(cfg.duration / plant.dt))
-    ref = make_reference(cfg.reference, cfg.duration, seed=cfg.seed, dt=plant.dt, data=cfg.data)
+    # the run's references, sized for the vehicle where the settings say so
+    speeds = speed_envelope(Plant(load_vehicle(cfg.vehicle))) if cfg.reference_speeds == "vehicle" else None
+    ref = make_reference(cfg.reference, cfg.duration, seed=cfg.seed, dt=plant.dt, data=cfg.data, speeds=speeds)
     return float(1 - plant.reachable(ref(plant.dt * np.arange(T))).mean())
 
 
@@ -343,10 +351,18 @@ class ClosedLoop:
         plant = Plant(simulated_vehicle(cfg))  # the simulated vehicle (the same unless --params)
         scen = scenarios.load(cfg.scenario)
         scen.validate(cfg.duration, plant.params.n_thrusters)
+        scen = replace(scen, sensors=for_vehicle(scen.sensors, nominal.params))  # the vehicle's [sensors]
         dt = plant.dt
         T = int(round(cfg.duration / dt))
-        ref = make_reference(cfg.reference, cfg.duration + (cfg.horizon + 2) * dt, seed=cfg.seed, dt=dt, data=cfg.data)
         limits = Limits.from_plant(nominal)
+        ref = make_reference(
+            cfg.reference,
+            cfg.duration + (cfg.horizon + 2) * dt,
+            seed=cfg.seed,
+            dt=dt,
+            data=cfg.data,
+            speeds=limits.speeds if cfg.reference_speeds == "vehicle" else None,
+        )
         sensors = Sensors(scen.sensors, dt, seed=cfg.seed)
         learner: OnlineLearner | None = None
         learning = None

@@ -14,6 +14,8 @@ Needs the optional extra ``gymnasium`` (``pip install -e ".[gym]"``). Use it wit
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -21,7 +23,8 @@ from gymnasium import spaces
 from dynamics.plant import scenarios
 from dynamics.plant.equations import Plant, PlantState
 from dynamics.plant.params import PlantParams
-from dynamics.plant.sensors import Sensors
+from dynamics.plant.sensors import Sensors, for_vehicle
+from mpc.base import speed_envelope
 from mpc.references import make_reference
 
 ENV_ID = "auv/DagonTrack-v0"
@@ -40,14 +43,20 @@ class DagonTrackEnv(gym.Env):
         params: str | None = None,
         render_mode=None,
         vehicle: str | None = None,
+        reference_speeds: str = "as-written",
     ) -> None:
+        if reference_speeds not in ("as-written", "vehicle"):
+            raise ValueError(f"reference_speeds: expected as-written or vehicle, got {reference_speeds!r}")
         self.plant = Plant(PlantParams.load(params, vehicle=vehicle))
         self.N = self.plant.params.n_thrusters
         self.scenario = scenarios.load(scenario)
+        self.scenario = replace(self.scenario, sensors=for_vehicle(self.scenario.sensors, self.plant.params))
         self.scenario.validate(duration, self.N)
         self.reference_name = reference
         self.duration = float(duration)
         self.dt = self.plant.dt
+        # the built-in references as written (m/s), or sized for the vehicle (auv track's --reference-speeds)
+        self.speeds = speed_envelope(self.plant) if reference_speeds == "vehicle" else None
         self.max_steps = int(round(duration / self.dt))
         big = np.full(6, OBS_LIMIT, dtype=np.float32)
         self.observation_space = spaces.Box(-big, big, dtype=np.float32)
@@ -69,7 +78,7 @@ class DagonTrackEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         s = int(self.np_random.integers(2**31))
-        self.ref = make_reference(self.reference_name, self.duration, seed=s % 1000)
+        self.ref = make_reference(self.reference_name, self.duration, seed=s % 1000, dt=self.dt, speeds=self.speeds)
         self.sensors = Sensors(self.scenario.sensors, self.dt, seed=s)
         self._noise = np.random.default_rng(s + 1)
         self.state = PlantState.zeros(1, self.N)

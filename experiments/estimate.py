@@ -24,7 +24,8 @@ from dynamics.learned.targets import MeasuredLearning
 from dynamics.plant import scenarios
 from dynamics.plant.equations import Plant
 from dynamics.plant.params import PlantParams, check_vehicle, load_vehicle, vehicle_names
-from dynamics.plant.sensors import Sensors
+from dynamics.plant.scaling import accel_ratio, vehicle_accel
+from dynamics.plant.sensors import Sensors, for_vehicle
 from dynamics.rosio import FORMATS
 from dynamics.settings import lower, table
 from estimation.estimators import ESTIMATORS, EstimatorContext, UKFSettings, make_estimator
@@ -287,7 +288,7 @@ def calibration_dropouts(duration: float) -> tuple[tuple[float, float], ...]:
 
 
 def make_record(cfg: RunConfig, plant: Plant, seed: int, duration: float | None = None) -> Record:
-    scen = scenarios.load(cfg.scenario)
+    scen = vehicle_scenario(cfg)
     dt = plant.dt
     if cfg.source == "sim":
         from dynamics.plant.simulate import make_inputs, simulate
@@ -349,12 +350,18 @@ def filter_context(cfg: RunConfig, plant: Plant, model, name: str, g=None, c=Non
         kw["floor_g" if name == "ukf-learned-q" else "g"] = g
     if c is not None and name == "ukf-learned-q":
         kw["dropout_inflation"] = c
-    return cfg.ukf.context(plant.dt, scenarios.load(cfg.scenario).sensors.R, model, plant, **kw)
+    return cfg.ukf.context(plant.dt, vehicle_scenario(cfg).sensors.R, model, plant, **kw)
+
+
+def vehicle_scenario(cfg: RunConfig):
+    """The run's scenario, its sensors on --vehicle (the vehicle file's [sensors] where the scenario sets none)."""
+    scen = scenarios.load(cfg.scenario)
+    return replace(scen, sensors=for_vehicle(scen.sensors, load_vehicle(cfg.vehicle)))
 
 
 def run_estimate(cfg: RunConfig, progress: Callable[[int, int], None] | None = None) -> tuple[dict, dict]:
     """Returns (timeseries columns, summary)."""
-    from estimation.tuning import G_GRID, tune_fixed_q
+    from estimation.tuning import grid_for, tune_fixed_q
 
     truth = Plant(PlantParams.load(cfg.params, vehicle=cfg.vehicle))  # the simulated vehicle
     plant = Plant(load_vehicle(cfg.vehicle))  # the vehicle's model: ukf-physics, the physics prior
@@ -364,6 +371,7 @@ def run_estimate(cfg: RunConfig, progress: Callable[[int, int], None] | None = N
     # a dropout every 60 s), the model learned along it too
     g: dict[str, np.ndarray] = {}
     tuned = [n for n in names if ESTIMATORS.get(n).tuned]
+    grid = grid_for(accel_ratio(vehicle_accel(plant)))  # Dagon's, reaching up by the vehicle's thrust (Dagon: G_GRID)
     if tuned:
         cal = make_record(
             replace(cfg, dvl_dropouts=calibration_dropouts(cfg.calibration)),
@@ -378,7 +386,7 @@ def run_estimate(cfg: RunConfig, progress: Callable[[int, int], None] | None = N
         def context(name, gg, c):
             return filter_context(cfg, plant, cstream.learner.model if cstream else None, name, gg, c)
 
-        g = tune_fixed_q(cal, tuned, context, cstream, warmup=cfg.warmup, coverage=cfg.dropout_coverage)
+        g = tune_fixed_q(cal, tuned, context, cstream, warmup=cfg.warmup, coverage=cfg.dropout_coverage, grid=grid)
     rec = make_record(cfg, truth, cfg.seed)
     stream = make_stream(cfg, cfg.seed, plant) if needs_model else None
     model = stream.learner.model if stream else None
@@ -400,7 +408,7 @@ def run_estimate(cfg: RunConfig, progress: Callable[[int, int], None] | None = N
         "schema": SCHEMA,
         "config": cfg.to_dict(),
         "tuned_g": {k: v.tolist() for k, v in g.items()},
-        "grid": list(G_GRID),
+        "grid": list(grid),
         "dvl_dropouts": [list(w) for w in rec.windows],
     }
     keep = rec.t >= cfg.warmup

@@ -5,7 +5,7 @@ records, beside it (log.csv -> log/), stamped from --start-time."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated
 
@@ -14,6 +14,7 @@ import numpy as np
 from dynamics.plant import scenarios
 from dynamics.plant.equations import Plant
 from dynamics.plant.params import PlantParams, check_vehicle, vehicle_names
+from dynamics.plant.sensors import for_vehicle
 from dynamics.plant.simulate import INPUTS, RECORDS, make_inputs, simulate
 from dynamics.rosio import FORMATS, bag_path, check_bag_path, simulate_topics, write_bag
 
@@ -90,6 +91,7 @@ def run(args) -> int:
     # the inputs are made for the vehicle file (--vehicle: the allocation and limits a pilot knows), the plant
     # they drive is the simulated one (--params, when given)
     known = plant if cfg.params is None else Plant(PlantParams.load(None, vehicle=cfg.vehicle))
+    scen = replace(scen, sensors=for_vehicle(scen.sensors, known.params))  # the vehicle file's [sensors]
     signal = make_inputs(cfg.inputs, t, known, cfg.seed)
     log = simulate(plant, scen, signal.cmd, cfg.duration, seed=cfg.seed)
     cols = log.write_csv(out, scen.sensors, cfg.seed, record=cfg.record, t0=cfg.start_time)

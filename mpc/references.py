@@ -1,8 +1,10 @@
 """Velocity references (u, v, r set points) for tracking, by name or from a CSV file.
 
 A reference is a callable ``ref(t) -> [len(t), 3]`` for times t [T] in seconds; ``window(ref, t0,
-H, dt)`` gives the [H, 3] set points an MPC sees over its horizon. Every built-in reference stays
-inside what the Dagon thrusters can hold in steady state.
+H, dt)`` gives the [H, 3] set points an MPC sees over its horizon. Every built-in reference is sized
+for Dagon and stays inside what its thrusters can hold in steady state; ``make_reference`` scales it
+per axis by the vehicle's speed envelope over Dagon's (``speeds``), so it asks the same share of any
+vehicle.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from dynamics.data import DataError, load_csv
+from dynamics.plant.scaling import speed_ratio
 from dynamics.registry import Registry
 
 REFERENCES: Registry = Registry("reference")
@@ -170,49 +173,78 @@ def sprint(duration: float = 300.0, seed: int = 0, hold: float = 20.0) -> Refere
     return Reference(t, _smooth(levels[k], t, 1.5), "sprint")
 
 
-def from_log(path: str | Path | None, duration: float, seed: int = 0, dt: float = 0.252) -> Reference:
+def _log_times(path, n: int) -> np.ndarray | None:
+    """A log's ``t`` column [n] from 0 (None without one); DataError unless it increases strictly."""
+    try:
+        t = load_csv(path, ("t",))["t"]
+    except DataError as exc:
+        if "missing column" in str(exc):
+            return None
+        raise
+    if len(t) != n or np.any(np.diff(t) <= 0):
+        raise DataError(f"{path}: column 't' must increase strictly")
+    return t - t[0]
+
+
+def from_log(path: str | Path | None, duration: float, seed: int = 0, dt: float | None = None) -> Reference:
     """The real log's recorded velocities as set points (the closed loop on replayed data): a window of
     ``duration`` s starting at a seeded row, smoothed over 1 s (the log's velocities are measured),
-    from rest over the first 5 s."""
-    from dynamics.data import load_csv
-
+    from rest over the first 5 s. A log with a ``t`` column plays at its own clock: its window is
+    resampled at the controller's period ``dt`` (the vehicle's); one without is taken as rows ``dt``
+    apart."""
     cols = load_csv(path, ("u", "v", "r"))
     vals = np.stack([cols["u"], cols["v"], cols["r"]], 1)
-    rows = int(np.ceil(duration / dt)) + 1
+    if dt is None or not dt > 0:
+        raise ValueError(f"from_log needs the controller's period dt > 0 (the vehicle's), got {dt!r}")
+    t_log = _log_times(path, len(vals))
+    period = dt if t_log is None else float(t_log[-1] / max(len(vals) - 1, 1))
+    rows = int(np.ceil(duration / period)) + 1
     if rows >= len(vals):
         raise DataError(f"{path}: {len(vals)} rows, a {duration:g} s reference needs {rows}")
     start = int(np.random.default_rng([seed, 16]).integers(0, len(vals) - rows))
-    t = dt * np.arange(rows)
-    w = vals[start : start + rows].copy()
+    if t_log is None:
+        t = dt * np.arange(rows)
+        w = vals[start : start + rows].copy()
+    else:  # the log's own clock, resampled at the controller's period
+        tw = t_log[start : start + rows] - t_log[start]
+        t = dt * np.arange(int(np.ceil(max(duration, tw[-1]) / dt)) + 1)
+        w = np.stack([np.interp(t, tw, vals[start : start + rows, j]) for j in range(3)], 1)
     w = _smooth(w, t, 1.0)
     w[t < 5.0] *= (t[t < 5.0] / 5.0)[:, None]
     return Reference(t, w, f"dagon[{start}:{start + rows}]")
 
 
-def from_csv(path: str | Path, dt: float = 0.252) -> Reference:
-    """Columns u, v, r (others ignored); times from a ``t`` column, else rows ``dt`` apart."""
+def from_csv(path: str | Path, dt: float | None = None) -> Reference:
+    """Columns u, v, r (others ignored); times from a ``t`` column, else rows ``dt`` apart (the
+    vehicle's period: needed then)."""
     cols = load_csv(path, ("u", "v", "r"))
     vals = np.stack([cols["u"], cols["v"], cols["r"]], 1)
-    try:
-        t = load_csv(path, ("t",))["t"]
-        if np.any(np.diff(t) <= 0):
-            raise DataError(f"{path}: column 't' must increase strictly")
-    except DataError as exc:
-        if "column 't' must" in str(exc):
-            raise
+    t = _log_times(path, len(vals))
+    if t is None:
+        if dt is None or not dt > 0:
+            raise DataError(f"{path}: no column 't': rows are taken dt apart, pass the vehicle's dt")
         t = dt * np.arange(len(vals))
-    return Reference(t - t[0], vals, Path(path).name)
+    return Reference(t, vals, Path(path).name)
 
 
 def make_reference(
-    spec: str, duration: float = 300.0, seed: int = 0, dt: float = 0.252, data: str | Path | None = None
+    spec: str,
+    duration: float = 300.0,
+    seed: int = 0,
+    dt: float | None = None,
+    data: str | Path | None = None,
+    speeds=None,
 ) -> Reference:
     """A built-in reference by name, ``dagon`` (the real log's recorded velocities, from ``data`` or
-    $AUV_DAGON_CSV), or a CSV file's u, v, r."""
+    $AUV_DAGON_CSV), or a CSV file's u, v, r. ``dt``: the controller's period (the vehicle's), which a
+    log or a CSV file without a ``t`` column is replayed at. ``speeds`` [3]: the vehicle's steady speed
+    envelope (``mpc.base.speed_envelope``); the built-in references, sized for Dagon, are scaled per
+    axis by it over Dagon's (exactly 1 on Dagon and for None); a log or file plays as recorded."""
     if spec.lower() in ("dagon", "log"):
         return from_log(data, duration, seed, dt)
     if spec.lower() in REFERENCES.names():
-        return REFERENCES.create(spec.lower(), duration=duration, seed=seed)
+        ref = REFERENCES.create(spec.lower(), duration=duration, seed=seed)
+        return Reference(ref.times, ref.values * speed_ratio(speeds), ref.name)
     if not Path(spec).is_file():
         raise DataError(f"unknown reference {spec!r} (known: {', '.join(REFERENCES.names())}, dagon; or a CSV file)")
     return from_csv(spec, dt)

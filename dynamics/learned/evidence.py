@@ -46,7 +46,7 @@ import numpy as np
 from ..plant.equations import Plant
 from ..settings import check_fields, gt, opt, within
 from .models import MODELS, ModelConfig
-from .physics import VELOCITY_SCALE, NominalAccel, PhysicsResidual
+from .physics import NominalAccel, PhysicsResidual, velocity_scale
 from .training import FitReport
 
 
@@ -115,6 +115,7 @@ class InputMapHypotheses:
         g_max = np.abs(plant.gains(np.stack([p.n_min, p.n_max]).astype(float))).max(0)
         self.g_scale = np.maximum(g_max / 2, 1e-9)  # [N]
         self.n_psi = 7
+        self.v_scale = velocity_scale(plant)  # [3] the features' velocity scales (Dagon's VELOCITY_SCALE on Dagon)
         # the rest's corrections (psi) start at 0, the data's map at the file's
         self.Gs = self.G_file * self.g_scale[:, None]  # the file's map per standardised thrust
         self.h_scale = np.maximum(np.abs(self.Gs).sum(0), 1e-12)  # [3]
@@ -128,7 +129,7 @@ class InputMapHypotheses:
     def features(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(psi [K, 7], g(n) standardised [K, N], z's thrust-free plant A_file [K, 3]) of rows X [K, 3 + N]."""
         nu, n = X[:, :3], X[:, 3:]
-        psi = np.hstack([nu / VELOCITY_SCALE, np.abs(nu) * nu / VELOCITY_SCALE**2, np.ones((len(X), 1))])
+        psi = np.hstack([nu / self.v_scale, np.abs(nu) * nu / self.v_scale**2, np.ones((len(X), 1))])
         return psi, self.plant.gains(n) / self.g_scale, self.plant.accel_batch(nu, np.zeros_like(n))
 
     def fit(self, X: np.ndarray, Y: np.ndarray) -> None:

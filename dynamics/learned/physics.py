@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from ..plant.equations import Plant
+from ..plant.scaling import speed_ratio, vehicle_speeds
 from .models import MODELS, DenseParams, ModelConfig, UncertaintyModel, _NetModel, make_model
 from .training import FitReport
 
@@ -40,20 +41,35 @@ class NominalAccel:
         return self.plant.accel_batch(flat[:, :3], flat[:, 3:]).reshape(*lead, 3)
 
 
-# Velocity scales [m/s, m/s, rad/s] and residual-acceleration scales [m/s^2, m/s^2, rad/s^2]: about half
-# the real log's spread of the velocities and of what the calibrated plant gets wrong (docs/estimation.md)
+# Dagon's velocity scales [m/s, m/s, rad/s] and residual-acceleration scales [m/s^2, m/s^2, rad/s^2]: about
+# half the real log's spread of the velocities and of what the calibrated plant gets wrong (docs/estimation.md).
+# Another vehicle's velocity scales are these per axis times its speed envelope over Dagon's (velocity_scale,
+# exactly these on Dagon); the residual's stay (residual_scale).
 VELOCITY_SCALE = np.array([0.1, 0.05, 0.15])
 RESIDUAL_SCALE = np.array([0.005, 0.005, 0.015])
 
 
+def velocity_scale(plant: Plant) -> np.ndarray:
+    """[3] the vehicle's velocity scales: VELOCITY_SCALE times its speed envelope over Dagon's."""
+    return VELOCITY_SCALE * speed_ratio(vehicle_speeds(plant))
+
+
+def residual_scale(plant: Plant) -> np.ndarray:
+    """[3] the residual-acceleration scales: RESIDUAL_SCALE on every vehicle. What a calibrated file gets wrong
+    is not in proportion to its full-thrust acceleration: scaled by it (x53-106 on the BlueROV2), the floors
+    made the learned QP 1.46x its oracle on the BlueROV2's nominal survey, against 1.17x (docs/plant.md)."""
+    return RESIDUAL_SCALE.copy()
+
+
 def physical_scales(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
     """Floors of the residual's input and target scalers: the vehicle's velocity scales and a sixth of
-    each thruster's range. The first online fit often sees a vehicle near rest (the controller acts from
-    the first step): standardised by that narrow buffer alone, the next manoeuvre would be tens of
-    standard deviations out and the residual's extrapolation would swamp the physics."""
+    each thruster's range, and its residual-acceleration scales. The first online fit often sees a vehicle
+    near rest (the controller acts from the first step): standardised by that narrow buffer alone, the next
+    manoeuvre would be tens of standard deviations out and the residual's extrapolation would swamp the
+    physics."""
     p = plant.params
     n_scale = (np.asarray(p.n_max, dtype=float) - np.asarray(p.n_min, dtype=float)) / 6.0
-    return np.concatenate([VELOCITY_SCALE, n_scale]), RESIDUAL_SCALE.copy()
+    return np.concatenate([velocity_scale(plant), n_scale]), residual_scale(plant)
 
 
 @MODELS.register("physics")

@@ -21,7 +21,8 @@ from .buffers import STRATEGIES
 # shipped presets files (``auv replay --presets NAME``): paper.toml, the paper's own training settings
 PRESET_DIR = Path(__file__).with_name("preset_files")
 
-# p (RIRO) and t (thresholds) the paper ran dropout and flipout with; the ensemble's are the classes' defaults
+# p (RIRO) and t (thresholds) the paper ran dropout and flipout with; the ensemble's are the classes' defaults.
+# t is in m/s^2 on Dagon: replay keeps it as it is, build_learner scales it by its vehicle (scaling.threshold_ratio)
 UQ_PARAMS: dict[str, dict[str, dict]] = {
     "dropout": {"riro": {"p": 0.3}, "threshold": {"t": 0.018}, "threshold-greedy": {"t": 0.018}},
     "flipout": {"riro": {"p": 0.7}, "threshold": {"t": 0.02}, "threshold-greedy": {"t": 0.02}},

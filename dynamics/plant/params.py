@@ -91,6 +91,9 @@ class PlantParams:
     - ``dt`` control period [s], ``substeps`` RK4 steps inside it.
     - ``name``, ``reference``: the file's [vehicle] table (its name and the published source of its
       numbers); ``source`` the file it was read from.
+    - ``sensors``: the file's optional [sensors] table, the vehicle's own sensor noise (keys of
+      ``sensors.VEHICLE_SENSOR_KEYS``; those not given keep :class:`~dynamics.plant.sensors.SensorSpec`'s
+      defaults, Dagon's).
     """
 
     M: np.ndarray
@@ -104,6 +107,7 @@ class PlantParams:
     source: str = ""
     name: str = ""
     reference: str = ""
+    sensors: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "M", _arr(self.M, (3, 3), "M"))
@@ -210,6 +214,8 @@ class PlantParams:
             lines.append(f"{name} = [{rows}]")
         for name in ("d_lin", "d_quad", "tau_bias"):
             lines.append(f"{name} = [" + ", ".join(repr(float(x)) for x in getattr(self, name)) + "]")
+        if self.sensors:
+            lines += ["", "[sensors]", *(f"{k} = {float(v)!r}" for k, v in self.sensors.items())]
         for th in self.thrusters:
             lines += ["", "[[thruster]]"]
             if th.name:
@@ -240,8 +246,9 @@ class PlantParams:
         except tomllib.TOMLDecodeError as exc:
             raise ParamError(f"{source}: {exc}") from None
         for key in doc:
-            if key not in ("vehicle", "plant", "thruster"):
-                raise ParamError(f"{source}: {key}: unknown table (known: [vehicle], [plant], [[thruster]])")
+            if key not in ("vehicle", "plant", "thruster", "sensors"):
+                raise ParamError(f"{source}: {key}: unknown table (known: [vehicle], [plant], [sensors], [[thruster]])")
+        sensors = _sensors(doc.get("sensors", {}), source)
         vehicle = doc.get("vehicle", {})
         if not isinstance(vehicle, dict):
             raise ParamError(f"{source}: vehicle: expected a [vehicle] table")
@@ -253,7 +260,7 @@ class PlantParams:
         if "plant" not in doc:
             raise ParamError(f"{source}: no [plant] table")
         plant = dict(doc["plant"])
-        known = {f.name for f in fields(cls)} - {"thrusters", "source", "name", "reference"}
+        known = {f.name for f in fields(cls)} - {"thrusters", "source", "name", "reference", "sensors"}
         for key in plant:
             if key not in known:
                 raise ParamError(f"{source}: [plant].{key}: unknown field (known: {', '.join(sorted(known))})")
@@ -276,6 +283,7 @@ class PlantParams:
                 source=source,
                 name=vehicle.get("name", ""),
                 reference=vehicle.get("source", ""),
+                sensors=sensors,
                 **plant,
             )
         except ParamError as exc:  # in the file's terms: thrusters[2].tau -> [[thruster]] 3: tau
@@ -315,6 +323,20 @@ def _number(t: dict, key: str, where: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ParamError(f"{where}: {key}: expected a number, got {v!r}")
     return float(v)
+
+
+def _sensors(t, source: str) -> dict:
+    """The optional [sensors] table: the vehicle's sensor noise, each a number >= 0."""
+    from .sensors import VEHICLE_SENSOR_KEYS
+
+    if not isinstance(t, dict):
+        raise ParamError(f"{source}: sensors: expected a [sensors] table")
+    for key, v in t.items():
+        if key not in VEHICLE_SENSOR_KEYS:
+            raise ParamError(f"{source}: [sensors].{key}: unknown field (known: {', '.join(VEHICLE_SENSOR_KEYS)})")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise ParamError(f"{source}: [sensors].{key}: expected a number >= 0, got {v!r}")
+    return {k: float(t[k]) for k in VEHICLE_SENSOR_KEYS if k in t}
 
 
 def _thruster(t, where: str) -> ThrusterParams:

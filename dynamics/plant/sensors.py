@@ -8,7 +8,8 @@ the whole sensor record.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
+from typing import Any
 
 import numpy as np
 
@@ -70,6 +71,21 @@ class SensorSpec:
                 raise SensorError(f"{where}.outlier_prob: must be in [0, 1], got {v!r}")
             out[k] = float(v)
         return out
+
+
+# the sensor settings a vehicle file's [sensors] table may give (its own DVL and gyro); the defaults
+# above (SensorSpec's) are Dagon's
+VEHICLE_SENSOR_KEYS = ("dvl_std", "gyro_std", "outlier_scale")
+
+
+def for_vehicle(spec: SensorSpec, vehicle) -> SensorSpec:
+    """A scenario's sensors on a vehicle: each of VEHICLE_SENSOR_KEYS the scenario leaves at its default
+    is the vehicle's (its file's [sensors], ``vehicle``: PlantParams or that dict); one the scenario
+    sets wins. On a vehicle without [sensors] (Dagon) ``spec`` itself."""
+    own = getattr(vehicle, "sensors", vehicle) or {}
+    default = SensorSpec()
+    changes: dict[str, Any] = {k: float(v) for k, v in own.items() if getattr(spec, k) == getattr(default, k)}
+    return replace(spec, **changes) if changes else spec
 
 
 class Sensors:
