@@ -18,6 +18,7 @@ from typing import Any, ClassVar, Literal, Protocol
 
 import numpy as np
 
+from dynamics.plant.scaling import speed_envelope, thrust_accel  # noqa: F401  (the vehicle's range, re-exported)
 from dynamics.registry import Registry
 from dynamics.settings import bounded, each, opt, within
 
@@ -66,57 +67,6 @@ class ControlInfo:
     solve_ms: float = 0.0
     status: str = "ok"
     extra: dict = field(default_factory=dict)
-
-
-def speed_envelope(plant, grid: int = 15, cap: float = 100.0) -> np.ndarray:
-    """[3] the largest |u|, |v| [m/s], |r| [rad/s] the vehicle holds in any steady motion within its
-    thruster limits: per axis and sign, the farthest velocity along that axis whose steady command
-    (``plant.reachable``) is within the limits, found by bisection from each point of a ``grid`` x
-    ``grid`` lattice of the other two velocities, that lattice spanning the envelope found so far
-    (starting from motion along the one axis alone), until the envelope stops growing. inf on an axis
-    a velocity of ``cap`` is still reachable on (no damping bounds it) or none is (the thrusters cannot
-    hold the vehicle even at rest). Dagon: 0.596, 0.235, 1.315."""
-    span, env = np.zeros(3), np.zeros(3)
-    for _ in range(8):
-        bases, dirs = [], []
-        for a in range(3):
-            other = [j for j in range(3) if j != a]
-            axes = [np.linspace(-span[j], span[j], grid) for j in other]
-            lattice = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 2)
-            for sign in (1.0, -1.0):
-                b = np.zeros((len(lattice), 3))
-                b[:, other] = lattice
-                d = np.zeros((len(lattice), 3))
-                d[:, a] = sign
-                bases.append(b)
-                dirs.append(d)
-        base, d = np.concatenate(bases), np.concatenate(dirs)
-        far = plant.reachable(base + cap * d)
-        start = plant.reachable(base)
-        lo, hi = np.zeros(len(base)), np.full(len(base), cap)
-        for _ in range(36):  # cap / 2^36: well under 1e-9
-            mid = 0.5 * (lo + hi)
-            ok = plant.reachable(base + mid[:, None] * d)
-            lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
-        reach = np.abs(d) * np.where(start, lo, 0.0)[:, None]
-        reach[far] = np.where(d[far] != 0, np.inf, 0.0)
-        new = np.maximum(env, reach.max(0))
-        grown = not np.allclose(new, env, rtol=1e-3)
-        env = span = new
-        if not grown or not np.all(np.isfinite(env)):
-            break
-    return np.where(env > 0, env, np.inf)  # no steady motion at all (not even rest) on an axis: unknown
-
-
-def thrust_accel(plant) -> np.ndarray:
-    """[3] the largest |du/dt|, |dv/dt| [m/s^2], |dr/dt| [rad/s^2] the thrusters give at rest (nominal
-    conditions), each thruster at whichever limit adds to that axis. Dagon: 0.103, 0.050, 0.537."""
-    G = plant.thrust_map()  # [N, 3]
-    at_max = G * plant.gains(np.asarray(plant.n_max, float))[:, None]
-    at_min = G * plant.gains(np.asarray(plant.n_min, float))[:, None]
-    forward = np.maximum(at_max, at_min).sum(0)
-    backward = np.minimum(at_max, at_min).sum(0)
-    return np.maximum(forward, -backward)
 
 
 @dataclass(frozen=True)
