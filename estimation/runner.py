@@ -26,6 +26,7 @@ class Record:
     dropout: np.ndarray  # [T] bool: inside a DVL dropout window
     dt: float
     windows: tuple[tuple[float, float], ...] = ()  # the DVL dropout windows (start, length) in s
+    stamp: np.ndarray | None = None  # [T] a recorded log's clock at each row [s since the epoch]; None: simulated
 
 
 def run_filters(

@@ -514,7 +514,9 @@ def run_track(
     torch.manual_seed(cfg.seed)
     loop = ClosedLoop.from_config(cfg, controller_hook)
     cols, wall = loop.run(progress)
-    return cols, summarise(cfg, cols, loop.limits, loop.learner, loop.events, wall)
+    summary = summarise(cfg, cols, loop.limits, loop.learner, loop.events, wall)
+    summary["reference_start_row"] = int(loop.reference.start_row)  # a log reference's first row (its clock)
+    return cols, summary
 
 
 def rmse(cols: dict, mask: np.ndarray) -> dict[str, float]:

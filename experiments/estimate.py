@@ -290,6 +290,7 @@ def calibration_dropouts(duration: float) -> tuple[tuple[float, float], ...]:
 def make_record(cfg: RunConfig, plant: Plant, seed: int, duration: float | None = None) -> Record:
     scen = vehicle_scenario(cfg)
     dt = plant.dt
+    stamp: np.ndarray | None = None  # the recording's clock: a log's only
     if cfg.source == "sim":
         from dynamics.plant.simulate import make_inputs, simulate
 
@@ -315,6 +316,7 @@ def make_record(cfg: RunConfig, plant: Plant, seed: int, duration: float | None 
             scen.sensors, dvl_dropouts=cfg.dvl_dropouts if cfg.dvl_dropouts is not None else default_dropouts(dur)
         )
         truth, n = d.X[rows, :3], d.X[rows, 3:]
+        stamp = log_clock(cfg.data, len(d), dt)[rows]
         sens = Sensors(spec, dt, seed=seed)
         z = np.stack([sens.measure(nu, k) for k, nu in enumerate(truth)])
     else:
@@ -322,7 +324,19 @@ def make_record(cfg: RunConfig, plant: Plant, seed: int, duration: float | None 
     T = len(truth)
     t = dt * np.arange(T)
     dropout = np.array([spec.in_dropout(x) for x in t])
-    return Record(t, truth, n, z, dropout, dt, tuple(spec.dvl_dropouts))
+    return Record(t, truth, n, z, dropout, dt, tuple(spec.dvl_dropouts), stamp)
+
+
+def log_clock(path, n: int, dt: float) -> np.ndarray:
+    """[n] a log's clock at each row [s since the epoch]: its preamble's t0 plus its t column (across its
+    gaps), or rows dt apart from t0 where it has no t column."""
+    from dynamics.data import DataError, load_csv, time_origin
+
+    try:
+        t = load_csv(path, ("t",))["t"]
+    except DataError:
+        t = dt * np.arange(n)
+    return time_origin(path) + t
 
 
 def make_stream(cfg: RunConfig, seed: int, plant: Plant | None = None) -> MeasuredLearning:
@@ -396,6 +410,8 @@ def run_estimate(cfg: RunConfig, progress: Callable[[int, int], None] | None = N
     weights = np.full((len(rec.t), 3), np.nan)
     res = run_filters(rec, filters, stream, progress, prior_weight=weights)
     cols = {"t": rec.t, "dropout": rec.dropout.astype(int)}
+    if rec.stamp is not None:  # on a log: the recording's clock at each row, beside the run's own t
+        cols["stamp"] = rec.stamp
     if np.isfinite(weights).any():  # the evidence-weighted model (--model auto): its prior's weight per output
         for j, a in enumerate("uvr"):
             cols[f"prior_weight_{a}"] = weights[:, j]

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from dynamics.io import as_json, atomic_write_csv, atomic_write_json, atomic_write_text, read_csv_columns, read_json
-from dynamics.rosio import bag_path, check_bag_path, estimate_topics, log_time_base, write_bag
+from dynamics.rosio import bag_path, check_bag_path, estimate_topics, write_bag
 
 from .cli import check_engine, check_out_dir, command_settings, warn_weak_axes
 from .config import add_options, to_toml
@@ -52,7 +52,7 @@ def run(args) -> int:
                 print(f"seed {rc.seed}: finished earlier, kept ({d}/summary.json; --force to redo)", file=sys.stderr)
                 if cfg.format == "mcap" and not (bag / "metadata.yaml").is_file():
                     kept = read_csv_columns(d / "timeseries.csv")
-                    write_bag(bag, kept, estimate_topics(kept), t0=kept_origin(kept))
+                    write_bag(bag, *on_clock(kept))
                 summaries.append(s)
                 continue
         bar = None
@@ -72,12 +72,9 @@ def run(args) -> int:
         cols, summary = run_estimate(rc, progress)
         if bar is not None:
             bar.close()
-        t0 = record_origin(rc)
-        if rc.source == "log":  # the recording's clock at each row, beside the run's own t
-            cols = {"t": cols["t"], "stamp": t0 + np.asarray(cols["t"], dtype=float), **cols}
         atomic_write_csv(d / "timeseries.csv", cols)
         if cfg.format == "mcap":
-            write_bag(bag, cols, estimate_topics(cols), t0=t0)
+            write_bag(bag, *on_clock(cols))
         from .estimate_plots import estimate_figure
 
         estimate_figure(cols, d / "estimate.png", summary)
@@ -97,25 +94,15 @@ def run(args) -> int:
     return 0
 
 
-def record_origin(rc) -> float:
-    """The clock [s since the epoch] at a run's t = 0: on a log (--source log), the log's at the record's
-    first row (its first, or with --model pretrained its test part's, as experiments.estimate.make_record
-    takes them); 0 on a simulation."""
-    if rc.source != "log":
-        return 0.0
-    first = 0
-    if rc.model == "pretrained":
-        from dynamics.data import load_dagon, sequential
-
-        first = int(sequential(len(load_dagon(rc.data)), (0.6, 0.0)).test[0])
-    return log_time_base(rc.data, first)
-
-
-def kept_origin(cols: dict) -> float:
-    """The clock at t = 0 of a finished run's time series: from its stamp column (a run on a log), else 0."""
+def on_clock(cols: dict) -> tuple[dict, list, float]:
+    """``write_bag``'s columns, topics and t0 for a run's time series: on a log (a ``stamp`` column, the
+    recording's clock at each row, across its gaps) stamped by the recording, else from 0."""
+    topics = estimate_topics(cols)
     if "stamp" not in cols or not len(cols["stamp"]):
-        return 0.0
-    return float(cols["stamp"][0] - cols["t"][0])
+        return cols, topics, 0.0
+    stamp = np.asarray(cols["stamp"], dtype=float)
+    # float64 holds the epoch's seconds to ~0.2 us: the offsets from the first row, to the microsecond
+    return {**cols, "t": np.round(stamp - stamp[0], 6)}, topics, float(stamp[0])
 
 
 METRICS = (

@@ -75,7 +75,8 @@ def write_outputs(out: Path, cols: dict, summary: dict, cfg: TrackConfig | None 
     atomic_write_csv(out / "timeseries.csv", cols)
     if cfg is not None and cfg.format == "mcap":
         # on a log's reference the bag keeps the recording's time base (its clock at the log's first row)
-        t0 = log_time_base(cfg.data) if cfg.reference.lower() in ("dagon", "log") and cfg.data else 0.0
+        on_log = cfg.reference.lower() in ("dagon", "log")
+        t0 = log_time_base(cfg.data, int(summary.get("reference_start_row", 0))) if on_log and cfg.data else 0.0
         write_bag(bag_path(out / "timeseries.csv"), cols, track_topics(cols), t0=t0)
     if cfg is not None:
         atomic_write_text(out / "config.toml", to_toml(cfg, "auv track settings (auv track --config config.toml)"))

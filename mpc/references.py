@@ -25,11 +25,13 @@ REFERENCES: Registry = Registry("reference")
 @dataclass(frozen=True)
 class Reference:
     """Set points by linear interpolation of samples ``values`` [K, 3] at times ``times`` [K]; held
-    constant beyond the ends."""
+    constant beyond the ends. ``start_row``: the log row the set points start at (a log's window; 0
+    otherwise), where a run on it takes the recording's clock from."""
 
     times: np.ndarray
     values: np.ndarray
     name: str
+    start_row: int = 0
 
     def __call__(self, t) -> np.ndarray:
         t = np.atleast_1d(np.asarray(t, dtype=float))
@@ -211,7 +213,7 @@ def from_log(path: str | Path | None, duration: float, seed: int = 0, dt: float 
         w = np.stack([np.interp(t, tw, vals[start : start + rows, j]) for j in range(3)], 1)
     w = _smooth(w, t, 1.0)
     w[t < 5.0] *= (t[t < 5.0] / 5.0)[:, None]
-    return Reference(t, w, f"dagon[{start}:{start + rows}]")
+    return Reference(t, w, f"dagon[{start}:{start + rows}]", start)
 
 
 def from_csv(path: str | Path, dt: float | None = None) -> Reference:

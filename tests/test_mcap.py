@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import shutil
 from pathlib import Path
 
@@ -289,7 +290,8 @@ T0 = 1_750_000_123.25  # an ingested log's clock at its t = 0 (seconds since the
 def test_runs_on_a_log_keep_its_time_base(tmp_path, capsys):
     """A log with a ``t0`` preamble whose rows start 2.5 s after it (as an ingested one may): the bags of
     ``auv estimate --source log`` and ``auv track --reference log`` are stamped from the recording's clock
-    at the log's first row, t0 + 2.5 s, not from the epoch; the estimate's CSV keeps t from 0 and gives the
+    at the first row they use (the estimate's first, t0 + 2.5 s; the track reference's seeded row), not
+    from the epoch; the estimate's CSV keeps t from 0 and gives the
     recording's clock in its stamp column. ``auv simulate --start-time`` writes such a log."""
     sim = tmp_path / "sim.csv"
     assert main(["simulate", "--duration", "60", "--seed", "2", "--start-time", str(T0), "--out", str(sim)]) == 0
@@ -317,14 +319,29 @@ def test_runs_on_a_log_keep_its_time_base(tmp_path, capsys):
     assert main(argv) == 0
     assert abs(read_bag(est / "timeseries")["/truth/twist"][1][0] - first) < 1000
 
+    # across a gap in the log (an ingested DVL dropout) the stamps keep the recording's clock
+    gap = tmp_path / "gap.csv"
+    t_gap = cols["t"] + 2.5 + 20.0 * (np.arange(len(cols["t"])) >= 100)
+    atomic_write_csv(gap, {**cols, "t": t_gap}, metadata={"thrusters": "speeds", "t0": repr(T0)})
+    argv_gap = [*argv[:4], str(gap), *argv[5:-1], str(tmp_path / "est-gap")]
+    assert main(argv_gap) == 0
+    c = read_csv_columns(tmp_path / "est-gap" / "timeseries.csv")
+    np.testing.assert_allclose(c["stamp"], T0 + t_gap[: len(c["t"])], rtol=0, atol=1e-6)
+    _, stamps, _ = read_bag(tmp_path / "est-gap" / "timeseries")["/truth/twist"]
+    assert (stamps[100] - stamps[99]) / 1e9 == pytest.approx(20.0 + DT, abs=1e-6)
+
     trk = tmp_path / "trk"
     argv = ["track", "--reference", "log", "--data", str(log), "--duration", "10", "--warmup", "5"]
     assert main([*argv, "--buffer", "20", "--no-progress", "--format", "mcap", "--out", str(trk)]) == 0
     bag = read_bag(trk / "timeseries")
+    # the reference is the log's window from a seeded row: the run's t = 0 is that row's clock
+    row = json.loads((trk / "summary.json").read_text())["reference_start_row"]
+    assert row > 0
+    start = stamp_origin(T0 + float(cols["t"][row]) + 2.5)
     for topic in ("/truth/twist", "/reference/twist", "/thrusters/command"):
         _, stamps, msgs = bag[topic]
-        assert stamps[0] == first, topic
-    assert header_ns(bag["/truth/twist"][2][0]) == first
+        assert stamps[0] == start, topic
+    assert header_ns(bag["/truth/twist"][2][0]) == start
     capsys.readouterr()
 
 

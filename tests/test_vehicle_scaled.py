@@ -15,7 +15,6 @@ from dynamics.plant.scaling import (
     DAGON_SPEEDS,
     accel_ratio,
     speed_ratio,
-    threshold_ratio,
     vehicle_accel,
     vehicle_speeds,
 )
@@ -43,8 +42,7 @@ def test_dagon_is_the_reference_point_exactly(dagon_plant):
     np.testing.assert_array_equal(thrust_accel(dagon_plant), DAGON_ACCEL)
     assert np.all(speed_ratio(vehicle_speeds(dagon_plant)) == 1.0)
     assert np.all(accel_ratio(vehicle_accel(dagon_plant)) == 1.0)
-    assert threshold_ratio(vehicle_accel(dagon_plant)) == 1.0
-    assert np.all(speed_ratio(None) == 1.0) and threshold_ratio(None) == 1.0
+    assert np.all(speed_ratio(None) == 1.0)
     assert speed_ratio([np.inf, 0.5, 1.0])[0] == 1.0  # an axis without a bound keeps Dagon's
 
 
@@ -206,8 +204,8 @@ def test_the_learners_scales_and_thresholds_are_the_vehicles(dagon_plant, rov):
         s = LearnerSettings(strategy=strategy, buffer=20, max_epochs=1)
         assert vars(build_learner(s, 0, "physics", plant=dagon_plant).strategy)["t"] == t
         assert vars(build_learner(s, 0, "physics").strategy)["t"] == t  # no vehicle: Dagon
-        on_rov = vars(build_learner(s, 0, "physics", plant=rov).strategy)["t"]
-        assert on_rov == pytest.approx(t * thrust_accel(rov).mean() / DAGON_ACCEL.mean(), rel=1e-12)
+        # not scaled: by full thrust (x87 on the BlueROV2) the threshold stored no point at all there
+        assert vars(build_learner(s, 0, "physics", plant=rov).strategy)["t"] == t
         assert default_params("ensemble", strategy)["t"] == t  # replay's: the paper's
     assert default_params("dropout", "threshold")["t"] == 0.018
 

@@ -175,7 +175,7 @@ class Greedy(BaseStrategy):
 class Threshold(BaseStrategy):
     """Store when u >= t; drop a uniformly random stored point."""
 
-    t: float = 0.0156  # m/s^2, the paper's on the Dagon log; build_learner sizes it for its vehicle
+    t: float = 0.0156  # m/s^2, the paper's on the Dagon log, on every vehicle
 
     def __post_init__(self) -> None:
         self.t = _check_threshold(self.t)
@@ -192,7 +192,7 @@ class Threshold(BaseStrategy):
 class ThresholdGreedy(BaseStrategy):
     """Store when u >= t and u exceeds the smallest stored uncertainty; drop that point."""
 
-    t: float = 0.0228  # m/s^2, the paper's on the Dagon log; build_learner sizes it for its vehicle
+    t: float = 0.0228  # m/s^2, the paper's on the Dagon log, on every vehicle
     needs_uncertainty: ClassVar[bool] = True
 
     def __post_init__(self) -> None:

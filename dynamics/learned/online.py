@@ -369,7 +369,6 @@ def build_learner(
         raise ValueError(f"prior must be one of {', '.join(PRIORS)}, got {prior!r}")
     from ..plant.equations import Plant
     from ..plant.params import dagon
-    from ..plant.scaling import threshold_ratio, vehicle_accel
 
     plant = Plant(dagon()) if plant is None else plant
     d_in = 3 + plant.params.n_thrusters
@@ -384,10 +383,7 @@ def build_learner(
         model.set_anchor(anchor)
     else:
         model = make_model(uq, d_in, 3, config, seed=seed)
-    params = default_params(uq, strategy)
-    if "t" in params:  # a threshold on the predicted std (m/s^2, mean over the axes): Dagon's, sized for the vehicle
-        params["t"] = params["t"] * threshold_ratio(vehicle_accel(plant))
-    strat = make_strategy(strategy, np.random.default_rng([seed, 6]), **params)
+    strat = make_strategy(strategy, np.random.default_rng([seed, 6]), **default_params(uq, strategy))
     learner = OnlineLearner(model, strat, settings.buffer, d_in, 3, max_epochs=settings.max_epochs)
     if prior == "dagon":
         from ..data import load_dagon, subsampled_sequential

@@ -22,7 +22,7 @@ from .buffers import STRATEGIES
 PRESET_DIR = Path(__file__).with_name("preset_files")
 
 # p (RIRO) and t (thresholds) the paper ran dropout and flipout with; the ensemble's are the classes' defaults.
-# t is in m/s^2 on Dagon: replay keeps it as it is, build_learner scales it by its vehicle (scaling.threshold_ratio)
+# t is in m/s^2, the paper's on Dagon, kept on every vehicle (scaled by full thrust it stored nothing on the BlueROV2)
 UQ_PARAMS: dict[str, dict[str, dict]] = {
     "dropout": {"riro": {"p": 0.3}, "threshold": {"t": 0.018}, "threshold-greedy": {"t": 0.018}},
     "flipout": {"riro": {"p": 0.7}, "threshold": {"t": 0.02}, "threshold-greedy": {"t": 0.02}},

@@ -40,14 +40,6 @@ def accel_ratio(accel) -> np.ndarray:
     return _ratio(accel, DAGON_ACCEL, "a thrust acceleration")
 
 
-def threshold_ratio(accel) -> float:
-    """The vehicle's mean full-thrust acceleration over Dagon's (1.0 for None): the scale of a threshold
-    on a learned model's uncertainty, the mean over the axes of its predicted std."""
-    if accel is None:
-        return 1.0
-    return float(np.mean(np.asarray(accel, dtype=float)) / np.mean(DAGON_ACCEL))
-
-
 def speed_envelope(plant, grid: int = 15, cap: float = 100.0) -> np.ndarray:
     """[3] the largest |u|, |v| [m/s], |r| [rad/s] the vehicle holds in any steady motion within its
     thruster limits: per axis and sign, the farthest velocity along that axis whose steady command
