@@ -158,6 +158,7 @@ def track_topics(cols: Mapping[str, Any]) -> list[Topic]:
         Topic("/controller/status", "string", ("status",)),
         Topic("/estimator/estimate_ms", "float", ("estimate_ms",)),
         *prior_weight_topic(cols),
+        *health_topic(cols),
     ]
 
 
@@ -170,6 +171,13 @@ def prior_weight_topic(cols: Mapping[str, Any]) -> list[Topic]:
         np.isfinite(np.asarray(cols[c], dtype=float)).any() for c in PRIOR_WEIGHT_COLUMNS
     )
     return [Topic("/learner/prior_weight", "array", PRIOR_WEIGHT_COLUMNS)] if have else []
+
+
+def health_topic(cols: Mapping[str, Any]) -> list[Topic]:
+    """/learner/thruster_health (one per thruster, n1..nN) where the run estimated its thrusters' healths."""
+    names = numbered(cols, "health_n")
+    have = bool(names) and any(np.isfinite(np.asarray(cols[c], dtype=float)).any() for c in names)
+    return [Topic("/learner/thruster_health", "array", names)] if have else []
 
 
 def estimate_topics(cols: Mapping[str, Any]) -> list[Topic]:

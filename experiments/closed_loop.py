@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from dynamics.learned.evidence import EvidenceSettings, prior_weight_summary
+from dynamics.learned.health import HealthSettings
 from dynamics.learned.online import PRIORS, LearnerSettings, OnlineLearner, build_learner, default_anchor
 from dynamics.learned.targets import MeasuredLearning
 from dynamics.plant import scenarios
@@ -134,6 +135,7 @@ class TrackConfig:
     # fifo: the lowest tracking error on the benchmark's tune split
     learner: LearnerSettings = table(LearnerSettings, "the online learner")
     evidence: EvidenceSettings = table(EvidenceSettings, "the weighing of the file's thruster map (--prior auto)")
+    health: HealthSettings = table(HealthSettings, "each thruster's effectiveness, estimated online (docs/health.md)")
     linear: LinearSettings = table(LinearSettings, "the linearised QP: linear, oracle-linear, nominal-linear")
     mppi: MPPISettings = table(MPPISettings, "MPPI: mppi, oracle, nominal")
     cem: CEMSettings = table(CEMSettings, "CEM: cem, oracle-cem, nominal-cem")
@@ -267,10 +269,15 @@ def command_columns(n_thrusters: int) -> tuple[str, ...]:
     return tuple(f"n{j + 1}" for j in range(n_thrusters))
 
 
+def health_columns(n_thrusters: int) -> tuple[str, ...]:
+    """The thrusters' health columns of a run's time series: health_n1 .. health_nN (NaN where none is estimated)."""
+    return tuple(f"health_{c}" for c in command_columns(n_thrusters))
+
+
 def columns(n_thrusters: int = 3) -> tuple[str, ...]:
     """The columns of a run's time series for a vehicle of N thrusters (n1..nN between the estimate and
-    its std)."""
-    return COLUMNS[:10] + command_columns(n_thrusters) + COLUMNS[10:]
+    its std, their healths last)."""
+    return COLUMNS[:10] + command_columns(n_thrusters) + COLUMNS[10:] + health_columns(n_thrusters)
 
 
 COLUMNS = (  # every column but the commands (see :func:`columns`)
@@ -369,10 +376,17 @@ class ClosedLoop:
         if cfg.learned or ESTIMATORS.get(cfg.estimator).needs_model:
             anchor = default_anchor(cfg.prior) if cfg.anchor is None else cfg.anchor
             learner = build_learner(
-                cfg.learner, cfg.seed, cfg.prior, cfg.data, anchor=anchor, plant=nominal, evidence=cfg.evidence
+                cfg.learner,
+                cfg.seed,
+                cfg.prior,
+                cfg.data,
+                anchor=anchor,
+                plant=nominal,
+                evidence=cfg.evidence,
+                health=cfg.health,
             )
             learning = MeasuredLearning(learner, dt, warm=not learner.fitted, anchor=anchor)
-        model = learner.model if learner is not None else None
+        model = learner.acting if learner is not None else None  # the model through the thrusters' healths
         controller = make_controller(
             cfg.controller, nominal, model, limits, cfg.planner_settings, seed=cfg.seed, truth=plant, scenario=scen
         )
@@ -470,6 +484,10 @@ class ClosedLoop:
         weights = getattr(self.learner.model, "weights_now", None) if self.learner is not None else None
         if weights is not None:  # the evidence-weighted model's weight of its physics prior, per output
             c["prior_weight_u"][k], c["prior_weight_v"][k], c["prior_weight_r"][k] = weights
+        health = self.learner.health if self.learner is not None else None
+        if health is not None:
+            for j, name in enumerate(health_columns(self.N)):
+                c[name][k] = health.h[j]
         self.status[k] = info.status
 
     def advance(self, cmd: np.ndarray) -> None:
@@ -562,12 +580,40 @@ def summarise(cfg: TrackConfig, cols, limits: Limits, learner, events, wall) -> 
         "wall_s": wall,
         "config": cfg.to_dict(),
     }
+    summary.update(health_summary(cols, t, cfg, len(limits.n_min)))
     faults = scenarios.load(cfg.scenario).fault_times
     if faults:
         f = faults[0]
         summary["fault_time"] = f
         summary.update({f"after_fault_{k}": v for k, v in rmse(cols, (t >= f) & (t < f + 60.0)).items()})
     return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in summary.items()}
+
+
+def health_summary(cols, t: np.ndarray, cfg: TrackConfig, n_thrusters: int) -> dict:
+    """The thrusters' healths (where estimated): per thruster its least value after the warm-up and its last;
+    per thruster fault of the scenario, the seconds from the fault until the thruster's health is below the
+    middle of 1 and what the fault leaves it (0.5 for a failure, 0.75 for a loss of half), and the least health
+    of the thrusters with no fault after the warm-up (None where the health never gets there)."""
+    H = np.stack([np.asarray(cols[c], dtype=float) for c in health_columns(n_thrusters)], 1)
+    if not np.isfinite(H).any():
+        return {}
+    keep = t >= cfg.warmup
+    out: dict = {
+        "health_min": [float(np.nanmin(H[keep, j])) if keep.any() else None for j in range(n_thrusters)],
+        "health_final": [float(H[-1, j]) for j in range(n_thrusters)],
+    }
+    faults = [f for f in scenarios.load(cfg.scenario).faults if f.kind in ("failure", "degradation")]
+    if faults:
+        hit = {f.thruster - 1 for f in faults}
+        detect = []
+        for f in faults:
+            level = 0.5 * (1.0 + f.efficiency(f.time + 1e9))
+            below = np.flatnonzero((t >= f.time) & (H[:, f.thruster - 1] < level))
+            detect.append(float(t[below[0]] - f.time) if len(below) else None)
+        out["health_detect_s"] = detect
+        others = [j for j in range(n_thrusters) if j not in hit]
+        out["health_min_unfaulted"] = float(np.nanmin(H[keep][:, others])) if others and keep.any() else None
+    return out
 
 
 def run_cost(cfg: TrackConfig) -> float:

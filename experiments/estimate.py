@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from dynamics.learned.evidence import EvidenceSettings, prior_weight_summary
+from dynamics.learned.health import HealthSettings
 from dynamics.learned.online import LearnerSettings, build_learner
 from dynamics.learned.targets import MeasuredLearning
 from dynamics.plant import scenarios
@@ -145,6 +146,7 @@ class EstimateConfig:
     )
     learner: LearnerSettings = table(lambda: LearnerSettings(strategy="reservoir"), "the online learner")
     evidence: EvidenceSettings = table(EvidenceSettings, "the weighing of the file's thruster map of --model auto")
+    health: HealthSettings = table(HealthSettings, "each thruster's effectiveness, estimated online (docs/health.md)")
     # the central image by default here (auv track's filter: the weighted mean); the physics model's residual
     # weighed by its members' agreement (k = 1, chosen on the estimation tune cases: docs/estimation.md; auv
     # track's filter keeps the residual as it is, the closed loop's defaults were chosen with it)
@@ -232,6 +234,7 @@ class EstimateConfig:
             warmup=self.eval_from,
             learner=self.learner,
             evidence=self.evidence,
+            health=self.health,
             ukf=self.ukf,
         )
 
@@ -255,6 +258,7 @@ class RunConfig:
     warmup: float
     learner: LearnerSettings
     evidence: EvidenceSettings
+    health: HealthSettings
     ukf: UKFSettings
 
     def to_dict(self) -> dict:
@@ -352,7 +356,7 @@ def make_stream(cfg: RunConfig, seed: int, plant: Plant | None = None) -> Measur
     # no anchor, with the physics prior too: in the filter the residual's own spread is the process noise, and
     # an anchored residual (the closed loop's default) covered the truth in the log's DVL dropouts on 86-89%
     # of the steps instead of 97-98% (docs/estimation.md)
-    learner = build_learner(cfg.learner, seed, prior, cfg.data, train_rows, plant=plant, evidence=cfg.evidence)
+    learner = build_learner(cfg.learner, seed, prior, cfg.data, train_rows, plant=plant, evidence=cfg.evidence, health=cfg.health)
     return MeasuredLearning(learner, plant.dt, warm=not learner.fitted)
 
 
@@ -398,12 +402,12 @@ def run_estimate(cfg: RunConfig, progress: Callable[[int, int], None] | None = N
         )
 
         def context(name, gg, c):
-            return filter_context(cfg, plant, cstream.learner.model if cstream else None, name, gg, c)
+            return filter_context(cfg, plant, cstream.learner.acting if cstream else None, name, gg, c)
 
         g = tune_fixed_q(cal, tuned, context, cstream, warmup=cfg.warmup, coverage=cfg.dropout_coverage, grid=grid)
     rec = make_record(cfg, truth, cfg.seed)
     stream = make_stream(cfg, cfg.seed, plant) if needs_model else None
-    model = stream.learner.model if stream else None
+    model = stream.learner.acting if stream else None  # the model through the thrusters' healths
     filters = {
         n: make_estimator(n, filter_context(cfg, plant, model, n, g.get(n), g.get("dropout_inflation"))) for n in names
     }

@@ -125,6 +125,15 @@ def print_summary(s: dict) -> None:
     if s.get("prior_weight_mean") is not None:  # the evidence-weighted model (--prior auto)
         rows.append(("prior weight u, v, r (mean)", ", ".join(f"{s[f'prior_weight_{a}_mean']:.2f}" for a in "uvr")))
         rows.append(("prior weight u, v, r (final)", ", ".join(f"{s[f'prior_weight_{a}_final']:.2f}" for a in "uvr")))
+    if s.get("health_final") is not None:  # the thrusters' healths (docs/health.md)
+        rows.append(("thruster health (final)", ", ".join(f"{h:.2f}" for h in s["health_final"])))
+        if s.get("health_detect_s") is not None:
+            rows.append(
+                (
+                    "fault seen by the health after [s]",
+                    ", ".join("-" if d is None else f"{d:.1f}" for d in s["health_detect_s"]),
+                )
+            )
     if "after_fault_rmse_total" in s:
         rows.append((f"RMSE total, 60 s after t={s['fault_time']:g}", s["after_fault_rmse_total"]))
 

@@ -1,5 +1,6 @@
 """The figure of one ``auv track`` run: reference vs actual per axis with the model's uncertainty band,
-thrust (and, with ``--prior auto``, the weight of the file's thruster map per output), the points stored so far and
+thrust (and, with ``--prior auto``, the weight of the file's thruster map per output), the thrusters' healths
+where they are estimated, the points stored so far and
 the solve time (on a log axis: the first solve, which builds the QP, takes a second or more)."""
 
 from __future__ import annotations
@@ -13,7 +14,9 @@ from .plots import plt, save_png
 
 def track_figure(cols: dict, path: Path, summary: dict) -> None:
     t = np.asarray(cols["t"], dtype=float)
-    fig, axes = plt.subplots(5, 1, figsize=(11, 12), sharex=True)
+    health = [np.asarray(cols[f"health_n{j}"], dtype=float) for j in range(1, 1000) if f"health_n{j}" in cols]
+    health = health if any(np.isfinite(h).any() for h in health) else []
+    fig, axes = plt.subplots(5 + bool(health), 1, figsize=(11, 12 + 2 * bool(health)), sharex=True)
     for ax, a, unit in zip(axes[:3], "uvr", ("m/s", "m/s", "rad/s")):
         ax.plot(t, cols[f"ref_{a}"], "k--", lw=1, label="reference")
         ax.plot(t, cols[a], lw=1, label="actual")
@@ -48,13 +51,20 @@ def track_figure(cols: dict, path: Path, summary: dict) -> None:
         ax3.set_ylim(-0.05, 1.05)
         ax3.set_ylabel("file's map weight")
         ax3.legend(loc="lower right", fontsize=8)
+    if health:  # the thrusters' healths
+        axh = axes[4]
+        for j, h in enumerate(health):
+            axh.plot(t, h, lw=1.0, color=f"C{j}", label=f"n{j + 1}")
+        axh.set_ylim(-0.05, max(1.55, float(np.nanmax(np.concatenate(health))) + 0.05))
+        axh.set_ylabel("thruster health")
+        axh.legend(loc="lower left", fontsize=8, ncol=min(len(health), 4))
     stored = np.asarray(cols["stored"], dtype=float) == 1
     solve = np.asarray(cols["solve_ms"], dtype=float)
-    axes[4].plot(t, np.where(solve > 0, solve, np.nan), lw=0.6, color="C2", label="solve time [ms]")
-    axes[4].set_yscale("log")
-    axes[4].set_ylabel("solve [ms, log]")
+    axes[-1].plot(t, np.where(solve > 0, solve, np.nan), lw=0.6, color="C2", label="solve time [ms]")
+    axes[-1].set_yscale("log")
+    axes[-1].set_ylabel("solve [ms, log]")
     if stored.any():
-        ax2 = axes[4].twinx()
+        ax2 = axes[-1].twinx()
         buffer = c.get("learner", {}).get("buffer")
         ax2.plot(t, np.cumsum(stored), color="C3", lw=1)
         ax2.set_ylabel("points stored, total" + (f"\n(the buffer keeps {buffer})" if buffer else ""), color="C3")

@@ -47,6 +47,14 @@ def dense_jacobians(params: DenseParams, X: torch.Tensor, U: torch.Tensor):
     xm, xs, ym, ys = (
         torch.as_tensor(a, dtype=torch.float32) for a in (params.x_mean, params.x_std, params.y_mean, params.y_std)
     )
+    slope = None
+    if params.commands is not None:  # the commands through the thrusters' healths, and d(speed)/d(command)
+        Ur = U.detach().clone().requires_grad_(True)
+        with torch.enable_grad():
+            Ue = params.commands.speeds(Ur)
+            if Ue is not Ur:
+                slope = torch.autograd.grad(Ue.sum(), Ur)[0]  # [R, N]: each speed depends on its command only
+        U = Ue.detach()
     with torch.no_grad():
         xu = torch.cat([X, U], -1)
         E = params.layers[0][0].shape[0]
@@ -66,7 +74,8 @@ def dense_jacobians(params: DenseParams, X: torch.Tensor, U: torch.Tensor):
         if params.nominal is not None:
             Fn, Jn = _nominal_jacobians(params.nominal, xu)
             F, J = F + Fn, J + Jn
-    return F, J[:, :, :3], J[:, :, 3:]
+    Ju = J[:, :, 3:] if slope is None else J[:, :, 3:] * slope[:, None, :]
+    return F, J[:, :, :3], Ju
 
 
 def _nominal_eps(n_thrusters: int) -> np.ndarray:
@@ -310,6 +319,8 @@ def fused_rollout(
     WLt = (WL * (ys * dt)).transpose(1, 2).contiguous()  # [E, 3, h]
     bLt = ((bL * ys + ym + (0.0 if bias is None else bias)) * dt).transpose(1, 2).contiguous()  # [E, 3, 1]
     E = W1.shape[0]
+    if params.commands is not None:  # the commands through the thrusters' healths
+        U = params.commands.speeds(U)
     K, H, N = U.shape
     Ut = U.permute(1, 2, 0).unsqueeze(1).expand(H, E, N, K)  # [H, E, N, K]
     x = torch.as_tensor(np.asarray(x0, dtype=np.float32)).reshape(1, 3, 1).expand(E, 3, K)

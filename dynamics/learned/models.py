@@ -79,6 +79,9 @@ class DenseParams:
     y_std: np.ndarray
     # a physics-informed model: the plant whose nominal accelerations are added to the ensemble's
     nominal: Any = None
+    # the thrusters' healths (``dynamics.learned.health.ThrusterHealth``): the commands are taken to the
+    # speeds the model sees by its ``speeds`` before the layers (None: as they are)
+    commands: Any = None
 
 
 @runtime_checkable

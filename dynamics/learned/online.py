@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -17,6 +18,7 @@ from ..data import Dataset, make_split
 from ..settings import check_fields, ge, lower, opt, within
 from .buffers import Buffer, SelectionStrategy, online_strategies
 from .engine import ENGINES
+from .health import HealthAdjusted, HealthSettings, ThrusterHealth
 from .models import UncertaintyModel, base_models
 
 Progress = Callable[[int, int], None]  # (done, total)
@@ -46,12 +48,17 @@ class OnlineLearner:
         d_in: int,
         d_out: int,
         max_epochs: int | None = None,
+        health: ThrusterHealth | None = None,
     ) -> None:
         self.model, self.strategy = model, strategy
         self.buffer = Buffer(capacity, d_in, d_out)
         self.max_epochs = max_epochs
         self.retrains = 0
         self.fitted = False
+        # the thrusters' healths, fed by the same points (None: not estimated); the points stored carry the
+        # speeds the healths give their commands, and the model seen through the healths is ``acting``
+        self.health = health
+        self.acting = model if health is None else HealthAdjusted(model, health)
 
     def _retrain(self) -> None:
         self.model.fit(self.buffer.X, self.buffer.Y, max_epochs=self.max_epochs)
@@ -84,6 +91,11 @@ class OnlineLearner:
         """:meth:`observe` without the retrain (the point stored or not, its slot)."""
         buf = self.buffer
         buf.seen += 1
+        if self.health is not None and self.fitted:
+            # the healths first; the point is then what the thrusters delivered: its commands at the speeds
+            # that give the thrust they gave (the model learns the vehicle, the healths what changed in it)
+            self.health.update(x, y, self.model)
+            x = np.concatenate([x[:3], self.health.speeds(x[3:])])
         weigh = getattr(self.model, "weigh", None)
         if weigh is not None and self.fitted:  # a model that learns from its own prediction of the point
             weigh(x, y)
@@ -346,6 +358,7 @@ def build_learner(
     anchor: float = 0.0,
     plant=None,
     evidence=None,
+    health: HealthSettings | None = None,
 ) -> OnlineLearner:
     """An :class:`OnlineLearner` of ``settings`` on a fresh model with the presets of its strategy
     (``dynamics.learned.presets``). ``prior``: ``none`` (random weights), ``dagon`` (fitted first, 30
@@ -353,8 +366,9 @@ def build_learner(
     later fits are anchored there), ``physics`` (the calibrated plant plus a residual learned online:
     ``dynamics.learned.physics``), ``auto`` (that model with its thruster map weighed between the file's
     and the buffer's by the stream's evidence: ``dynamics.learned.evidence``, with ``evidence`` its
-    :class:`~dynamics.learned.evidence.EvidenceSettings`, None the defaults). ``plant``: the vehicle's
-    model (a :class:`dynamics.plant.equations.Plant`; None: the calibrated Dagon): the physics prior's
+    :class:`~dynamics.learned.evidence.EvidenceSettings`, None the defaults). ``health``: the thrusters'
+    healths estimated beside the model (:mod:`dynamics.learned.health`; None: the defaults, on). ``plant``:
+    the vehicle's model (a :class:`dynamics.plant.equations.Plant`; None: the calibrated Dagon): the physics prior's
     nominal plant, and its N thrusters give the
     inputs (u, v, r, n1..nN), d_in = 3 + N. The ``dagon`` prior is fitted on the log at ``data`` (the real
     Dagon log by default, or one written by ``auv ingest``): its thruster columns must be the vehicle's."""
@@ -384,7 +398,13 @@ def build_learner(
     else:
         model = make_model(uq, d_in, 3, config, seed=seed)
     strat = make_strategy(strategy, np.random.default_rng([seed, 6]), **default_params(uq, strategy))
-    learner = OnlineLearner(model, strat, settings.buffer, d_in, 3, max_epochs=settings.max_epochs)
+    health = HealthSettings() if health is None else health
+    tracker = None
+    if health.enabled:  # the input map the healths scale: the model's own where it has one (its nominal plant's)
+        inner: Any = model
+        thrust_map = (lambda: inner.plant.thrust_map()) if prior in ("physics", "auto") else plant.thrust_map
+        tracker = ThrusterHealth(plant, plant.dt, health, thrust_map)
+    learner = OnlineLearner(model, strat, settings.buffer, d_in, 3, max_epochs=settings.max_epochs, health=tracker)
     if prior == "dagon":
         from ..data import load_dagon, subsampled_sequential
 

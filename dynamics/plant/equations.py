@@ -124,6 +124,23 @@ class Plant:
         na = xp.abs(n)
         return xp.where(n >= 0, k[:, 0] * n + k[:, 1] * n * na, k[:, 2] * n + k[:, 3] * n * na)
 
+    def speeds_for(self, n, h):
+        """Speeds [..., N] at which each thruster gives h [N] (>= 0) times its thrust at speeds n [..., N]:
+        a thruster's effectiveness as a change of its speed (numpy or torch, differentiable; h = 1 gives n,
+        h = 0 a speed of no thrust). Per direction |g| = m (a + b m) past the dead band, m = |n| - d, so
+        m' = m 2 h (a + b m) / (a + sqrt(a^2 + 4 b h m (a + b m)))."""
+        xp, c = _xp(n), self._c(n)
+        k, dz = c["k"], c["dz"]
+        h = torch.as_tensor(h, dtype=n.dtype) if xp is torch else np.asarray(h, dtype=float)
+        fwd = n >= 0
+        a = xp.where(fwd, k[:, 0], k[:, 2])
+        b = xp.where(fwd, k[:, 1], k[:, 3])
+        m = xp.clip(xp.abs(n) - dz, 1e-6, None)  # (the ratio's limit at m = 0: h where a > 0, sqrt(h) where not)
+        tm = a + b * m
+        ratio = 2 * h * tm / (a + xp.sqrt(a * a + 4 * b * h * m * tm) + 1e-30)
+        beyond = n - xp.sign(n) * xp.clip(xp.abs(n), None, dz)  # the signed speed past the band (n where none)
+        return n - beyond * (1 - ratio)
+
     def thrust_map(self) -> np.ndarray:
         """G [N, 3]: the accelerations per unit thrust of each thruster, B^T M^-T (nominal conditions)."""
         return self._np["B"].T @ self._np["Minv"].T
