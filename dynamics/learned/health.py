@@ -68,10 +68,10 @@ class HealthSettings:
         return self.health == "on"
 
 
-# the biases' random walk per sqrt(second) and their start std, as shares of the thrusters' full
-# acceleration per output: slow beside the healths (a step is a health's, a drift the bias's)
-BIAS_RATE = 0.005
-BIAS_START = 0.02
+# the biases' random walk per sqrt(second), and their std when the healths start, in standard deviations of
+# the innovations' noise: slow beside the healths (a step is a health's, a drift the bias's)
+BIAS_RATE = 0.2
+BIAS_START = 1.0
 # the innovations' variance per output: its forgetting per point, and its floor as a share of the
 # thrusters' full acceleration per output (squared)
 NOISE_MEMORY = 0.99
@@ -85,9 +85,12 @@ IDLE = 0.05
 SETTLE_POINTS = 40
 # the step detector: a CUSUM of the innovations' normalised square (3 degrees of freedom) less its mean and
 # this allowance per point; past the threshold the healths' variance is raised by STEP_VAR and the sum restarts
-CUSUM_ALLOWANCE = 3.0
-CUSUM_THRESHOLD = 30.0
+CUSUM_ALLOWANCE = 6.0
+CUSUM_THRESHOLD = 60.0
 STEP_VAR = 0.25
+# the learner holds its points while a change is being explained: HOLD_S after a step, HOLD_MAX_S at most
+HOLD_S = 3.0
+HOLD_MAX_S = 10.0
 # the most points of a CUSUM run a step is fitted on
 RUN_POINTS = 40
 # an innovation counts up to this many of its standard deviations (Huber): one outlier moves no health
@@ -114,11 +117,13 @@ class ThrusterHealth:
         self.thrust_full = np.maximum(full.sum(1), 1e-12)  # [N]
         self.h = np.ones(N)
         self.d = np.zeros(3)
-        self.P = np.diag(np.r_[np.full(N, 1e-4), (BIAS_START * self.scale) ** 2])
+        self.P = np.diag(np.r_[np.full(N, 1e-4), np.ones(3)])  # the biases' part set when the noise is measured
         self.r = (NOISE_FLOOR * self.scale) ** 2  # [3]
         self._e2 = np.zeros(3)
         self.cusum = 0.0
         self.steps = 0  # steps the detector found
+        self.since_step = 10**9  # points scored since the last step
+        self.held = 0  # points in a row the learner was told to hold
         self._run: list = []  # (innovation, C, S^-1) of the points of the CUSUM's present run
         self._window: list = []  # the last five points' (prediction, C, healths then, target)
         self.updates = 0
@@ -158,17 +163,19 @@ class ThrusterHealth:
         H = np.hstack([C, np.eye(3)])  # [3, N + 3]
         e = y - pred - self.d
         self.updates += 1
+        self.since_step += 1
         if self.updates <= SETTLE_POINTS:  # the noise first, from the mean square of the first points
             self._e2 += e * e
             self.r = np.maximum(self._e2 / self.updates, (NOISE_FLOOR * self.scale) ** 2)
             if self.updates < SETTLE_POINTS:
                 return
+            self.P[N:, N:] = np.diag(BIAS_START**2 * self.r)
         # predict: a health its thruster does not show (run at under IDLE of its full acceleration) drifts back
         # toward 1; all walk
         idle = np.abs(C).sum(0) < IDLE * self.thrust_full
         a = np.where(idle, dt / s.health_recovery, 0.0)
         self.h = self.h + a * (1.0 - self.h)
-        Q = np.diag(np.r_[np.full(N, s.health_rate**2 * dt), (BIAS_RATE * self.scale) ** 2 * dt])
+        Q = np.diag(np.r_[np.full(N, s.health_rate**2 * dt), BIAS_RATE**2 * self.r * dt])
         F = np.diag(np.r_[1 - a, np.ones(3)])
         P = F @ self.P @ F.T + Q
         S = H @ P @ H.T + np.diag(self.r)
@@ -194,6 +201,7 @@ class ThrusterHealth:
             self.cusum = 0.0
             self._run.clear()
             self.steps += 1
+            self.since_step = 0
         # an innovation counts up to HUBER of its std; the noise follows the innovations so clipped (a step
         # must not hide itself by raising it)
         sd = np.sqrt(np.diag(S))
@@ -207,6 +215,17 @@ class ThrusterHealth:
         self.P = 0.5 * (P + P.T)
         self.h = np.clip(state[:N], 0.0, s.health_ceiling)
         self.d = state[N:]
+
+
+    @property
+    def changing(self) -> bool:
+        """Whether the stream shows a change the healths do not yet explain: the step detector's sum above a
+        third of its threshold, or a step found within the last HOLD_S seconds. The learner stores no point
+        then (it would learn the change with the thruster's speed as the healths had it before), for at
+        most HOLD_MAX_S seconds in a row (an error the healths never explain must not stop learning)."""
+        hold = self.cusum > CUSUM_THRESHOLD / 3 or self.since_step * self.dt < HOLD_S
+        self.held = self.held + 1 if hold else 0
+        return hold and self.held * self.dt <= HOLD_MAX_S
 
 
 class HealthAdjusted:

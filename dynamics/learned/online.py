@@ -96,6 +96,8 @@ class OnlineLearner:
             # that give the thrust they gave (the model learns the vehicle, the healths what changed in it)
             self.health.update(x, y, self.model)
             x = np.concatenate([x[:3], self.health.speeds(x[3:])])
+            if self.health.changing:  # a change the healths do not yet explain: the point is not learned from
+                return Decision(float("nan"), False, None, False)
         weigh = getattr(self.model, "weigh", None)
         if weigh is not None and self.fitted:  # a model that learns from its own prediction of the point
             weigh(x, y)
