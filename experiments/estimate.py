@@ -356,7 +356,9 @@ def make_stream(cfg: RunConfig, seed: int, plant: Plant | None = None) -> Measur
     # no anchor, with the physics prior too: in the filter the residual's own spread is the process noise, and
     # an anchored residual (the closed loop's default) covered the truth in the log's DVL dropouts on 86-89%
     # of the steps instead of 97-98% (docs/estimation.md)
-    learner = build_learner(cfg.learner, seed, prior, cfg.data, train_rows, plant=plant, evidence=cfg.evidence, health=cfg.health)
+    learner = build_learner(
+        cfg.learner, seed, prior, cfg.data, train_rows, plant=plant, evidence=cfg.evidence, health=cfg.health
+    )
     return MeasuredLearning(learner, plant.dt, warm=not learner.fitted)
 
 

@@ -216,7 +216,6 @@ class ThrusterHealth:
         self.h = np.clip(state[:N], 0.0, s.health_ceiling)
         self.d = state[N:]
 
-
     @property
     def changing(self) -> bool:
         """Whether the stream shows a change the healths do not yet explain: the step detector's sum above a
