@@ -167,6 +167,7 @@ class EstimatorFacts:
 
     needs_model: ClassVar[bool] = False  # runs on the online-learned model
     tuned: ClassVar[bool] = False  # a calibration run picks its fixed Q (or its floor and dropout scale)
+    needs_truth: ClassVar[bool] = False  # the simulator hands it the true state each step (``truth``)
 
 
 ESTIMATORS: Registry[type[EstimatorFacts]] = Registry("estimator", group="auv.estimators")
@@ -305,6 +306,34 @@ class Raw(EstimatorFacts):
         self.x = np.where(have, z, self.x)
         self.P = np.diag(d)
         return self.x.copy(), self.P.copy()
+
+
+@ESTIMATORS.register("truth")
+class TrueState(EstimatorFacts):
+    """The simulated vehicle's true velocities, handed over by the closed loop before each step (``truth``):
+    what the bound oracle acts on. Only a simulator has it."""
+
+    needs_truth = True
+    repairs = 0
+    nis = float("nan")
+    nz = 0
+
+    def __init__(self, ctx: EstimatorContext) -> None:
+        self.ctx = ctx
+        self.truth: np.ndarray | None = None
+        self.x = np.zeros(3)
+
+    def reset(self, x0, P0) -> None:
+        self.x = np.asarray(x0, dtype=float).copy()
+
+    def set_disturbance(self, bias: np.ndarray) -> None:
+        pass  # no process model
+
+    def step(self, u, z):
+        if self.truth is None:
+            raise RuntimeError("estimator 'truth' runs only in a simulation that hands it the true state")
+        self.x = np.asarray(self.truth, dtype=float).copy()
+        return self.x.copy(), np.zeros((3, 3))
 
 
 def make_estimator(name: str, ctx: EstimatorContext) -> Estimator:

@@ -118,6 +118,18 @@ SPLITS["gen-tune"] = _family_split(gen_members("tune"), ("survey", "steps"), (20
 SPLITS["gen-test"] = _family_split(gen_members("test"), ("figure-eight", "sprint"), (30, 31))
 
 
+# thruster failures, one case per thruster of a four-thruster vehicle (run with --vehicle bluerov2-heavy): on two
+# of the test split's references and seeds no setting was chosen on; thruster health was chosen on Dagon's
+# tune split and on the BlueROV2's thruster 2 failing on survey and steps, seeds 0 and 1 (docs/health.md)
+SPLITS["failure-test"] = Split(
+    references=("random-smooth", "zigzag"),
+    scenarios=tuple(
+        _s(f"thruster-failure-n{j}@{EVENT_TIME:g}", f"thruster-failure-n{j}@{EVENT_TIME:g}") for j in (1, 2, 3, 4)
+    ),
+    seeds=(40, 41, 42),
+)
+
+
 @dataclass(frozen=True)
 class Case:
     split: str

@@ -76,7 +76,7 @@ def _fields() -> list:
                 "which cases: tune (the default: where settings are chosen) or test (held out: only to report); "
                 "wrong-tune and wrong-test: the wrong-prior family's members (dynamics/plant/family.py); "
                 "gen-tune and gen-test: the generalisation family's, on the --vehicle's own files (Dagon, "
-                "bluerov2-heavy)",
+                "bluerov2-heavy); failure-test: each of four thrusters failing (held out; --vehicle bluerov2-heavy)",
                 choices=tuple(bm.SPLITS),
             ),
         ),

@@ -427,6 +427,8 @@ class ClosedLoop:
         bias = self.controller.bias
         if self.share_disturbance and bias is not None:
             self.estimator.set_disturbance(np.asarray(bias, dtype=float).reshape(3))
+        if getattr(type(self.estimator), "needs_truth", False):  # the bound: the simulated vehicle's own state
+            self.estimator.truth = self.state.nu[0]
         est, P = self.estimator.step(self.prev_cmd, z)
         self.cols["estimate_ms"][self.k] = 1e3 * (time.perf_counter() - t0)
         return est, P

@@ -94,7 +94,7 @@ class EstimateConfig:
     estimator: tuple[str, ...] = opt(
         ("ukf-learned-q", "ukf-fixed-q", "ukf-physics", "random-walk"),
         "estimators side by side",
-        choices=ESTIMATORS.names,
+        choices=lambda: [n for n in ESTIMATORS.names() if not ESTIMATORS.get(n).needs_truth],
     )
     model: str = opt(
         DEFAULT_MODEL,
