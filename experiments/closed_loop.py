@@ -591,11 +591,14 @@ def summarise(cfg: TrackConfig, cols, limits: Limits, learner, events, wall) -> 
     return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in summary.items()}
 
 
+FAILED_HEALTH = 0.3  # a failed thruster is seen when its health is below this (issue 35's bar)
+
+
 def health_summary(cols, t: np.ndarray, cfg: TrackConfig, n_thrusters: int) -> dict:
     """The thrusters' healths (where estimated): per thruster its least value after the warm-up and its last;
-    per thruster fault of the scenario, the seconds from the fault until the thruster's health is below the
-    middle of 1 and what the fault leaves it (0.5 for a failure, 0.75 for a loss of half), and the least health
-    of the thrusters with no fault after the warm-up (None where the health never gets there)."""
+    per thruster fault of the scenario, the seconds from the fault until the thruster's health is below
+    FAILED_HEALTH for a failure, below the middle of 1 and what is left for a partial loss (0.75 for half), and
+    the least health of the thrusters with no fault after the warm-up (None where the health never gets there)."""
     H = np.stack([np.asarray(cols[c], dtype=float) for c in health_columns(n_thrusters)], 1)
     if not np.isfinite(H).any():
         return {}
@@ -609,7 +612,8 @@ def health_summary(cols, t: np.ndarray, cfg: TrackConfig, n_thrusters: int) -> d
         hit = {f.thruster - 1 for f in faults}
         detect = []
         for f in faults:
-            level = 0.5 * (1.0 + f.efficiency(f.time + 1e9))
+            left = f.efficiency(f.time + 1e9)
+            level = FAILED_HEALTH if left == 0.0 else 0.5 * (1.0 + left)
             below = np.flatnonzero((t >= f.time) & (H[:, f.thruster - 1] < level))
             detect.append(float(t[below[0]] - f.time) if len(below) else None)
         out["health_detect_s"] = detect

@@ -46,7 +46,10 @@ def test_a_config_file_sets_the_run_and_options_override_it(tmp_path, capsys):
         ('controller = "magic"\n', "run.toml:1: key 'controller': unknown name 'magic'"),
         ("[linear]\nhorizn = 5\n", "run.toml:2: [linear] key 'horizn': unknown key (known: horizon, rate_weight"),
         ("[mppi]\nhorizon = 3\nsamples = 1\n", "run.toml:3: [mppi] key 'samples': must be an integer in [2, 65536]"),
-        ("[magic]\nx = 1\n", "run.toml:1: table [magic]: unknown table (known: [learner], [evidence], [linear]"),
+        (
+            "[magic]\nx = 1\n",
+            "run.toml:1: table [magic]: unknown table (known: [learner], [evidence], [health], [linear]",
+        ),
         ("duration = = 3\n", "run.toml: Invalid value (at line 1, column 12)"),
     ],
 )

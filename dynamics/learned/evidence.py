@@ -39,9 +39,10 @@ and two linear predictions per point.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+import torch
 
 from ..plant.equations import Plant
 from ..settings import check_fields, gt, opt, within
@@ -83,9 +84,20 @@ class EvidenceSettings:
         check=gt(0),
     )
 
+    residual_gain: str = opt(
+        "one",
+        "the residual's weight per output: evidence (its out-of-sample gain on the points no fit had seen: a "
+        "residual that does not predict them counts for nothing) or one (as fitted)",
+        choices=("evidence", "one"),
+    )
+
     def __post_init__(self) -> None:
         check_fields(self)
 
+
+# the residual's gain: the forgetting factor per point of its sums, and the points it needs before it moves
+GAIN_MEMORY = 0.99
+GAIN_POINTS = 20
 
 # per point: the forgetting factor of each hypothesis' recent squared error (about the last 50 points)
 ERROR_MEMORY = 0.98
@@ -197,6 +209,14 @@ class EvidenceWeighted(PhysicsResidual):
         self._older: tuple | None = None  # the fits that score a point, taken `lead` points apart
         self._newer: tuple | None = None
         self.w_fit = np.ones(d_out)  # the weights of the last fit's nominal plant
+        # the residual's out-of-sample gain per output: sum z m / sum m^2 (z = y - the nominal plant, m the
+        # residual's mean as it was `lead` to 2 `lead` points before), clipped to [0, 1]
+        self.gain = np.ones(d_out)
+        self._zm = np.zeros(d_out)
+        self._mm = np.zeros(d_out)
+        self._gain_points = 0
+        self._res_older = None
+        self._res_newer = None
 
     # -- the weight ----------------------------------------------------------------------------------
     @property
@@ -216,6 +236,7 @@ class EvidenceWeighted(PhysicsResidual):
         lead = self.settings.evidence_lead
         if lead and self.offered % lead == 0:  # the scoring fits move on every `lead` points
             self._older, self._newer = self._newer, self.maps.params()
+            self._res_older, self._res_newer = self._res_newer, self.weights()
         self.offered += 1
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             return
@@ -232,6 +253,22 @@ class EvidenceWeighted(PhysicsResidual):
         lo = self.log_odds0 + s.evidence_memory * (self.log_odds - self.log_odds0) + delta
         self.log_odds = np.clip(lo, -s.evidence_clip, s.evidence_clip)
         self.scored += 1
+        self._weigh_residual(np.asarray(x, dtype=float), y)
+
+    def _weigh_residual(self, x: np.ndarray, y: np.ndarray) -> None:
+        """The residual's gain: how much of what its older fit predicts at a point no fit had seen is there."""
+        if self.settings.residual_gain != "evidence":
+            return
+        theta = self._res_older if self.settings.evidence_lead else self.weights()
+        if theta is None:
+            return
+        m = self.base.predict_at(theta, x[None])[0][0]  # type: ignore[attr-defined]
+        z = y - self.nominal(x[None])[0]
+        self._zm = GAIN_MEMORY * self._zm + z * m
+        self._mm = GAIN_MEMORY * self._mm + m * m
+        self._gain_points += 1
+        if self._gain_points >= GAIN_POINTS:
+            self.gain = np.clip(self._zm / np.maximum(self._mm, 1e-30), 0.0, 1.0)
 
     def input_map(self, w: np.ndarray | None = None) -> np.ndarray:
         """G [N, 3]: per output the file's and the data's maps mixed by the weight (now by default)."""
@@ -268,9 +305,27 @@ class EvidenceWeighted(PhysicsResidual):
         input map) [K, 3] each for rows X [K, d_in]."""
         X = np.asarray(X, dtype=float)
         f, m, s = super().predict_parts(X)
+        m, s = m * self.gain, s * self.gain  # the residual as far as the evidence carries it
         flat = X.reshape(-1, X.shape[-1])
         doubt = self._doubt(flat).reshape(s.shape)
         return f, m, np.sqrt(s**2 + doubt)
+
+    def sample(self, X: np.ndarray) -> np.ndarray:
+        X = np.asarray(X, dtype=float)
+        f = self.nominal(X)
+        if not self.base.fitted:
+            return np.broadcast_to(f, (self.copies, *f.shape)).copy()
+        return f[None] + self.gain * self.base.sample(X)
+
+    def torch_forward(self, X):
+        f = self.nominal(X)
+        if not self.base.fitted:
+            return f
+        return f + self.base.torch_forward(X) * torch.as_tensor(self.gain, dtype=X.dtype)
+
+    def dense_params(self):
+        p = super().dense_params()
+        return None if p is None else replace(p, y_mean=p.y_mean * self.gain, y_std=p.y_std * self.gain)
 
     def uncertainty(self, X: np.ndarray) -> np.ndarray:
         return self.predict(X)[1].mean(axis=1)
@@ -282,6 +337,7 @@ class EvidenceWeighted(PhysicsResidual):
             "scored": self.scored,
             "log_odds": self.log_odds.tolist(),
             "input_map": self.input_map(self.w_fit).tolist(),  # the last fit's nominal plant's
+            "residual_gain": self.gain.tolist(),
         }
 
 
