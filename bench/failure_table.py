@@ -84,14 +84,14 @@ def main(argv: list[str] | None = None) -> int:
         seen = "-" if detect is None else f"{detect:.1f}"
         print(
             f"| {c} | {s['rmse_total']:.4f} | {r['pid']:.4f} | {r['nominal']:.4f} | {r['oracle']:.4f} | "
-            f"{r['bound']:.2e} | {to_est[-1]:.2f} | {ratio:.0f} | {seen} | {least:.2f} |"
+            f"{r['bound']:.2e} | {to_est[-1]:.2f} | {ratio:.2f} | {seen} | {least:.2f} |"
         )
     n = len(cases)
     print()
     print(
         f"cases: {n}; the default below PID on {below_pid}, below the nominal QP on {below_nom}; "
         f"its mean ratio to the oracle on the estimate {np.mean(to_est):.2f} (worst {np.max(to_est):.2f}), to the "
-        f"bound oracle {np.mean(ratios):.0f}; "
+        f"bound oracle {np.mean(ratios):.2f}; "
         f"the failed thruster's health below 0.3 within 5 s on {fast}; the others above 0.8 throughout on {healthy}"
     )
     return 0
