@@ -197,3 +197,31 @@ def test_auv_track_records_the_prior_weight_per_output(tmp_path):
     physics_cols, physics = run_track(TrackConfig.of(prior="physics", duration=20.0, warmup=5.0, out=str(tmp_path)))
     assert np.isnan(physics_cols["prior_weight_u"]).all() and physics["prior_weight_mean"] is None
     assert "/learner/prior_weight" not in {t.name for t in track_topics(physics_cols)}
+
+
+def test_the_residual_counts_as_far_as_it_predicts_points_no_fit_had_seen():
+    """The residual's out-of-sample gain (residual_gain = evidence, the default): on Dagon's own points the
+    residual learns only noise and its gain falls to (near) 0 on every output, so the model is the file's;
+    on a vehicle with three times the damping the residual predicts what the file misses and keeps its
+    gain at 1; with residual_gain = one it is 1 throughout."""
+    from dynamics.learned.health import HealthSettings
+
+    def gains(truth: Plant, **ev) -> np.ndarray:
+        learner = build_learner(
+            LearnerSettings(buffer=40, max_epochs=5),
+            seed=0,
+            prior="auto",
+            anchor=10.0,
+            health=HealthSettings(health="off"),
+            evidence=EvidenceSettings(**ev),
+        )
+        X, Y = points(truth, 300, seed=1)
+        for x, y in zip(X, Y):
+            learner.observe(x, y)
+        return learner.model.gain
+
+    right = gains(Plant(dagon()))
+    assert right.max() < 0.3
+    wrong = gains(Plant(PlantParams.load("wrong-damping-x3")))
+    assert wrong.min() > 0.9
+    assert np.all(gains(Plant(dagon()), residual_gain="one") == 1.0)
