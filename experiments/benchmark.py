@@ -39,12 +39,16 @@ from scipy import stats
 
 from dynamics.plant.family import gen_members
 from dynamics.plant.family import members as family_members
+from estimation.estimators import ESTIMATORS
 from mpc.base import CONTROLLERS
 
 from .config import split_list
 
 EVENT_TIME = 50.0  # s: when the faults and the payload of a benchmark scenario happen
 TIE = 1e-3  # relative: an oracle "beaten" by less than this is a tie (the same plant, float rounding)
+# an oracle that acts on an estimate is no strict bound: its filter learns from its own run's data, so a row
+# on the same kind of filter may beat it by a little (the bound acts on the true state: estimator truth)
+ESTIMATE_SLACK = 0.05
 
 
 @dataclass(frozen=True)
@@ -561,7 +565,8 @@ def estimator_of(row: Row) -> str:
 def sanity(results, rows, case_list, oracles: dict, nominals: dict) -> dict:
     """Is the instrument right? Per (reference, scenario), averaged over seeds: each oracle at least as
     good as the nominal and learned rows of its planner that act on the same estimator (an oracle plans
-    on the true plant, and acts on the estimate of the rows it bounds); under a fault, the oracle's RMSE
+    on the true plant, and acts on the estimate of the rows it bounds; one that acts on a learned filter's
+    estimate may be beaten by up to ESTIMATE_SLACK, its filter being its own run's); under a fault, the oracle's RMSE
     after the event below the nominal row's."""
     by_label = {r.label: r for r in rows}
     groups: dict[tuple[str, str], list[str]] = {}
@@ -584,7 +589,8 @@ def sanity(results, rows, case_list, oracles: dict, nominals: dict) -> dict:
                 if estimator_of(r) != o_est:
                     continue  # another estimator: the oracle is not its bound (the physics filter on nominal cases)
                 rv = avg(r.label)
-                if np.isfinite(ov) and np.isfinite(rv) and rv < ov * (1 - TIE):
+                slack = TIE if getattr(ESTIMATORS.get(o_est), "needs_truth", False) else ESTIMATE_SLACK
+                if np.isfinite(ov) and np.isfinite(rv) and rv < ov * (1 - slack):
                     beaten.append(
                         {"case": f"{ref}/{scen}", "oracle": o, "row": r.label, "oracle_rmse": ov, "row_rmse": rv}
                     )

@@ -216,12 +216,23 @@ def test_every_estimator_is_registered_and_stays_finite(model, rng):
     for name in ESTIMATORS.names():
         est = make_estimator(name, ctx)
         est.reset(nu, 1e-3 * np.eye(3))
+        truth = ESTIMATORS.get(name).needs_truth
         for k in range(30):
             z = nu + 0.005 * rng.standard_normal(3)
             if k % 4 == 0:
                 z[:2] = np.nan
+            if truth:  # the bound's estimator: the state the simulator hands it, known exactly
+                est.truth = nu + 0.001 * k
             x, P = est.step(np.array([5.0, 5.0, 0.0]), z)
-            assert np.all(np.isfinite(x)) and np.all(np.linalg.eigvalsh(P) > 0), name
+            assert np.all(np.isfinite(x)), name
+            if truth:
+                np.testing.assert_array_equal(x, nu + 0.001 * k)
+                assert np.all(P == 0)
+            else:
+                assert np.all(np.linalg.eigvalsh(P) > 0), name
+    bound = make_estimator("truth", ctx)
+    with pytest.raises(RuntimeError, match="only in a simulation"):
+        bound.step(np.zeros(3), nu)
     raw = make_estimator("raw", ctx)
     raw.reset(np.zeros(3), ctx.R)
     raw.step(np.zeros(3), np.array([0.3, 0.2, 0.1]))

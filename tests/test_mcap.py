@@ -122,6 +122,7 @@ def test_track_writes_its_time_series_as_a_bag(tmp_path, capsys):
         "/learner/stored",
         "/learner/retrained",
         "/learner/prior_weight",  # the default prior (auto) weighs its file's thruster map
+        "/learner/thruster_health",  # and estimates its thrusters' healths
         "/controller/solve_ms",
         "/controller/status",
         "/estimator/estimate_ms",
