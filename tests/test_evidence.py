@@ -200,7 +200,7 @@ def test_auv_track_records_the_prior_weight_per_output(tmp_path):
 
 
 def test_the_residual_counts_as_far_as_it_predicts_points_no_fit_had_seen():
-    """The residual's out-of-sample gain (residual_gain = evidence, the default): on Dagon's own points the
+    """The residual's out-of-sample gain (residual_gain = evidence; not the default): on Dagon's own points the
     residual learns only noise and its gain falls to (near) 0 on every output, so the model is the file's;
     on a vehicle with three times the damping the residual predicts what the file misses and keeps its
     gain at 1; with residual_gain = one it is 1 throughout."""
@@ -213,7 +213,7 @@ def test_the_residual_counts_as_far_as_it_predicts_points_no_fit_had_seen():
             prior="auto",
             anchor=10.0,
             health=HealthSettings(health="off"),
-            evidence=EvidenceSettings(**ev),
+            evidence=EvidenceSettings(**{"residual_gain": "evidence", **ev}),
         )
         X, Y = points(truth, 300, seed=1)
         for x, y in zip(X, Y):

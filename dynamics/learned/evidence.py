@@ -85,7 +85,7 @@ class EvidenceSettings:
     )
 
     residual_gain: str = opt(
-        "evidence",
+        "one",
         "the residual's weight per output: evidence (its out-of-sample gain on the points no fit had seen: a "
         "residual that does not predict them counts for nothing) or one (as fitted)",
         choices=("evidence", "one"),

@@ -91,6 +91,9 @@ STEP_VAR = 0.25
 # the learner holds its points while a change is being explained: HOLD_S after a step, HOLD_MAX_S at most
 HOLD_S = 3.0
 HOLD_MAX_S = 10.0
+# the share of a CUSUM run's normalised square a thruster's step must explain to be taken for a failure
+STEP_EXPLAINS = 0.5
+STEP_APART = 60.0
 # the most points of a CUSUM run a step is fitted on
 RUN_POINTS = 40
 # an innovation counts up to this many of its standard deviations (Huber): one outlier moves no health
@@ -122,6 +125,8 @@ class ThrusterHealth:
         self._e2 = np.zeros(3)
         self.cusum = 0.0
         self.steps = 0  # steps the detector found
+        self.rejected = 0  # runs no one thruster explained
+        self.last_step = -1  # the thruster of the last step
         self.since_step = 10**9  # points scored since the last step
         self.held = 0  # points in a row the learner was told to hold
         self._run: list = []  # (innovation, C, S^-1) of the points of the CUSUM's present run
@@ -195,13 +200,23 @@ class ThrusterHealth:
             a = np.sum([Ck.T @ Sk @ ek for ek, Ck, Sk in self._run], 0)  # [N]
             b = np.sum([np.einsum("ij,ik,kj->j", Ck, Sk, Ck) for _, Ck, Sk in self._run], 0)  # [N]
             step = np.clip(a / np.maximum(b, 1e-30), -self.h, s.health_ceiling - self.h)  # within the bounds
-            j = int(np.argmax(2 * step * a - step * step * b))
-            P[j, j] += STEP_VAR
-            S = H @ P @ H.T + np.diag(self.r)
+            drop = 2 * step * a - step * step * b
+            j = int(np.argmax(drop))
+            total = float(np.sum([ek @ Sk @ ek for ek, _, Sk in self._run]))
+            # a thruster's step must explain most of the run: innovations no one thruster explains are a
+            # model error (another hull, a current), not a failure, and open no health
+            # and failures are rare: a step on another thruster within STEP_APART s of the last is not taken
+            apart = self.since_step * self.dt >= STEP_APART or j == self.last_step
+            if drop[j] >= STEP_EXPLAINS * total and apart:
+                P[j, j] += STEP_VAR
+                S = H @ P @ H.T + np.diag(self.r)
+                self.steps += 1
+                self.since_step = 0
+                self.last_step = j
+            else:
+                self.rejected += 1
             self.cusum = 0.0
             self._run.clear()
-            self.steps += 1
-            self.since_step = 0
         # an innovation counts up to HUBER of its std; the noise follows the innovations so clipped (a step
         # must not hide itself by raising it)
         sd = np.sqrt(np.diag(S))
