@@ -94,6 +94,8 @@ HOLD_MAX_S = 10.0
 # the share of a CUSUM run's normalised square a thruster's step must explain to be taken for a failure
 STEP_EXPLAINS = 0.5
 STEP_APART = 60.0
+# healths this close to 1 are taken as 1 where the model is seen through them
+DEAD_BAND = 0.1
 # the most points of a CUSUM run a step is fitted on
 RUN_POINTS = 40
 # an innovation counts up to this many of its standard deviations (Huber): one outlier moves no health
@@ -133,11 +135,18 @@ class ThrusterHealth:
         self._window: list = []  # the last five points' (prediction, C, healths then, target)
         self.updates = 0
 
+    @property
+    def used(self) -> np.ndarray:
+        """[N] the healths the model is seen through: within DEAD_BAND of 1 a health is taken as 1 (the
+        model's own error is of that size, and a model at its own speeds costs the planners nothing)."""
+        return np.where(np.abs(self.h - 1.0) < DEAD_BAND, 1.0, self.h)
+
     def speeds(self, n):
         """The speeds [..., N] at which the model sees commands n [..., N] (numpy or torch)."""
-        if np.all(self.h == 1.0):
+        h = self.used
+        if np.all(h == 1.0):
             return n
-        return self.plant.speeds_for(n, self.h)
+        return self.plant.speeds_for(n, h)
 
     def update(self, x: np.ndarray, y: np.ndarray, model) -> None:
         """One learning point x = (nu, n) [3 + N], y [3], and the model that predicts it (as it is now).
@@ -257,7 +266,7 @@ class HealthAdjusted:
 
     def _speeds(self, X):
         X = np.asarray(X, dtype=float)
-        if np.all(self.health.h == 1.0):
+        if np.all(self.health.used == 1.0):
             return X
         return np.concatenate([X[..., :3], self.health.speeds(X[..., 3:])], -1)
 
@@ -279,7 +288,7 @@ class HealthAdjusted:
         return self.model.uncertainty(self._speeds(X))
 
     def torch_forward(self, X: torch.Tensor) -> torch.Tensor:
-        if np.all(self.health.h == 1.0):
+        if np.all(self.health.used == 1.0):
             return self.model.torch_forward(X)
         return self.model.torch_forward(torch.cat([X[..., :3], self.health.speeds(X[..., 3:])], -1))
 
