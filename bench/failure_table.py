@@ -7,7 +7,9 @@ Reads ``auv benchmark --split failure-test --vehicle bluerov2-heavy --controller
 oracle-linear,oracle-linear(estimator=truth)"`` output (or the test split's thruster-failure cases) and prints
 one line per case: each row's RMSE, the default's ratio to the bound oracle (the true plant on the true
 state), the seconds from the failure until the failed thruster's health is below 0.3, and the least health of
-the other thrusters after the warm-up; then the counts the targets of issue 35 ask for.
+the other thrusters after the warm-up; then the counts the targets of issue 35 ask for. A benchmark keeps no
+time series, so there the time is the summary's ``health_detect_s`` (below 0.3 for a failure from commit
+671455f on; below 0.5 in summaries written before it).
 """
 
 from __future__ import annotations

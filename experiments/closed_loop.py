@@ -582,8 +582,9 @@ def summarise(cfg: TrackConfig, cols, limits: Limits, learner, events, wall) -> 
         "wall_s": wall,
         "config": cfg.to_dict(),
     }
-    summary.update(health_summary(cols, t, cfg, len(limits.n_min)))
-    faults = scenarios.load(cfg.scenario).fault_times
+    scen = scenarios.load(cfg.scenario)
+    summary.update(health_summary(cols, t, cfg.warmup, scen, len(limits.n_min)))
+    faults = scen.fault_times
     if faults:
         f = faults[0]
         summary["fault_time"] = f
@@ -594,7 +595,7 @@ def summarise(cfg: TrackConfig, cols, limits: Limits, learner, events, wall) -> 
 FAILED_HEALTH = 0.3  # a failed thruster is seen when its health is below this (issue 35's bar)
 
 
-def health_summary(cols, t: np.ndarray, cfg: TrackConfig, n_thrusters: int) -> dict:
+def health_summary(cols, t: np.ndarray, warmup: float, scen: scenarios.Scenario, n_thrusters: int) -> dict:
     """The thrusters' healths (where estimated): per thruster its least value after the warm-up and its last;
     per thruster fault of the scenario, the seconds from the fault until the thruster's health is below
     FAILED_HEALTH for a failure, below the middle of 1 and what is left for a partial loss (0.75 for half), and
@@ -602,12 +603,12 @@ def health_summary(cols, t: np.ndarray, cfg: TrackConfig, n_thrusters: int) -> d
     H = np.stack([np.asarray(cols[c], dtype=float) for c in health_columns(n_thrusters)], 1)
     if not np.isfinite(H).any():
         return {}
-    keep = t >= cfg.warmup
+    keep = t >= warmup
     out: dict = {
         "health_min": [float(np.nanmin(H[keep, j])) if keep.any() else None for j in range(n_thrusters)],
         "health_final": [float(H[-1, j]) for j in range(n_thrusters)],
     }
-    faults = [f for f in scenarios.load(cfg.scenario).faults if f.kind in ("failure", "degradation")]
+    faults = [f for f in scen.faults if f.kind in ("failure", "degradation")]
     if faults:
         hit = {f.thruster - 1 for f in faults}
         detect = []

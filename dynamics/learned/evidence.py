@@ -39,10 +39,9 @@ and two linear predictions per point.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from ..plant.equations import Plant
 from ..settings import check_fields, gt, opt, within
@@ -209,9 +208,8 @@ class EvidenceWeighted(PhysicsResidual):
         self._older: tuple | None = None  # the fits that score a point, taken `lead` points apart
         self._newer: tuple | None = None
         self.w_fit = np.ones(d_out)  # the weights of the last fit's nominal plant
-        # the residual's out-of-sample gain per output: sum z m / sum m^2 (z = y - the nominal plant, m the
-        # residual's mean as it was `lead` to 2 `lead` points before), clipped to [0, 1]
-        self.gain = np.ones(d_out)
+        # the residual's out-of-sample gain per output (PhysicsResidual.gain): sum z m / sum m^2 (z = y - the
+        # nominal plant, m the residual's mean as it was `lead` to 2 `lead` points before), clipped to [0, 1]
         self._zm = np.zeros(d_out)
         self._mm = np.zeros(d_out)
         self._gain_points = 0
@@ -305,27 +303,9 @@ class EvidenceWeighted(PhysicsResidual):
         input map) [K, 3] each for rows X [K, d_in]."""
         X = np.asarray(X, dtype=float)
         f, m, s = super().predict_parts(X)
-        m, s = m * self.gain, s * self.gain  # the residual as far as the evidence carries it
         flat = X.reshape(-1, X.shape[-1])
         doubt = self._doubt(flat).reshape(s.shape)
         return f, m, np.sqrt(s**2 + doubt)
-
-    def sample(self, X: np.ndarray) -> np.ndarray:
-        X = np.asarray(X, dtype=float)
-        f = self.nominal(X)
-        if not self.base.fitted:
-            return np.broadcast_to(f, (self.copies, *f.shape)).copy()
-        return f[None] + self.gain * self.base.sample(X)
-
-    def torch_forward(self, X):
-        f = self.nominal(X)
-        if not self.base.fitted:
-            return f
-        return f + self.base.torch_forward(X) * torch.as_tensor(self.gain, dtype=X.dtype)
-
-    def dense_params(self):
-        p = super().dense_params()
-        return None if p is None else replace(p, y_mean=p.y_mean * self.gain, y_std=p.y_std * self.gain)
 
     def uncertainty(self, X: np.ndarray) -> np.ndarray:
         return self.predict(X)[1].mean(axis=1)

@@ -14,13 +14,15 @@ not taken for one):
 
     y - F_model(nu, s_h(n)) = C (h' - h) + (d' - d) + noise,   C[:, j] = g_j(n) G_j,
 
-G [N, 3] the model's accelerations per unit thrust (its input map), h a random walk of ``rate`` per
-sqrt(s) that drifts back to 1 over ``recovery`` seconds where nothing is observed (a thruster the
-planner stopped using is tried again), d a slower one, clipped to 0 <= h <= ``ceiling``. The noise
-variance per output follows the innovations (each clipped at 3 of its own standard deviations so that a
-step does not hide itself by raising it). The learner keeps learning on the commands as they were (the
-points are not changed): as the model learns what happened, the innovations ask less of h and it
-returns toward 1; the product of the two is what the planners see.
+G [N, 3] the model's accelerations per unit thrust (its input map), h a slow random walk
+(``health_rate`` per sqrt(s)) that drifts back to 1 over ``health_recovery`` seconds where its thruster
+idles (a thruster the planner stopped using is tried again), d a walk in units of the measured noise,
+0 <= h <= ``health_ceiling``. A failure is a step: a CUSUM of the innovations finds it, and the one
+thruster whose step explains the run best (at least STEP_EXPLAINS of it, STEP_APART seconds after a step
+on another thruster) has its variance opened. The noise variance per output follows the innovations
+(clipped, so that a step does not hide itself by raising it). The learner stores each point at the speeds
+the healths give its commands (what the thrusters delivered), and holds its points while a step is being
+explained (``changing``); a health within DEAD_BAND of 1 is taken as 1 (``used``).
 
 ``HealthAdjusted`` is the model seen through the healths, behind the same protocol; ``dense_params``
 carries them to the planners' fused rollout and Jacobians (``DenseParams.commands``).
@@ -43,7 +45,8 @@ HEALTH_MODES = ("on", "off")
 @dataclass(frozen=True)
 class HealthSettings:
     """The online estimate of each thruster's effectiveness (the table ``[health]``); chosen on the
-    benchmark's tune split (thruster degradation at 50 s) and the nominal tune cases (docs/health.md)."""
+    benchmark's tune split (Dagon: nominal, current, thruster degradation at 50 s) and on the BlueROV2's
+    thruster 2 failing on survey and steps, seeds 0 and 1 (docs/health.md)."""
 
     health: str = opt(
         "on", "estimate each thruster's effectiveness online and plan and filter with it", choices=HEALTH_MODES

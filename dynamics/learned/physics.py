@@ -103,6 +103,8 @@ class PhysicsResidual:
         self.plant = plant
         self.nominal = NominalAccel(self.plant)
         self.config = self.base.config
+        # the residual's weight per output [3] in every prediction (1: as fitted; the evidence model sets it)
+        self.gain = np.ones(d_out)
         if isinstance(self.base, _NetModel):
             self.base.scale_floor = physical_scales(self.plant)
             self.base.trainer.zero_output()  # a zero output layer; an anchor set now pulls the first fit toward it
@@ -151,7 +153,7 @@ class PhysicsResidual:
         if not self.base.fitted:
             return f, np.zeros_like(f), np.zeros_like(f)
         m, s = self.base.predict(X)
-        return f, m, s
+        return f, m * self.gain, s * self.gain
 
     def weights(self):
         """The residual's weights now (None before its first fit or for a base without them)."""
@@ -162,29 +164,32 @@ class PhysicsResidual:
         """:meth:`predict` with the residual's weights ``theta`` (from :meth:`weights`)."""
         X = np.asarray(X, dtype=float)
         m, s = self.base.predict_at(theta, X)  # type: ignore[attr-defined]
-        return self.nominal(X) + m, s
+        return self.nominal(X) + m * self.gain, s * self.gain
 
     def sample(self, X: np.ndarray) -> np.ndarray:
         X = np.asarray(X, dtype=float)
         f = self.nominal(X)
         if not self.base.fitted:
             return np.broadcast_to(f, (self.copies, *f.shape)).copy()
-        return f[None] + self.base.sample(X)
+        return f[None] + self.gain * self.base.sample(X)
 
     def uncertainty(self, X: np.ndarray) -> np.ndarray:
         if not self.base.fitted:
             return np.zeros(len(X))
-        return self.base.uncertainty(X)
+        if np.all(self.gain == 1.0):
+            return self.base.uncertainty(X)
+        return (self.base.predict(X)[1] * self.gain).mean(axis=1)
 
     def torch_forward(self, X: torch.Tensor) -> torch.Tensor:
         f = self.nominal(X)
-        return f if not self.base.fitted else f + self.base.torch_forward(X)
+        return f if not self.base.fitted else f + self.base.torch_forward(X) * torch.as_tensor(self.gain, dtype=X.dtype)
 
     def dense_params(self) -> DenseParams | None:
         """The residual's weights with the nominal plant beside them (the planners' fused rollout adds
         its accelerations); None before the residual's first fit (then ``torch_forward``)."""
         p = self.base.dense_params()
-        return None if p is None else replace(p, nominal=self.plant)
+        g = self.gain
+        return None if p is None else replace(p, y_mean=p.y_mean * g, y_std=p.y_std * g, nominal=self.plant)
 
     def set_anchor(self, decay: float, bias_decay: float = 0.0) -> None:
         self.base.set_anchor(decay, bias_decay)
